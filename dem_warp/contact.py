@@ -1,0 +1,172 @@
+"""Contact laws (pair style) and the force kernel, built per feature set.
+
+Normal laws, with n pointing from j to i, overlap delta > 0 and v_n = (v_i - v_j) . n:
+- hooke: F_n = k delta - 2 zeta sqrt(k m*) v_n, zeta from the restitution (materials.py). The
+  dashpot may pull at the very end of a contact; keeping that tension is what makes the
+  rebound restitution equal e exactly (clamping it would raise e).
+- hertz: F_n = 4/3 E* sqrt(R* delta) delta - 2 sqrt(5/6) zeta sqrt(S_n m*) v_n with
+  S_n = 2 E* sqrt(R* delta) (the Tsuji / LIGGGHTS dashpot, zeta = -beta).
+Tangential (only compiled when mu > 0): history-free regularised Coulomb friction,
+F_t = -min(2 zeta_t sqrt(k_eff m*) |v_t|, mu |F_n|) v_t / |v_t|, on the relative velocity at
+the contact point including spin, with the matching torque. It reproduces sliding, rolling
+and spin-up, but not sticking: a tangential load below mu F_n still creeps at the speed that
+balances the viscous term, so static piles slowly slump.
+
+Walls are planes (box faces are planes too), optionally bounded to a box: the same laws with
+m* = m, R* = r and the rigid-wall E*. The factory compiles only the features a model has: no
+friction code or spin arrays for frictionless models, no wall loop without walls.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import warp as wp
+
+from .grid import cell_key, cell_of, lower_bound
+
+FOUR_THIRDS_PI = 4.18879020478639
+
+
+@wp.func
+def sphere_mass(r: float, density: float):
+    return density * FOUR_THIRDS_PI * r * r * r
+
+
+@wp.func
+def hooke_normal(delta: float, vn: float, m_eff: float, r_eff: float, e_star: float, k: float, zeta: float):
+    """(F_n, k_eff) of the linear spring-dashpot."""
+    return wp.vec2(k * delta - 2.0 * zeta * wp.sqrt(k * m_eff) * vn, k)
+
+
+@wp.func
+def hertz_normal(delta: float, vn: float, m_eff: float, r_eff: float, e_star: float, k: float, zeta: float):
+    """(F_n, S_n) of the Hertz spring with the Tsuji dashpot."""
+    a = wp.sqrt(r_eff * delta)
+    s_n = 2.0 * e_star * a
+    return wp.vec2(
+        4.0 / 3.0 * e_star * a * delta - 1.8257418583505538 * zeta * wp.sqrt(s_n * m_eff) * vn, s_n
+    )
+
+
+@wp.func
+def coulomb_friction(vrel: wp.vec3, n: wp.vec3, fn: float, k_eff: float, m_eff: float, mu: float, zeta_t: float):
+    """Regularised Coulomb force opposing the tangential slip velocity."""
+    vt = vrel - n * wp.dot(vrel, n)
+    vs = wp.length(vt)
+    ft = wp.vec3()
+    if vs > 0.0:
+        mag = wp.min(2.0 * zeta_t * wp.sqrt(k_eff * m_eff) * vs, mu * wp.abs(fn))
+        ft = vt * (-mag / vs)
+    return ft
+
+
+@functools.cache
+def contact_kernel(law: str, friction: bool, walls: bool):
+    """The contact_forces kernel for one feature set (cached: one module per variant)."""
+    normal_law = hertz_normal if law == "hertz" else hooke_normal
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def contact_forces(
+        x: wp.array[wp.vec3],
+        v: wp.array[wp.vec3],
+        omega: wp.array[wp.vec3],
+        radius: wp.array[wp.float32],
+        keys: wp.array[wp.int64],
+        bounds: wp.array[wp.int32],
+        lower: wp.vec3,
+        inv_voxel: float,
+        dims: wp.vec3i,
+        shift_x: int,
+        shift_y: int,
+        id_bits: int,
+        density: float,
+        stiffness: float,
+        zeta: float,
+        modulus_pair: float,
+        modulus_wall: float,
+        mu: float,
+        zeta_t: float,
+        wall_point: wp.array[wp.vec3],
+        wall_normal: wp.array[wp.vec3],
+        wall_lo: wp.array[wp.vec3],
+        wall_hi: wp.array[wp.vec3],
+        f: wp.array[wp.vec3],
+        torque: wp.array[wp.vec3],
+        monitor: wp.array[wp.float32],
+    ):
+        i = wp.tid()
+        if i < bounds[0] or i >= bounds[1]:
+            return
+        live = bounds[2]
+        xi = x[i]
+        vi = v[i]
+        ri = radius[i]
+        mi = sphere_mass(ri, density)
+        wi = wp.vec3()
+        if wp.static(friction):
+            wi = omega[i]
+        fi = wp.vec3()
+        ti = wp.vec3()
+        max_overlap = float(0.0)
+        c = cell_of(xi, lower, inv_voxel, dims)
+        z0 = wp.max(c[2] - 1, 0)
+        z1 = wp.min(c[2] + 1, dims[2] - 1)
+        for dx in range(-1, 2):
+            cx = c[0] + dx
+            if cx >= 0 and cx < dims[0]:
+                for dy in range(-1, 2):
+                    cy = c[1] + dy
+                    if cy >= 0 and cy < dims[1]:
+                        key_end = cell_key(cx, cy, z1, shift_x, shift_y, id_bits) + (wp.int64(1) << wp.int64(id_bits))
+                        j = lower_bound(keys, 0, live, cell_key(cx, cy, z0, shift_x, shift_y, id_bits))
+                        while j < live and keys[j] < key_end:
+                            if j != i:
+                                d = xi - x[j]
+                                rj = radius[j]
+                                rsum = ri + rj
+                                dist2 = wp.dot(d, d)
+                                if dist2 < rsum * rsum and dist2 > 0.0:
+                                    dist = wp.sqrt(dist2)
+                                    n = d / dist
+                                    delta = rsum - dist
+                                    mj = sphere_mass(rj, density)
+                                    m_eff = mi * mj / (mi + mj)
+                                    r_eff = ri * rj / rsum
+                                    vrel = vi - v[j]
+                                    fk = normal_law(delta, wp.dot(vrel, n), m_eff, r_eff, modulus_pair, stiffness, zeta)
+                                    fi = fi + n * fk[0]
+                                    if wp.static(friction):
+                                        vrel = vrel - wp.cross(wi * ri + omega[j] * rj, n)
+                                        ft = coulomb_friction(vrel, n, fk[0], fk[1], m_eff, mu, zeta_t)
+                                        fi = fi + ft
+                                        ti = ti + wp.cross(n * (-ri), ft)
+                                    max_overlap = wp.max(max_overlap, delta / wp.min(ri, rj))
+                            j += 1
+        if wp.static(walls):
+            for w in range(wall_point.shape[0]):
+                nw = wall_normal[w]
+                h = wp.dot(xi - wall_point[w], nw)
+                delta = ri - h
+                if h > 0.0 and delta > 0.0:
+                    cp = xi - nw * h
+                    lo = wall_lo[w]
+                    hi = wall_hi[w]
+                    inside = cp[0] >= lo[0] and cp[1] >= lo[1] and cp[2] >= lo[2]
+                    if inside and cp[0] <= hi[0] and cp[1] <= hi[1] and cp[2] <= hi[2]:
+                        fk = normal_law(delta, wp.dot(vi, nw), mi, ri, modulus_wall, stiffness, zeta)
+                        fi = fi + nw * fk[0]
+                        if wp.static(friction):
+                            vrel = vi - wp.cross(wi * ri, nw)
+                            ft = coulomb_friction(vrel, nw, fk[0], fk[1], mi, mu, zeta_t)
+                            fi = fi + ft
+                            ti = ti + wp.cross(nw * (-ri), ft)
+                        max_overlap = wp.max(max_overlap, delta / ri)
+        f[i] = fi
+        if wp.static(friction):
+            torque[i] = ti
+        # Read before the atomic: after the first few particles almost none need one.
+        if max_overlap > monitor[1]:
+            wp.atomic_max(monitor, 1, max_overlap)
+
+    return contact_forces

@@ -1,0 +1,206 @@
+"""One slab on one Warp device: its State, its grid, and the phases of a step.
+
+Layout of the state arrays after the grid build (sorted by (cell, id), x outermost):
+    [0, owned_start)          ghosts of the left ghost column
+    [owned_start, owned_end)  owned particles (one contiguous run: the slab's columns)
+    [owned_end, live)         ghosts of the right ghost column
+    [live, n)                 dead entries, then whatever neighbours append after the step
+`bounds` holds (owned_start, owned_end, live, left_send_end, right_send_start); the next key
+pass reads it to kill this step's ghosts, so merging arrivals costs no kernel of its own.
+A Device knows its slab and nothing about how many devices exist.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+
+import numpy as np
+import warp as wp
+
+from . import grid as grid_mod
+from .contact import contact_kernel
+from .exchange import PrefixSelector
+from .integrate import COURANT, MONITOR_SIZE, OVERLAP, integrate_kernel
+from .state import State, gather
+
+OWNED_START, OWNED_END, LIVE, LEFT_SEND_END, RIGHT_SEND_START = range(5)
+
+
+def _capacity_for(n: int) -> int:
+    return max(64, int(n * 1.25) + 64)
+
+
+class Device:
+    def __init__(self, model, index: int, warp_device, slab: tuple, window: tuple, particles: dict):
+        self.model = model
+        self.index = index
+        self.device = wp.get_device(warp_device)
+        self.stream = wp.Stream(self.device) if self.device.is_cuda else None
+        n = len(particles["id"])
+        cap = _capacity_for(n)
+        self.state = State(cap, model.rotation, self.device)
+        self.spare = State(cap, model.rotation, self.device)
+        self.keys = wp.zeros(2 * cap, dtype=wp.int64, device=self.device)
+        self.order = wp.zeros(2 * cap, dtype=wp.int32, device=self.device)
+        self.bounds = wp.array(np.array([0, n, n, 0, 0], np.int32), device=self.device)
+        self.queries = wp.zeros(5, dtype=wp.int64, device=self.device)
+        self.monitor = wp.zeros(MONITOR_SIZE, dtype=wp.float32, device=self.device)
+        self.migrated = wp.zeros(1, dtype=wp.int32, device=self.device)
+        walls = model.wall_arrays()
+        self.walls = [wp.array(walls[c], dtype=wp.vec3, device=self.device) for c in ("point", "normal", "lo", "hi")]
+        self.grid_args = model.grid.kernel_args()
+        self.prefix = PrefixSelector(model.rotation, self.device)
+        self.n = n
+        self.host_bounds = np.array([0, n, n, 0, 0])
+        self.times = defaultdict(float)
+        self.counts = defaultdict(int)
+        self.set_slab(slab, window)
+        with self.scoped():
+            self.state.load(particles)
+
+    # ---- bookkeeping -------------------------------------------------------------------
+    def scoped(self):
+        return wp.ScopedStream(self.stream) if self.stream is not None else wp.ScopedDevice(self.device)
+
+    def set_slab(self, slab: tuple, window: tuple):
+        """Own columns [slab) and keep [window]; takes effect at the next grid build."""
+        self.slab, self.window = slab, window
+        g = self.model.grid
+        lo, hi = slab
+        q = [g.column_key(lo), g.column_key(hi), g.dead_key, g.column_key(min(lo + 2, hi)), g.column_key(max(hi - 2, lo))]
+        self.queries.assign(np.array(q, np.int64))
+
+    def ensure_capacity(self, n: int):
+        """Room for n entries, keeping the live ones (buffers grow, nothing is lost)."""
+        if n <= self.state.capacity:
+            return
+        cap = _capacity_for(n)
+        self.state.grow(cap, keep=int(self.host_bounds[LIVE]))
+        self.spare = State(cap, self.model.rotation, self.device)
+        self.keys = wp.zeros(2 * cap, dtype=wp.int64, device=self.device)
+        self.order = wp.zeros(2 * cap, dtype=wp.int32, device=self.device)
+        self.counts["grows"] += 1
+
+    def _timed(self, phase: str, t0: float):
+        self.times[phase] += time.perf_counter() - t0
+
+    # ---- phases of a step --------------------------------------------------------------
+    def build_grid(self):
+        """Keys (killing stale ghosts and columns outside the window), sort, reorder, bounds."""
+        t0 = time.perf_counter()
+        g = self.model.grid
+        lower, inv_voxel, dims, shift_x, shift_y, id_bits = self.grid_args
+        n = self.n
+        wp.launch(
+            grid_mod.compute_cell_keys,
+            dim=n,
+            inputs=[self.state.x, self.state.id, self.bounds, self.window[0], self.window[1],
+                    self.slab[0], self.slab[1], lower, inv_voxel, dims, shift_x, shift_y, id_bits, wp.int64(g.dead_key)],
+            outputs=[self.keys, self.order, self.migrated],
+        )
+        wp.utils.radix_sort_pairs(self.keys, self.order, n, end_bit=g.key_bits + 1)
+        gather(self.state, self.spare, self.order, n)
+        self.state, self.spare = self.spare, self.state
+        wp.launch(grid_mod.search_keys, dim=5, inputs=[self.keys, n, self.queries], outputs=[self.bounds])
+        self._timed("grid", t0)
+
+    def compute_forces(self):
+        t0 = time.perf_counter()
+        m, s, c = self.model, self.state, self.model.contact
+        lower, inv_voxel, dims, shift_x, shift_y, id_bits = self.grid_args
+        wp.launch(
+            contact_kernel(*m.features),
+            dim=self.n,
+            inputs=[s.x, s.v, s.omega, s.radius, self.keys, self.bounds, lower, inv_voxel, dims,
+                    shift_x, shift_y, id_bits, c.density, c.stiffness, c.damping_ratio,
+                    c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping, *self.walls],
+            outputs=[s.f, s.torque, self.monitor],
+        )
+        self._timed("force", t0)
+
+    def integrate(self):
+        t0 = time.perf_counter()
+        m, s = self.model, self.state
+        wp.launch(
+            integrate_kernel(m.rotation),
+            dim=self.n,
+            inputs=[s.x, s.v, s.omega, s.f, s.torque, s.radius, self.bounds, wp.vec3(*m.gravity),
+                    m.dt, m.contact.density, m.dt / m.grid.voxel],
+            outputs=[self.monitor],
+        )
+        self._timed("integrate", t0)
+
+    def compute(self):
+        """Grid, forces and integration: everything before the exchange."""
+        with self.scoped():
+            self.build_grid()
+            self.compute_forces()
+            self.integrate()
+
+    def read_back(self) -> np.ndarray:
+        """Bounds to the host (a sync); returns the monitor values of this step."""
+        with self.scoped():
+            self.host_bounds = self.bounds.numpy().astype(np.int64)
+            return self.monitor.numpy()
+
+    def reset_monitor(self, slots=(COURANT, OVERLAP)):
+        vals = self.monitor.numpy()
+        for k in slots:
+            vals[k] = 0.0
+        self.monitor.assign(vals)
+
+    def select(self, method: str, has_left: bool, has_right: bool) -> dict:
+        """Send sets {"left": (state, begin, count), "right": ...} for the existing neighbours."""
+        t0 = time.perf_counter()
+        b = self.host_bounds
+        if method == "grid":
+            sends = {
+                "left": (self.state, int(b[OWNED_START]), int(b[LEFT_SEND_END] - b[OWNED_START])),
+                "right": (self.state, int(b[RIGHT_SEND_START]), int(b[OWNED_END] - b[RIGHT_SEND_START])),
+            }
+        else:
+            with self.scoped():
+                owned = int(b[OWNED_END] - b[OWNED_START])
+                sends = self.prefix.select(self.state, self.bounds, self.n, owned, self.slab, self.grid_args)
+        if not has_left:
+            sends.pop("left")
+        if not has_right:
+            sends.pop("right")
+        self._timed("select", t0)
+        return sends
+
+    def owned_run(self) -> tuple:
+        b = self.host_bounds
+        return (self.state, int(b[OWNED_START]), int(b[OWNED_END] - b[OWNED_START]))
+
+    def receive(self, runs: list, copy_run):
+        """Append runs from neighbours after the live entries; the next grid build merges them."""
+        t0 = time.perf_counter()
+        live = int(self.host_bounds[LIVE])
+        incoming = sum(r[2] for r in runs)
+        self.ensure_capacity(live + incoming)
+        offset = live
+        with self.scoped():
+            for src, begin, count in runs:
+                self.counts["bytes_received"] += copy_run(src, begin, count, self.state, offset, stream=self.stream)
+                offset += count
+        self.counts["received"] += incoming
+        self.n = offset
+        self._timed("transfer", t0)
+
+    def owned_snapshot(self) -> dict:
+        """Host copy of the owned particles (requires bounds read back this step)."""
+        with self.scoped():
+            b = self.host_bounds
+            return self.state.read(int(b[OWNED_START]), int(b[OWNED_END]))
+
+    def column_counts(self) -> np.ndarray:
+        """Owned particles per column of the slab, from the grid's column starts."""
+        g = self.model.grid
+        lo, hi = self.slab
+        q = wp.array(np.array([g.column_key(k) for k in range(lo, hi + 1)], np.int64), device=self.device)
+        out = wp.zeros(hi - lo + 1, dtype=wp.int32, device=self.device)
+        with self.scoped():
+            wp.launch(grid_mod.search_keys, dim=hi - lo + 1, inputs=[self.keys, self.n, q], outputs=[out])
+            return np.diff(out.numpy().astype(np.int64))

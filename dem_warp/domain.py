@@ -1,0 +1,66 @@
+"""Domain decomposition: the split planes m between slabs, on voxel-column boundaries.
+
+A slab is a half-open range of global voxel columns [lo, hi). A device owns the particles whose
+column lies in its slab and keeps ghosts from the one column on either side (ghost width g = d,
+the interaction range), so its keep window is [lo - 1, hi]. Planes are chosen from the
+per-column particle histogram, which the grid gives for free.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MIN_SLAB_COLUMNS = 2  # the two-column send of the grid selection needs a slab this wide
+
+
+@dataclass(frozen=True)
+class Decomposition:
+    splits: tuple  # K + 1 column indices: 0 = splits[0] < ... < splits[K] = n_columns
+
+    @property
+    def n_devices(self) -> int:
+        return len(self.splits) - 1
+
+    @property
+    def n_columns(self) -> int:
+        return self.splits[-1]
+
+    def slab(self, i: int) -> tuple:
+        return self.splits[i], self.splits[i + 1]
+
+    def keep_window(self, i: int) -> tuple:
+        """Columns device i holds: its slab plus one ghost column each side (clipped)."""
+        lo, hi = self.slab(i)
+        return max(lo - 1, 0), min(hi, self.n_columns - 1)
+
+    def planes(self, lower_x: float, voxel: float) -> np.ndarray:
+        """x positions of the interior split planes."""
+        return lower_x + voxel * np.asarray(self.splits[1:-1], dtype=np.float64)
+
+    @staticmethod
+    def balanced(counts: np.ndarray, n_devices: int) -> "Decomposition":
+        """Splits that make owned counts as even as one-column granularity allows.
+
+        Each plane k_i is put where the cumulative count is nearest i N / K, within the range
+        that leaves every slab at least MIN_SLAB_COLUMNS wide.
+        """
+        counts = np.asarray(counts, dtype=np.int64)
+        n_cols = len(counts)
+        if n_cols < MIN_SLAB_COLUMNS * n_devices:
+            raise ValueError(
+                f"{n_devices} devices need at least {MIN_SLAB_COLUMNS * n_devices} voxel columns along x, "
+                f"the domain has {n_cols}"
+            )
+        cum = np.concatenate([[0], np.cumsum(counts)])  # cum[k] = particles in columns < k
+        total = cum[-1]
+        splits = [0]
+        for i in range(1, n_devices):
+            lo = splits[-1] + MIN_SLAB_COLUMNS
+            hi = n_cols - MIN_SLAB_COLUMNS * (n_devices - i)
+            candidates = np.arange(lo, hi + 1)
+            target = total * i / n_devices
+            splits.append(int(candidates[np.argmin(np.abs(cum[candidates] - target))]))
+        splits.append(n_cols)
+        return Decomposition(tuple(splits))

@@ -1,0 +1,160 @@
+"""The neighbour grid: voxel side d, cells keyed with x outermost, particles sorted by (cell, id).
+
+Memory is O(particles): there is no dense cell array. A particle's sort key packs its cell
+(ix, iy, iz) and its global id into one int64, so a single stable radix sort yields the
+(cell, id) order whatever the input order was, and neighbour cells are found by binary search
+in the sorted keys. Because x is the most significant field, one voxel column (fixed ix) is one
+contiguous run of the sorted arrays, and the three z-neighbours of a cell form one contiguous
+key range, so a particle reads 9 runs (27 voxels) with 9 searches.
+
+Entries that must not survive into the next step (stale ghosts, particles outside the device's
+keep window) get the dead key, one above every live key: the sort itself compacts them away.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """The global voxel lattice: the same origin and side on every device."""
+
+    lower: tuple  # domain lower corner: column 0 starts here
+    voxel: float  # d, the largest particle diameter
+    dims: tuple  # voxels per axis covering the domain
+    bits: tuple  # key bits per axis
+    id_bits: int
+
+    @staticmethod
+    def build(lower, upper, voxel: float, n_particles: int) -> "GridSpec":
+        dims = tuple(max(1, math.ceil((hi - lo) / voxel)) for lo, hi in zip(lower, upper))
+        bits = tuple(max(1, math.ceil(math.log2(n))) if n > 1 else 1 for n in dims)
+        id_bits = max(1, math.ceil(math.log2(max(n_particles, 2))))
+        if sum(bits) + id_bits > 62:
+            raise ValueError(
+                f"the domain spans {dims} voxels of side {voxel:g} and holds {n_particles} particles: "
+                f"the (cell, id) sort key needs {sum(bits) + id_bits} bits, at most 62 are available; "
+                "shrink the domain or enlarge the particles"
+            )
+        return GridSpec(tuple(float(v) for v in lower), float(voxel), dims, bits, id_bits)
+
+    @property
+    def key_bits(self) -> int:
+        return sum(self.bits) + self.id_bits
+
+    @property
+    def dead_key(self) -> int:
+        return 1 << self.key_bits
+
+    @property
+    def n_columns(self) -> int:
+        return self.dims[0]
+
+    def column_key(self, column: int) -> int:
+        """Smallest key of voxel column `column` (column n_columns gives the end of the last)."""
+        return column << (self.bits[1] + self.bits[2] + self.id_bits)
+
+    def columns_of(self, x: np.ndarray) -> np.ndarray:
+        """Column index of positions, with exactly the float32 arithmetic of the kernels."""
+        inv = np.float32(1.0 / self.voxel)
+        c = np.floor((x[:, 0].astype(np.float32) - np.float32(self.lower[0])) * inv)
+        return np.clip(c, 0, self.dims[0] - 1).astype(np.int64)
+
+    def kernel_args(self):
+        """(lower, inv_voxel, dims, shift_x, shift_y, id_bits) as passed to the kernels."""
+        return (
+            wp.vec3(*self.lower),
+            float(np.float32(1.0 / self.voxel)),
+            wp.vec3i(*self.dims),
+            self.bits[1] + self.bits[2] + self.id_bits,
+            self.bits[2] + self.id_bits,
+            self.id_bits,
+        )
+
+
+@wp.func
+def axis_cell(x: float, lower: float, inv_voxel: float, n: int) -> int:
+    c = wp.clamp(wp.floor((x - lower) * inv_voxel), 0.0, float(n - 1))
+    return wp.clamp(int(c), 0, n - 1)
+
+
+@wp.func
+def cell_of(x: wp.vec3, lower: wp.vec3, inv_voxel: float, dims: wp.vec3i) -> wp.vec3i:
+    """Voxel of a position, clamped to the domain (clamping keeps every contact findable)."""
+    return wp.vec3i(
+        axis_cell(x[0], lower[0], inv_voxel, dims[0]),
+        axis_cell(x[1], lower[1], inv_voxel, dims[1]),
+        axis_cell(x[2], lower[2], inv_voxel, dims[2]),
+    )
+
+
+@wp.func
+def cell_key(ix: int, iy: int, iz: int, shift_x: int, shift_y: int, id_bits: int) -> wp.int64:
+    return (
+        (wp.int64(ix) << wp.int64(shift_x))
+        | (wp.int64(iy) << wp.int64(shift_y))
+        | (wp.int64(iz) << wp.int64(id_bits))
+    )
+
+
+@wp.func
+def lower_bound(keys: wp.array[wp.int64], begin: int, end: int, key: wp.int64) -> int:
+    lo = begin
+    hi = end
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if keys[mid] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@wp.kernel
+def compute_cell_keys(
+    x: wp.array[wp.vec3],
+    pid: wp.array[wp.int32],
+    prev_bounds: wp.array[wp.int32],
+    keep_lo: int,
+    keep_hi: int,
+    slab_lo: int,
+    slab_hi: int,
+    lower: wp.vec3,
+    inv_voxel: float,
+    dims: wp.vec3i,
+    shift_x: int,
+    shift_y: int,
+    id_bits: int,
+    dead_key: wp.int64,
+    keys: wp.array[wp.int64],
+    order: wp.array[wp.int32],
+    migrated: wp.array[wp.int32],
+):
+    """Key = (cell, id); dead for last step's ghosts and for columns outside [keep_lo, keep_hi].
+
+    Arrivals (entries past last step's live ones) that land in the slab are counted as migrated.
+    """
+    i = wp.tid()
+    order[i] = i
+    c = cell_of(x[i], lower, inv_voxel, dims)
+    stale = i < prev_bounds[0] or (i >= prev_bounds[1] and i < prev_bounds[2])
+    if stale or c[0] < keep_lo or c[0] > keep_hi:
+        keys[i] = dead_key
+    else:
+        keys[i] = cell_key(c[0], c[1], c[2], shift_x, shift_y, id_bits) | wp.int64(pid[i])
+        if i >= prev_bounds[2] and c[0] >= slab_lo and c[0] < slab_hi:
+            wp.atomic_add(migrated, 0, 1)
+
+
+@wp.kernel
+def search_keys(
+    keys: wp.array[wp.int64], n: int, queries: wp.array[wp.int64], out: wp.array[wp.int32]
+):
+    """out[q] = first sorted index whose key >= queries[q] (column starts, live count)."""
+    q = wp.tid()
+    out[q] = lower_bound(keys, 0, n, queries[q])

@@ -1,0 +1,243 @@
+"""Simulation: the devices, the step loop and the exchange between neighbouring slabs.
+
+Per step: every device builds its grid, computes forces on its owned particles and integrates
+them (in parallel: one thread per CPU partition, one stream per CUDA partition). Then each
+device selects what its neighbours need (grid columns or prefix sum), and each pulls its
+neighbours' send sets into the tail of its arrays; its next grid build merges them. One device
+is the same loop with no neighbours.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import warp as wp
+
+from . import monitor
+from .device import LIVE, OWNED_END, OWNED_START, Device
+from .domain import Decomposition
+from .exchange import SELECTIONS
+from .integrate import COURANT, OVERLAP
+from .model import Model
+from .transport import copy_run
+
+CUDA_MONITOR_EVERY = 10  # a monitor read is a host sync; on one GPU check every few steps
+
+
+def resolve_devices(devices, kind: str, count: int) -> list:
+    """Turn `devices` (None, a count, or a list of Warp device names) into device names."""
+    if devices is None:
+        devices = count
+    if isinstance(devices, int):
+        if devices < 1:
+            raise ValueError(f"devices = {devices}: need at least one device")
+        if kind == "cuda":
+            n_gpu = wp.get_cuda_device_count()
+            if n_gpu == 0:
+                raise ValueError("devices.kind = 'cuda' but Warp finds no CUDA device on this machine; use 'cpu'")
+            return [f"cuda:{i % n_gpu}" for i in range(devices)]
+        return ["cpu"] * devices
+    names = [str(d) for d in devices]
+    for name in names:
+        try:
+            wp.get_device(name)
+        except Exception as exc:  # Warp raises a bare RuntimeError for unknown names
+            raise ValueError(f"device {name!r} is not available here ({exc})") from None
+    return names
+
+
+class Simulation:
+    """Advance a Scene on one or more (simulated) devices."""
+
+    def __init__(self, scene, device: str | None = None, devices=None, selection: str | None = None,
+                 rebalance_every: int | None = None, strict_courant: bool | None = None,
+                 courant_guard: bool = True, initial: dict | None = None, step: int = 0,
+                 splits: tuple | None = None):
+        wp.init()
+        spec = scene.devices
+        self.scene = scene
+        self.model = Model.from_scene(scene)
+        if device is not None and devices is None:
+            devices = [device] * spec.count
+        names = resolve_devices(devices, spec.kind, spec.count)
+        self.selection = selection or spec.selection
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"selection = {self.selection!r}: allowed {SELECTIONS}")
+        self.rebalance_every = spec.rebalance_every if rebalance_every is None else rebalance_every
+        self.strict_courant = spec.strict_courant if strict_courant is None else strict_courant
+        self.courant_guard = courant_guard
+        self.step_count = step
+        self.counters = {"fallbacks": 0, "rebalances": 0, "courant_violations": 0, "max_courant": 0.0}
+        self.wall_time = 0.0
+
+        particles = initial if initial is not None else self._initial_particles()
+        g = self.model.grid
+        cols = g.columns_of(particles["x"])
+        if splits is None:
+            self.decomposition = Decomposition.balanced(np.bincount(cols, minlength=g.n_columns), len(names))
+        else:
+            self.decomposition = Decomposition(tuple(splits))
+        self.devices = []
+        for i, name in enumerate(names):
+            lo, hi = self.decomposition.keep_window(i)
+            mask = (cols >= lo) & (cols <= hi)
+            part = {k: v[mask] for k, v in particles.items()}
+            self.devices.append(Device(self.model, i, name, self.decomposition.slab(i), (lo, hi), part))
+        self._pool = None
+        if len(self.devices) > 1 and all(d.device.is_cpu for d in self.devices):
+            self._pool = ThreadPoolExecutor(len(self.devices), thread_name_prefix="dem-device")
+
+    def _initial_particles(self) -> dict:
+        p = self.scene.build_particles()
+        n = len(p["radius"])
+        out = {
+            "x": np.asarray(p["position"], np.float32),
+            "v": np.asarray(p["velocity"], np.float32),
+            "id": np.arange(n, dtype=np.int32),
+            "radius": np.asarray(p["radius"], np.float32),
+        }
+        if self.model.rotation:
+            out["omega"] = np.zeros((n, 3), np.float32)
+        return out
+
+    # ---- public API -----------------------------------------------------------------------
+    @property
+    def dt(self) -> float:
+        return self.model.dt
+
+    @property
+    def time(self) -> float:
+        return self.step_count * self.model.dt
+
+    @property
+    def n_devices(self) -> int:
+        return len(self.devices)
+
+    def step(self, n: int = 1):
+        """Advance n steps; raises monitor.StabilityError when the run becomes unstable."""
+        t0 = time.perf_counter()
+        try:
+            for _ in range(n):
+                self._advance()
+        finally:
+            self.wall_time += time.perf_counter() - t0
+
+    def gather(self) -> dict:
+        """All owned particles as host arrays sorted by id: id, position, velocity[, angular_velocity]."""
+        parts = [self._owned_now(d) for d in self.devices]
+        merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        order = np.argsort(merged["id"], kind="stable")
+        names = {"id": "id", "x": "position", "v": "velocity", "radius": "radius", "omega": "angular_velocity"}
+        return {names[k]: v[order] for k, v in merged.items()}
+
+    @property
+    def stats(self) -> dict:
+        per_device = []
+        for d in self.devices:
+            b = d.host_bounds
+            per_device.append({
+                "device": str(d.device), "slab": list(d.slab),
+                "owned": int(b[OWNED_END] - b[OWNED_START]), "ghosts": int(b[LIVE] - (b[OWNED_END] - b[OWNED_START])),
+                "times": dict(d.times), "migrated": int(d.migrated.numpy()[0]),
+                "received": d.counts["received"], "bytes_received": d.counts["bytes_received"],
+                "grows": d.counts["grows"],
+            })
+        steps = self.step_count
+        return {
+            "steps": steps, "time": self.time, "dt": self.dt, "wall_time": self.wall_time,
+            "particle_steps_per_s": self.model.n_particles * self._steps_run / self.wall_time if self.wall_time else 0.0,
+            "selection": self.selection, "split_planes": self.decomposition.planes(self.model.grid.lower[0], self.model.grid.voxel).tolist(),
+            "devices": per_device, **self.counters,
+        }
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+    # ---- the step -------------------------------------------------------------------------
+    _steps_run = 0
+
+    def _map(self, fn, items=None):
+        items = self.devices if items is None else items
+        if self._pool is None:
+            return [fn(x) for x in items]
+        return list(self._pool.map(fn, items))
+
+    def _advance(self):
+        self._map(Device.compute)
+        self.step_count += 1
+        self._steps_run += 1
+        if len(self.devices) == 1:
+            d = self.devices[0]
+            if d.device.is_cpu or self.step_count % CUDA_MONITOR_EVERY == 0:
+                self._judge([d.read_back()])
+            return
+        courant = self._judge(self._map(Device.read_back))
+        method = self.selection
+        if courant >= 1.0:
+            if self.courant_guard and method == "grid":
+                method = "prefix"
+                self.counters["fallbacks"] += 1
+        if self.rebalance_every and self.step_count % self.rebalance_every == 0:
+            self._rebalance(courant)
+            return
+        k = len(self.devices)
+        sends = self._map(lambda i: self.devices[i].select(method, i > 0, i < k - 1), range(k))
+
+        def pull(i):
+            runs = []
+            if i > 0:
+                runs.append(sends[i - 1]["right"])
+            if i < k - 1:
+                runs.append(sends[i + 1]["left"])
+            self.devices[i].receive(runs, copy_run)
+
+        self._map(pull, range(k))
+
+    def _judge(self, values: list) -> float:
+        """Apply the monitor to this step's per-device values; returns the Courant number."""
+        merged = np.max(np.stack(values), axis=0)
+        courant = float(merged[COURANT])
+        self.counters["max_courant"] = max(self.counters["max_courant"], courant)
+        if courant >= 1.0:
+            self.counters["courant_violations"] += 1
+        monitor.check(merged, self.step_count, self.model, self.gather, 1.0 if self.strict_courant else None)
+        for d in self.devices:
+            d.reset_monitor((COURANT, OVERLAP))
+        return courant
+
+    def _rebalance(self, courant: float):
+        """Move the split planes to even out owned counts, then migrate accordingly."""
+        counts = np.concatenate([d.column_counts() for d in self.devices])
+        new = Decomposition.balanced(counts, len(self.devices))
+        old = self.decomposition
+        reach = 1 if courant < 1.0 else old.n_columns  # how far an owned particle may have moved
+        for i, d in enumerate(self.devices):
+            lo, hi = new.keep_window(i)
+            runs = []
+            for j, other in enumerate(self.devices):
+                olo, ohi = old.slab(j)
+                if j != i and olo - reach <= hi and ohi - 1 + reach >= lo:
+                    runs.append(other.owned_run())
+            d.pending = runs
+        for i, d in enumerate(self.devices):
+            d.set_slab(new.slab(i), new.keep_window(i))
+        self._map(lambda d: d.receive(d.pending, copy_run))
+        self.decomposition = new
+        self.counters["rebalances"] += 1
+
+    def _owned_now(self, d: Device) -> dict:
+        """Entries d will own after its next grid build: held ones whose column is in its slab."""
+        d.read_back()
+        b = d.host_bounds
+        with d.scoped():
+            parts = [d.state.read(int(b[OWNED_START]), int(b[OWNED_END]))]
+            if d.n > b[LIVE]:
+                parts.append(d.state.read(int(b[LIVE]), d.n))
+        held = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        cols = self.model.grid.columns_of(held["x"])
+        keep = (cols >= d.slab[0]) & (cols < d.slab[1])
+        return {k: v[keep] for k, v in held.items()}

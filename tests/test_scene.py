@@ -1,0 +1,404 @@
+"""Scene parsing and validation: pure host-side, no Warp kernels."""
+
+import copy
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from dem_warp.materials import critical_time_step
+from dem_warp.scene import Plane, Scene, SceneError, load_scene
+
+BASE = {
+    "domain": {"lower": [0, 0, 0], "upper": [1, 1, 1], "walls": ["z-"]},
+    "material": {"model": "hooke", "density": 2500, "youngs_modulus": 1e7},
+    "particles": [{"kind": "lattice", "radius": 0.01, "lower": [0, 0, 0], "upper": [0.2, 0.2, 0.2], "count": [4, 4, 4]}],
+}
+
+
+def scene_dict(**sections):
+    """BASE with whole sections replaced (a fresh deep copy each time)."""
+    d = copy.deepcopy(BASE)
+    d.update(copy.deepcopy(sections))
+    return d
+
+
+def error(d) -> SceneError:
+    with pytest.raises(SceneError) as info:
+        Scene.from_dict(d, source="s.toml")
+    return info.value
+
+
+def assert_message(e: SceneError, *parts):
+    text = str(e)
+    assert text.startswith("s.toml: "), text
+    for part in parts:
+        assert part in text, f"{part!r} not in {text!r}"
+
+
+def block(**keys):
+    return {"kind": "lattice", "radius": 0.01, "lower": [0, 0, 0], "upper": [0.2, 0.2, 0.2], "count": [2, 2, 2], **keys}
+
+
+def no_overlaps(pos, rad):
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    return np.all(d >= (rad[:, None] + rad[None]) * (1 - 1e-9))
+
+
+# --------------------------------------------------------------------------- defaults and API
+
+
+def test_defaults_and_derived_values():
+    s = Scene.from_dict(scene_dict())
+    assert s.simulation.steps == 1000 and s.n_steps == 1000
+    assert s.simulation.gravity == (0.0, 0.0, 0.0) and s.material.poisson_ratio == 0.3
+    assert s.material.density == 2500.0 and isinstance(s.material.density, float)
+    assert s.devices.count == 1 and s.output.dir is None and s.domain.walls == ("z-",)
+    assert s.n_particles == 64 and s.radius_min == s.radius_max == 0.01 and s.voxel_size == 0.02
+    assert s.dt == pytest.approx(0.1 * critical_time_step(s.material, 0.01))
+    assert s.source == "<dict>"
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.material = None
+
+
+def test_duration_gives_ceil_steps():
+    s = Scene.from_dict(scene_dict(simulation={"duration": 0.01, "dt": 3e-5}))
+    assert s.simulation.steps is None and s.n_steps == math.ceil(0.01 / 3e-5)
+    assert Scene.from_dict(scene_dict(simulation={"duration": 1e-3, "dt": 1e-5})).n_steps == 100
+
+
+def test_build_particles_cached_and_read_only():
+    s = Scene.from_dict(scene_dict())
+    a, b = s.build_particles(), s.build_particles()
+    assert a["position"] is b["position"] and a["position"].shape == (64, 3) and a["radius"].dtype == np.float64
+    with pytest.raises(ValueError):
+        a["position"][0, 0] = 1.0
+
+
+def test_hooke_with_stiffness_only():
+    s = Scene.from_dict(scene_dict(material={"model": "hooke", "density": 1000, "stiffness": 1e4}))
+    assert s.material.youngs_modulus is None and s.material.stiffness == 1e4 and s.dt > 0
+
+
+def test_plane_normal_is_normalised():
+    s = Scene.from_dict(scene_dict(domain={**BASE["domain"], "planes": [{"point": [0, 0, 0], "normal": [0, 3, 4]}]}))
+    assert s.domain.planes == (Plane(point=(0.0, 0.0, 0.0), normal=(0.0, 0.6, 0.8)),)
+
+
+# --------------------------------------------------------------------------- lattice / random / list placement
+
+
+def test_lattice_2x2x1_exact_centres():
+    d = scene_dict(particles=[block(radius=0.1, upper=[1, 1, 1], count=[2, 2, 1], spacing=0.3, velocity=[1, 0, 0])])
+    p = Scene.from_dict(d).build_particles()
+    expected = [[0.1, 0.1, 0.1], [0.4, 0.1, 0.1], [0.1, 0.4, 0.1], [0.4, 0.4, 0.1]]
+    np.testing.assert_allclose(p["position"], expected)
+    np.testing.assert_array_equal(p["velocity"], [[1, 0, 0]] * 4)
+    np.testing.assert_array_equal(p["radius"], [0.1] * 4)
+
+
+def test_lattice_count_n_fills_a_clipped_cube_x_fastest():
+    # 0.05 wide in x: 2 sites of pitch 0.02 fit; count 7 -> a 2 x 2 x 2 cube, stopped at 7
+    d = scene_dict(particles=[block(upper=[0.05, 0.5, 0.5], count=7)])
+    pos = Scene.from_dict(d).build_particles()["position"]
+    ijk = np.rint((pos - 0.01) / 0.02).astype(int)
+    assert ijk.tolist() == [[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [0, 0, 1], [1, 0, 1], [0, 1, 1]]
+    # count 10 in a large box -> side 3: x runs 0..2 first
+    pos = Scene.from_dict(scene_dict(particles=[block(upper=[1, 1, 1], count=10)])).build_particles()["position"]
+    np.testing.assert_allclose(pos[:4], [[0.01, 0.01, 0.01], [0.03, 0.01, 0.01], [0.05, 0.01, 0.01], [0.01, 0.03, 0.01]])
+    np.testing.assert_allclose(pos[9], [0.01, 0.01, 0.03])
+
+
+def test_lattice_jitter_inside_box_without_overlap_and_seeded():
+    def build(seed):
+        d = scene_dict(particles=[block(upper=[0.2, 0.2, 0.2], count=[5, 5, 5], jitter=0.4, seed=seed)])
+        return Scene.from_dict(d).build_particles()
+
+    a, b, c = build(1), build(1), build(2)
+    np.testing.assert_array_equal(a["position"], b["position"])
+    assert not np.array_equal(a["position"], c["position"])
+    assert no_overlaps(a["position"], a["radius"])
+    assert np.all(a["position"] - 0.01 >= 0) and np.all(a["position"] + 0.01 <= 0.2)
+
+
+def test_random_block_inside_box_no_overlap_and_seeded():
+    def build(seed):
+        b = {"kind": "random", "radius": 0.02, "lower": [0.1, 0.1, 0.1], "upper": [0.5, 0.5, 0.5], "count": 300, "seed": seed}
+        return Scene.from_dict(scene_dict(particles=[b])).build_particles()
+
+    a, b, c = build(7), build(7), build(8)
+    assert a["position"].shape == (300, 3)
+    np.testing.assert_array_equal(a["position"], b["position"])
+    assert not np.array_equal(a["position"], c["position"])
+    assert no_overlaps(a["position"], a["radius"])
+    assert np.all(a["position"] - 0.02 >= 0.1) and np.all(a["position"] + 0.02 <= 0.5)
+
+
+def test_list_block_per_particle_radius_and_velocities():
+    b = {"kind": "list", "radius": [0.01, 0.02], "positions": [[0.5, 0.5, 0.5], [0.5, 0.5, 0.53]],
+         "velocities": [[0, 0, 1], [0, 0, -1]]}
+    s = Scene.from_dict(scene_dict(particles=[BASE["particles"][0], b]))
+    p = s.build_particles()
+    assert s.n_particles == 66 and s.radius_max == 0.02 and s.voxel_size == 0.04
+    np.testing.assert_array_equal(p["radius"][-2:], [0.01, 0.02])
+    np.testing.assert_array_equal(p["velocity"][-1], [0, 0, -1])
+
+
+# --------------------------------------------------------------------------- round trips and overrides
+
+
+def full_dict():
+    return scene_dict(
+        simulation={"dt": 2e-5, "duration": 0.01, "gravity": [0, 0, -9.81], "output_every": 7, "force_dt": True},
+        domain={**BASE["domain"], "planes": [{"point": [0, 0, 0.1], "normal": [1, 1, 1]},
+                                             {"point": [1, 1, 1], "normal": [0, 0, -1]}]},
+        material={"model": "hertz", "density": 2500, "youngs_modulus": 1e7, "restitution": 0.9, "friction": 0.4},
+        particles=[
+            block(count=9, jitter=0.1, seed=4),
+            {"kind": "random", "radius": 0.015, "lower": [0.5, 0, 0], "upper": [1, 0.5, 0.5], "count": 40,
+             "velocity": [0, 0, -1]},
+            {"kind": "list", "radius": [0.01, 0.012], "positions": [[0.3, 0.8, 0.8], [0.3, 0.8, 0.9]],
+             "velocities": [[1, 2, 3], [4, 5, 6]]},
+        ],
+        devices={"count": 2, "kind": "cuda", "selection": "prefix", "rebalance_every": 10, "strict_courant": True},
+        output={"dir": 'runs/a "quoted" dir', "checkpoint_every": 3},
+    )
+
+
+def test_dict_round_trip():
+    s = Scene.from_dict(full_dict())
+    again = Scene.from_dict(s.to_dict())
+    assert again == s
+    np.testing.assert_array_equal(again.build_particles()["position"], s.build_particles()["position"])
+    assert isinstance(s.to_dict()["particles"][2]["positions"], list)
+
+
+def test_toml_round_trip(tmp_path):
+    s = Scene.from_dict(full_dict())
+    path = tmp_path / "scene.toml"
+    path.write_text(s.to_toml())
+    loaded = load_scene(path)
+    assert loaded == s and loaded.source == str(path)
+    assert Scene.from_toml(path) == s
+
+
+def test_overrides():
+    s = Scene.from_dict(scene_dict(simulation={"duration": 0.5}))
+    t = s.with_overrides(["material.friction=0.3", "particles[0].count=[4,4,2]", "simulation.steps=50", "devices.kind=cuda"])
+    assert t.material.friction == 0.3 and t.particles[0].count == (4, 4, 2) and t.n_particles == 32
+    assert t.simulation.steps == 50 and t.simulation.duration is None and t.devices.kind == "cuda"
+    assert s.material.friction == 0.0 and s.simulation.duration == 0.5  # the original is untouched
+    # a radius override re-derives the default lattice spacing
+    assert t.with_overrides(["particles[0].radius=0.02"]).particles[0].centre_spacing == 0.04
+
+
+@pytest.mark.parametrize(
+    "override, parts",
+    [
+        ("particles[3].count=2", ["particles[3].count = 2", "particles[3].count=2", "particles has 1 entries"]),
+        ("nosuch.key=1", ["nosuch.key = 1", "has no table 'nosuch'"]),
+        ("material..x", ["material..x", "expected key.path=value"]),
+        ("material.restitutoin=0.3", ["material.restitutoin = 0.3", "did you mean 'restitution'?", "after overrides"]),
+        ("material.restitution=2", ["material.restitution = 2", "(0, 1]", "after overrides"]),
+    ],
+)
+def test_bad_overrides(override, parts):
+    with pytest.raises(SceneError) as info:
+        Scene.from_dict(scene_dict(), source="s.toml").with_overrides([override])
+    assert_message(info.value, *parts)
+
+
+# --------------------------------------------------------------------------- errors
+
+
+def test_unknown_key_suggests_closest():
+    e = error(scene_dict(material={**BASE["material"], "restitutoin": 0.5}))
+    assert_message(e, "material.restitutoin = 0.5", "unknown key", "did you mean 'restitution'?")
+    assert (e.source, e.key, e.value) == ("s.toml", "material.restitutoin", 0.5)
+
+
+def test_unknown_section_suggests_closest():
+    assert_message(error(scene_dict(simulaton={})), "simulaton", "unknown section", "did you mean 'simulation'?")
+
+
+def test_unknown_key_in_block_and_key_of_another_kind():
+    assert_message(error(scene_dict(particles=[block(jiter=0.1)])), "particles[0].jiter = 0.1", "did you mean 'jitter'?")
+    rnd = {"kind": "random", "radius": 0.01, "lower": [0, 0, 0], "upper": [1, 1, 1], "count": 3, "spacing": 0.1}
+    assert_message(error(scene_dict(particles=[rnd])), "particles[0].spacing = 0.1", "not used by kind 'random'")
+
+
+def test_missing_required():
+    d = scene_dict()
+    del d["domain"]
+    assert_message(error(d), "domain", "required")
+    assert_message(error(scene_dict(material={"model": "hooke", "youngs_modulus": 1e7})),
+                   "material.density", "required", "a number > 0")
+    assert_message(error(scene_dict(material={"model": "hertz", "density": 1.0})), "material.youngs_modulus", "required")
+    assert_message(error(scene_dict(particles=[])), "particles = []", "non-empty array of tables")
+
+
+@pytest.mark.parametrize(
+    "section, key, value, allowed",
+    [
+        ("material", "density", True, "a number > 0"),  # bool is not a number
+        ("material", "density", "2500", "a number > 0"),
+        ("simulation", "steps", 10.0, "an integer >= 0"),  # a float where an int is required
+        ("simulation", "gravity", [0, 0], "a list of 3 numbers"),
+        ("simulation", "force_dt", 1, "true or false"),
+        ("output", "dir", 3, "a string"),
+    ],
+)
+def test_wrong_types(section, key, value, allowed):
+    d = scene_dict()
+    d.setdefault(section, {})[key] = value
+    e = error(d)
+    assert e.key == f"{section}.{key}" and e.value == value
+    assert_message(e, f"{section}.{key} = ", allowed)
+
+
+@pytest.mark.parametrize(
+    "section, key, value, shown, allowed",
+    [
+        ("material", "restitution", 1.5, "1.5", "(0, 1]"),
+        ("material", "restitution", 0, "0", "(0, 1]"),
+        ("material", "poisson_ratio", 0.5, "0.5", "(-1, 0.5)"),
+        ("material", "friction", -0.1, "-0.1", ">= 0"),
+        ("material", "friction_damping", 0, "0", "> 0"),
+        ("simulation", "dt_fraction", 0, "0", "> 0"),
+        ("simulation", "steps", -1, "-1", ">= 0"),
+        ("simulation", "duration", 0, "0", "> 0"),
+        ("simulation", "output_every", 0, "0", ">= 1"),
+        ("simulation", "max_overlap", 1.5, "1.5", "(0, 1]"),
+        ("devices", "count", 0, "0", ">= 1"),
+        ("devices", "rebalance_every", -1, "-1", ">= 0"),
+        ("output", "checkpoint_every", -2, "-2", ">= 0"),
+    ],
+)
+def test_out_of_range(section, key, value, shown, allowed):
+    d = scene_dict()
+    d.setdefault(section, {})[key] = value
+    assert_message(error(d), f"{section}.{key} = {shown}: must be ", allowed)
+
+
+@pytest.mark.parametrize(
+    "section, key, value, allowed",
+    [
+        ("material", "model", "hook", "did you mean 'hooke'?"),
+        ("simulation", "integrator", "rk4", "'symplectic_euler'"),
+        ("devices", "kind", "gpu", "'cpu', 'cuda'"),
+        ("devices", "selection", "all", "'grid', 'prefix'"),
+        ("devices", "split_axis", "y", "'x'"),
+    ],
+)
+def test_bad_choices(section, key, value, allowed):
+    d = scene_dict()
+    d.setdefault(section, {})[key] = value
+    assert_message(error(d), f'{section}.{key} = "{value}": must be one of', allowed)
+
+
+def test_block_value_errors():
+    assert_message(error(scene_dict(particles=[block(jitter=0.5)])), "particles[0].jitter = 0.5", "[0, 0.5)")
+    assert_message(error(scene_dict(particles=[block(spacing=0.015)])), "particles[0].spacing = 0.015", ">= 2 * radius")
+    assert_message(error(scene_dict(particles=[block(count=[2, 2.0, 2])])), "particles[0].count[1] = 2.0", "an integer >= 1")
+    assert_message(error(scene_dict(particles=[block(kind="grid")])),
+                   'particles[0].kind = "grid"', "'lattice', 'random', 'list'")
+    assert_message(error(scene_dict(particles=[block(upper=[0.2, 0, 0.2])])),
+                   "particles[0].upper = [0.2, 0, 0.2]", "must be > particles[0].lower")
+    lst = {"kind": "list", "radius": [0.01], "positions": [[0.5, 0.5, 0.5], [0.7, 0.5, 0.5]]}
+    assert_message(error(scene_dict(particles=[lst])), "particles[0].radius = [0.01]", "one per position")
+    lst = {"kind": "list", "radius": 0.01, "positions": [[0.5, 0.5, 0.5]], "velocities": []}
+    assert_message(error(scene_dict(particles=[lst])), "particles[0].velocities = []", "must hold 1")
+
+
+def test_steps_and_duration_together():
+    assert_message(error(scene_dict(simulation={"steps": 10, "duration": 1.0})), "simulation.duration = 1.0", "not both")
+
+
+def test_material_stiffness_only_for_hooke():
+    d = scene_dict(material={"model": "hertz", "density": 1.0, "youngs_modulus": 1e7, "stiffness": 1e4})
+    assert_message(error(d), "material.stiffness = 10000.0", "only allowed for model 'hooke'")
+
+
+def test_domain_errors():
+    dom = BASE["domain"]
+    assert_message(error(scene_dict(domain={**dom, "upper": [1, 0, 1]})), "domain.upper = [1, 0, 1]", "must be > domain.lower")
+    assert_message(error(scene_dict(domain={**dom, "walls": ["x-", "x-"]})), 'domain.walls = ["x-", "x-"]', "duplicate")
+    assert_message(error(scene_dict(domain={**dom, "walls": ["x"]})), 'domain.walls[0] = "x"', "'x-', 'x+'")
+    zero = {**dom, "planes": [{"point": [0, 0, 0], "normal": [0, 0, 0]}]}
+    assert_message(error(scene_dict(domain=zero)), "domain.planes[0].normal = [0, 0, 0]", "non-zero")
+
+
+def test_particles_outside_domain():
+    assert_message(error(scene_dict(particles=[block(lower=[0.9, 0, 0], upper=[1.1, 0.2, 0.2], count=[10, 1, 1])])),
+                   "particles[0] = [1.01, 0.01, 0.01]", "leaves the domain", "[0.0, 0.0, 0.0]..[1.0, 1.0, 1.0]")
+    lst = {"kind": "list", "radius": 0.1, "positions": [[0.5, 0.5, 0.5], [0.5, 0.5, 0.95]]}
+    assert_message(error(scene_dict(particles=[lst])), "particles[0].positions[1] = [0.5, 0.5, 0.95]", "leaves the domain")
+
+
+def test_blocks_overlap_but_may_touch():
+    touching = scene_dict(particles=[block(), block(lower=[0.04, 0, 0], upper=[0.2, 0.2, 0.2])])
+    assert Scene.from_dict(touching).n_particles == 16  # first block's spheres end at x = 0.04
+    overlapping = scene_dict(particles=[block(), block(lower=[0.03, 0, 0], upper=[0.2, 0.2, 0.2])])
+    assert_message(error(overlapping), "particles[1] = [[0.03, 0.0, 0.0], [0.07", "overlaps that of particles[0]")
+
+
+def test_list_particles_overlap():
+    lst = {"kind": "list", "radius": 0.1, "positions": [[0.2, 0.2, 0.2], [0.4, 0.2, 0.2], [0.5, 0.2, 0.2]]}
+    assert_message(error(scene_dict(particles=[lst])),
+                   "particles[0].positions[2] = [0.5, 0.2, 0.2]", "overlaps particles[0].positions[1]")
+
+
+def test_large_list_overlap_found():
+    g = np.stack(np.meshgrid(*[np.arange(14) * 0.05 + 0.1] * 3, indexing="ij"), -1).reshape(-1, 3)  # 2744 > 2000
+    lst = {"kind": "list", "radius": 0.025, "positions": g.tolist()}
+    assert Scene.from_dict(scene_dict(particles=[lst])).n_particles == 2744  # a touching grid is fine
+    lst["positions"][2000] = [g[1999][0], g[1999][1], g[1999][2] + 0.04]
+    assert_message(error(scene_dict(particles=[lst])), "particles[0].positions[2000]", "overlaps particles[0].positions[1999]")
+
+
+def test_impossible_lattice_counts():
+    # 0.2 box, pitch 0.02: (n-1)*0.02 + 0.02 <= 0.2 -> at most 10 per axis
+    assert_message(error(scene_dict(particles=[block(count=[10, 11, 1])])),
+                   "particles[0].count = [10, 11, 1]", "11 particles along y", "0.22 > the box extent 0.2", "at most 10 fit")
+    assert_message(error(scene_dict(particles=[block(count=1001)])), "particles[0].count = 1001", "only 1000 lattice sites")
+
+
+def test_random_too_dense():
+    b = {"kind": "random", "radius": 0.05, "lower": [0, 0, 0], "upper": [0.2, 0.2, 0.2], "count": 100}
+    e = error(scene_dict(particles=[b]))
+    assert_message(e, "particles[0].count = 100", "too dense: placed ", " of 100")
+
+
+def test_dt_above_stability_limit():
+    s = Scene.from_dict(scene_dict())
+    limit = critical_time_step(s.material, 0.01)
+    e = error(scene_dict(simulation={"dt": 2 * limit}))
+    assert_message(e, f"simulation.dt = {2 * limit!r}", f"{limit:.6g}", "lower simulation.dt", "simulation.force_dt = true")
+    assert_message(error(scene_dict(simulation={"dt_fraction": 1.5})), "simulation.dt_fraction = 1.5", "stability limit")
+    forced = Scene.from_dict(scene_dict(simulation={"dt": 2 * limit, "force_dt": True}))
+    assert forced.dt == 2 * limit
+
+
+def test_too_many_devices():
+    # x extent 1, voxel 0.02 -> 50 columns -> at most 25 devices
+    assert Scene.from_dict(scene_dict(devices={"count": 25})).devices.count == 25
+    assert_message(error(scene_dict(devices={"count": 26})), "devices.count = 26", "50 voxel columns", "at most 25")
+
+
+def test_toml_syntax_error_and_missing_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[material\nmodel = 1\n")
+    with pytest.raises(SceneError, match=r"bad\.toml: invalid TOML"):
+        load_scene(bad)
+    with pytest.raises(SceneError, match=r"nope\.toml: cannot read scene file"):
+        load_scene(tmp_path / "nope.toml")
+
+
+def test_error_from_toml_names_file(tmp_path):
+    path = tmp_path / "x.toml"
+    path.write_text(Scene.from_dict(scene_dict()).to_toml().replace("restitution = 0.5", "restitution = 1.5"))
+    with pytest.raises(SceneError) as info:
+        load_scene(path)
+    assert str(info.value) == f"{path}: material.restitution = 1.5: must be a number in (0, 1]"
