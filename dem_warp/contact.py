@@ -1,9 +1,13 @@
 """Contact laws (pair style) and the force kernel, built per feature set.
 
 Normal laws, with n pointing from j to i, overlap delta > 0 and v_n = (v_i - v_j) . n:
-- hooke: F_n = k delta - 2 zeta sqrt(k m*) v_n, zeta from the restitution (materials.py). The
-  dashpot may pull at the very end of a contact; keeping that tension is what makes the
-  rebound restitution equal e exactly (clamping it would raise e).
+- hooke: F_n = k' delta - c' v_n, the linear spring-dashpot with k = m* w0^2 and
+  c = 2 zeta sqrt(k m*), where (k', c') are the values for which the *discrete* contact (one
+  symplectic-Euler step is a linear map with rotation theta and contraction rho) lasts exactly
+  pi / w_d and rebounds with exactly e: theta = w_d dt, rho = e^(theta/pi), c' = (1 - rho^2) m*/dt,
+  k' = m* ((1 - rho)^2 + 4 rho sin^2(theta/2)) / dt^2. k' -> k and c' -> c as dt -> 0; at 20 steps
+  per contact the plain (k, c) would miss e = 0.2 by -8 % and t_c by -4 %. The dashpot may pull
+  at the very end of a contact; keeping that tension is what makes the rebound equal e.
 - hertz: F_n = 4/3 E* sqrt(R* delta) delta - 2 sqrt(5/6) zeta sqrt(S_n m*) v_n with
   S_n = 2 E* sqrt(R* delta) (the Tsuji / LIGGGHTS dashpot, zeta = -beta).
 Tangential (only compiled when mu > 0): history-free regularised Coulomb friction,
@@ -34,13 +38,22 @@ def sphere_mass(r: float, density: float):
 
 
 @wp.func
-def hooke_normal(delta: float, vn: float, m_eff: float, r_eff: float, e_star: float, k: float, zeta: float):
-    """(F_n, k_eff) of the linear spring-dashpot."""
-    return wp.vec2(k * delta - 2.0 * zeta * wp.sqrt(k * m_eff) * vn, k)
+def hooke_normal(
+    delta: float, vn: float, m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float
+):
+    """(F_n, k_eff) of the linear spring-dashpot, matched to the discrete step (module doc)."""
+    theta = wp.sqrt(k / m_eff) * dt * wp.sqrt(1.0 - zeta * zeta)
+    rho = wp.exp(theta * ln_e / wp.pi)
+    sin_half = wp.sin(0.5 * theta)
+    k_step = m_eff * ((1.0 - rho) * (1.0 - rho) + 4.0 * rho * sin_half * sin_half) / (dt * dt)
+    c_step = (1.0 - rho * rho) * m_eff / dt
+    return wp.vec2(k_step * delta - c_step * vn, k)
 
 
 @wp.func
-def hertz_normal(delta: float, vn: float, m_eff: float, r_eff: float, e_star: float, k: float, zeta: float):
+def hertz_normal(
+    delta: float, vn: float, m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float
+):
     """(F_n, S_n) of the Hertz spring with the Tsuji dashpot."""
     a = wp.sqrt(r_eff * delta)
     s_n = 2.0 * e_star * a
@@ -64,7 +77,7 @@ def coulomb_friction(vrel: wp.vec3, n: wp.vec3, fn: float, k_eff: float, m_eff: 
 @functools.cache
 def contact_kernel(law: str, friction: bool, walls: bool):
     """The contact_forces kernel for one feature set (cached: one module per variant)."""
-    normal_law = hertz_normal if law == "hertz" else hooke_normal
+    normal_law = hooke_normal if law == "hooke" else hertz_normal
 
     @wp.kernel(enable_backward=False, module="unique")
     def contact_forces(
@@ -83,6 +96,8 @@ def contact_kernel(law: str, friction: bool, walls: bool):
         density: float,
         stiffness: float,
         zeta: float,
+        ln_e: float,
+        dt: float,
         modulus_pair: float,
         modulus_wall: float,
         mu: float,
@@ -134,7 +149,9 @@ def contact_kernel(law: str, friction: bool, walls: bool):
                                     m_eff = mi * mj / (mi + mj)
                                     r_eff = ri * rj / rsum
                                     vrel = vi - v[j]
-                                    fk = normal_law(delta, wp.dot(vrel, n), m_eff, r_eff, modulus_pair, stiffness, zeta)
+                                    fk = normal_law(
+                                        delta, wp.dot(vrel, n), m_eff, r_eff, modulus_pair, stiffness, zeta, ln_e, dt
+                                    )
                                     fi = fi + n * fk[0]
                                     if wp.static(friction):
                                         vrel = vrel - wp.cross(wi * ri + omega[j] * rj, n)
@@ -154,7 +171,7 @@ def contact_kernel(law: str, friction: bool, walls: bool):
                     hi = wall_hi[w]
                     inside = cp[0] >= lo[0] and cp[1] >= lo[1] and cp[2] >= lo[2]
                     if inside and cp[0] <= hi[0] and cp[1] <= hi[1] and cp[2] <= hi[2]:
-                        fk = normal_law(delta, wp.dot(vi, nw), mi, ri, modulus_wall, stiffness, zeta)
+                        fk = normal_law(delta, wp.dot(vi, nw), mi, ri, modulus_wall, stiffness, zeta, ln_e, dt)
                         fi = fi + nw * fk[0]
                         if wp.static(friction):
                             vrel = vi - wp.cross(wi * ri, nw)

@@ -113,7 +113,7 @@ class Device:
             contact_kernel(*m.features),
             dim=self.n,
             inputs=[s.x, s.v, s.omega, s.radius, self.keys, self.bounds, lower, inv_voxel, dims,
-                    shift_x, shift_y, id_bits, c.density, c.stiffness, c.damping_ratio,
+                    shift_x, shift_y, id_bits, c.density, c.stiffness, c.damping_ratio, c.log_restitution, m.dt,
                     c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping, *self.walls],
             outputs=[s.f, s.torque, self.monitor],
         )
@@ -189,11 +189,19 @@ class Device:
         self.n = offset
         self._timed("transfer", t0)
 
-    def owned_snapshot(self) -> dict:
-        """Host copy of the owned particles (requires bounds read back this step)."""
+    def held(self) -> dict:
+        """Host copy of what the next grid build keeps (owned + ghosts), with "cols" added.
+
+        Mirrors compute_cell_keys: this step's owned entries and the arrivals, within the window.
+        """
+        self.read_back()
+        b = self.host_bounds
         with self.scoped():
-            b = self.host_bounds
-            return self.state.read(int(b[OWNED_START]), int(b[OWNED_END]))
+            parts = [self.state.read(int(b[OWNED_START]), int(b[OWNED_END])), self.state.read(int(b[LIVE]), self.n)]
+        held = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        held["cols"] = self.model.grid.columns_of(held["x"])
+        keep = (held["cols"] >= self.window[0]) & (held["cols"] <= self.window[1])
+        return {k: v[keep] for k, v in held.items()}
 
     def column_counts(self) -> np.ndarray:
         """Owned particles per column of the slab, from the grid's column starts."""

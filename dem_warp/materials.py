@@ -73,6 +73,7 @@ class ContactParameters:
     law: str  # "hooke" | "hertz"
     stiffness: float  # hooke: k_n [N/m]; unused for hertz
     damping_ratio: float  # hooke: zeta; hertz: -beta (both >= 0)
+    log_restitution: float  # ln e (<= 0): hooke matches its discrete rebound to it
     modulus_pair: float  # hertz: E* between two particles [Pa]
     modulus_wall: float  # hertz: E* between a particle and a rigid wall [Pa]
     friction: float  # Coulomb mu
@@ -92,6 +93,7 @@ class ContactParameters:
             law=material.model,
             stiffness=float(stiffness),
             damping_ratio=damping_ratio(material.restitution),
+            log_restitution=math.log(material.restitution),
             modulus_pair=effective_modulus(modulus, material.poisson_ratio),
             modulus_wall=effective_modulus(modulus, material.poisson_ratio, wall=True),
             friction=float(material.friction),

@@ -61,7 +61,9 @@ class Model:
         return (self.law, self.rotation, self.has_walls)
 
     @staticmethod
-    def from_scene(scene) -> "Model":
+    def from_scene(scene, n_particles: int | None = None) -> "Model":
+        """`n_particles` (one more than the largest id) overrides the scene's for given states."""
+        n_particles = scene.n_particles if n_particles is None else n_particles
         lower, upper = scene.domain.lower, scene.domain.upper
         walls = []
         for face in scene.domain.walls:
@@ -80,10 +82,10 @@ class Model:
             )
         radius_min = float(scene.radius_min)
         return Model(
-            n_particles=scene.n_particles,
+            n_particles=n_particles,
             dt=float(scene.dt),
             gravity=tuple(float(g) for g in scene.simulation.gravity),
-            grid=GridSpec.build(lower, upper, scene.voxel_size, scene.n_particles),
+            grid=GridSpec.build(lower, upper, scene.voxel_size, n_particles),
             contact=ContactParameters.from_material(scene.material, radius_min),
             walls=tuple(walls),
             max_overlap=float(scene.simulation.max_overlap),

@@ -83,8 +83,13 @@ class SimulationSpec:
 
 @dataclass(frozen=True)
 class Plane:
+    """A wall plane; with lower / upper it acts only where the contact point lies in that box
+    (None: unbounded), e.g. the two halves of a hopper floor around an orifice."""
+
     point: tuple[float, float, float]
     normal: tuple[float, float, float]  # unit length
+    lower: tuple[float, float, float] | None = None
+    upper: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -141,12 +146,14 @@ class DeviceSpec:
     split_axis: str = "x"
     rebalance_every: int = 0
     strict_courant: bool = False
+    courant_guard: bool = True
 
 
 @dataclass(frozen=True)
 class OutputSpec:
-    dir: str | None = None
-    checkpoint_every: int = 0
+    dir: str | None = None  # None: runs/<scene file stem>
+    checkpoint_every: int = 0  # frames between checkpoints; 0: at the end only
+    overwrite: bool = False  # replace an existing run folder instead of refusing
 
 
 _BLOCK_KEYS = {
@@ -512,7 +519,10 @@ def _plane(src, key, data) -> Plane:
         raise SceneError(src, f"{key}.normal", data["normal"], "must be a non-zero vector")
     if abs(norm - 1.0) > 1e-12:  # already unit: keep it bit for bit, so round trips are exact
         normal = tuple(n / norm for n in normal)
-    return Plane(point=point, normal=normal)
+    lower, upper = t.vector("lower", None), t.vector("upper", None)
+    if lower is not None and upper is not None and any(u < l for l, u in zip(lower, upper)):
+        raise SceneError(src, f"{key}.upper", data["upper"], f"must be >= {key}.lower = {_show(lower)} on every axis")
+    return Plane(point=point, normal=normal, lower=lower, upper=upper)
 
 
 def _material(src, data) -> Material:
@@ -607,12 +617,17 @@ def _devices(src, data) -> DeviceSpec:
         split_axis=t.choice("split_axis", SPLIT_AXES, "x"),
         rebalance_every=t.integer("rebalance_every", 0, ge=0),
         strict_courant=t.boolean("strict_courant", False),
+        courant_guard=t.boolean("courant_guard", True),
     )
 
 
 def _output(src, data) -> OutputSpec:
     t = _Table(src, "output", data, _keys(OutputSpec))
-    return OutputSpec(dir=t.string("dir", None), checkpoint_every=t.integer("checkpoint_every", 0, ge=0))
+    directory = t.string("dir", None)
+    if directory is not None and not directory.strip():
+        raise SceneError(src, "output.dir", directory, "must be a non-empty path")
+    return OutputSpec(dir=directory, checkpoint_every=t.integer("checkpoint_every", 0, ge=0),
+                      overwrite=t.boolean("overwrite", False))
 
 
 # --------------------------------------------------------------------------- particle placement

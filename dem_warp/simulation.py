@@ -53,12 +53,13 @@ class Simulation:
 
     def __init__(self, scene, device: str | None = None, devices=None, selection: str | None = None,
                  rebalance_every: int | None = None, strict_courant: bool | None = None,
-                 courant_guard: bool = True, initial: dict | None = None, step: int = 0,
+                 courant_guard: bool | None = None, initial: dict | None = None, step: int = 0,
                  splits: tuple | None = None):
         wp.init()
         spec = scene.devices
         self.scene = scene
-        self.model = Model.from_scene(scene)
+        n_ids = None if initial is None else int(np.max(initial["id"])) + 1
+        self.model = Model.from_scene(scene, n_ids)
         if device is not None and devices is None:
             devices = [device] * spec.count
         names = resolve_devices(devices, spec.kind, spec.count)
@@ -67,12 +68,17 @@ class Simulation:
             raise ValueError(f"selection = {self.selection!r}: allowed {SELECTIONS}")
         self.rebalance_every = spec.rebalance_every if rebalance_every is None else rebalance_every
         self.strict_courant = spec.strict_courant if strict_courant is None else strict_courant
-        self.courant_guard = courant_guard
+        self.courant_guard = getattr(spec, "courant_guard", True) if courant_guard is None else courant_guard
         self.step_count = step
         self.counters = {"fallbacks": 0, "rebalances": 0, "courant_violations": 0, "max_courant": 0.0}
         self.wall_time = 0.0
 
         particles = initial if initial is not None else self._initial_particles()
+        if float(np.max(particles["radius"])) > scene.radius_max * (1 + 1e-6):
+            raise ValueError(
+                f"initial state has radius {float(np.max(particles['radius'])):g} above the scene's largest "
+                f"radius {scene.radius_max:g}, which sets the voxel size"
+            )
         g = self.model.grid
         cols = g.columns_of(particles["x"])
         if splits is None:
@@ -230,14 +236,6 @@ class Simulation:
         self.counters["rebalances"] += 1
 
     def _owned_now(self, d: Device) -> dict:
-        """Entries d will own after its next grid build: held ones whose column is in its slab."""
-        d.read_back()
-        b = d.host_bounds
-        with d.scoped():
-            parts = [d.state.read(int(b[OWNED_START]), int(b[OWNED_END]))]
-            if d.n > b[LIVE]:
-                parts.append(d.state.read(int(b[LIVE]), d.n))
-        held = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-        cols = self.model.grid.columns_of(held["x"])
-        keep = (cols >= d.slab[0]) & (cols < d.slab[1])
-        return {k: v[keep] for k, v in held.items()}
+        held = d.held()
+        keep = (held["cols"] >= d.slab[0]) & (held["cols"] < d.slab[1])
+        return {k: v[keep] for k, v in held.items() if k != "cols"}

@@ -1,0 +1,66 @@
+"""checkpoint.h5: the full state of a run, from which `Simulation` continues bit for bit.
+
+The engine sorts by (cell, id) every step, so the owned particles (sorted by id), the step
+count and the split planes are the whole state. Saved: x, v, id, radius[, omega] exactly as
+gathered, step, time, dt, splits, the resolved scene TOML and the run folder it belongs to.
+Written to a temporary name and renamed, so an interrupt never leaves half a checkpoint.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+FORMAT = "dem_warp-checkpoint-1"
+GATHERED = {"x": "position", "v": "velocity", "id": "id", "radius": "radius", "omega": "angular_velocity"}
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be read or is not one of ours."""
+
+
+def write_checkpoint(path: str | Path, frame: dict, step: int, time: float, dt: float, splits,
+                     scene_toml: str, run_dir: str | Path, version: str):
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with h5py.File(tmp, "w") as f:
+        f.attrs["format"] = FORMAT
+        f.attrs["version"] = version
+        f.attrs["step"] = np.int64(step)
+        f.attrs["time"] = np.float64(time)
+        f.attrs["dt"] = np.float64(dt)
+        f.attrs["splits"] = np.asarray(splits, np.int64)
+        f.attrs.create("scene_toml", scene_toml, dtype=h5py.string_dtype())
+        f.attrs.create("run_dir", str(Path(run_dir).resolve()), dtype=h5py.string_dtype())
+        for key, name in GATHERED.items():
+            if name in frame:
+                f.create_dataset(key, data=frame[name])
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """{"initial": {x, v, id, radius[, omega]}, step, time, dt, splits, scene_toml, run_dir}."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("format") != FORMAT:
+                raise CheckpointError(f"{path}: not a dem_warp checkpoint (no format attribute {FORMAT!r})")
+            initial = {k: f[k][()] for k in GATHERED if k in f}
+            return {
+                "initial": initial,
+                "step": int(f.attrs["step"]),
+                "time": float(f.attrs["time"]),
+                "dt": float(f.attrs["dt"]),
+                "splits": tuple(int(s) for s in f.attrs["splits"]),
+                "scene_toml": f.attrs["scene_toml"],
+                "run_dir": f.attrs["run_dir"],
+            }
+    except CheckpointError:
+        raise
+    except (OSError, KeyError) as e:
+        raise CheckpointError(f"{path}: cannot read checkpoint ({e})") from None

@@ -1,0 +1,185 @@
+"""The trajectory file traj.h5 in the H5MD 1.1 layout.
+
+    /h5md                      version = [1, 1]; author/ (name); creator/ (name, version)
+    /particles/all/box         dimension = 3, boundary = ["none"] * 3; edges = upper - lower
+    /particles/all/<element>   position, velocity, id, radius[, angular_velocity]:
+                               step (F,), time (F,), value (F, N, 3) or (F, N); rows sorted by id
+    /observables/<name>        kinetic_energy, contact_count, max_overlap, max_overlap_ratio
+                               (F,), owned (F, K): step, time, value
+    /parameters                dem_warp's own: scene TOML, domain lower / upper
+
+Every element of a group shares one step and one time dataset (HDF5 hard links, which H5MD
+allows). Datasets are chunked with maxshape None along frames and the file is flushed after
+every frame, so an interrupted run leaves a readable file with every frame written so far.
+"""
+
+from __future__ import annotations
+
+import getpass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from . import observables
+
+PARTICLE_ELEMENTS = {  # gathered name -> (dtype, trailing shape: 3 for vectors, () for scalars)
+    "position": (np.float32, (3,)),
+    "velocity": (np.float32, (3,)),
+    "id": (np.int32, ()),
+    "radius": (np.float32, ()),
+    "angular_velocity": (np.float32, (3,)),
+}
+OBSERVABLE_TYPES = {"kinetic_energy": np.float64, "contact_count": np.int64,
+                    "max_overlap": np.float64, "max_overlap_ratio": np.float64}
+STRINGS = h5py.string_dtype()
+
+
+def _time_dependent(group: h5py.Group, name: str, dtype, trailing: tuple, step, time) -> h5py.Group:
+    g = group.create_group(name)
+    if step is None:
+        step = g.create_dataset("step", (0,), dtype=np.int64, maxshape=(None,), chunks=(256,))
+        time = g.create_dataset("time", (0,), dtype=np.float64, maxshape=(None,), chunks=(256,))
+    else:
+        g["step"], g["time"] = step, time  # hard links to the group's shared datasets
+    per_frame = int(np.prod(trailing)) if trailing else 1
+    rows = 1 if per_frame >= 64 else 64  # a frame per chunk, or 64 frames of small values
+    g.create_dataset("value", (0, *trailing), dtype=dtype, maxshape=(None, *trailing), chunks=(rows, *trailing))
+    return g
+
+
+class TrajectoryWriter:
+    """Create (or reopen to append to) traj.h5 and write one frame at a time."""
+
+    def __init__(self, path: str | Path, scene, n_devices: int, rotation: bool, version: str,
+                 append_after_step: int | None = None):
+        self.path = Path(path)
+        self.density = float(scene.material.density)
+        self.n_devices = n_devices
+        self.elements = [e for e in PARTICLE_ELEMENTS if e != "angular_velocity" or rotation]
+        if append_after_step is not None:
+            self.file = h5py.File(self.path, "a")
+            self._reopen(append_after_step)
+        else:
+            self.file = h5py.File(self.path, "w")
+            self._create(scene, version)
+        self.file.flush()
+
+    # ---- layout
+    def _create(self, scene, version: str):
+        f = self.file
+        h5 = f.create_group("h5md")
+        h5.attrs["version"] = np.array([1, 1], np.int32)
+        author = h5.create_group("author")
+        try:
+            author.attrs["name"] = getpass.getuser()
+        except Exception:  # no user name in some containers
+            author.attrs["name"] = "unknown"
+        creator = h5.create_group("creator")
+        creator.attrs["name"] = "dem_warp"
+        creator.attrs["version"] = version
+        n = scene.n_particles
+        part = f.create_group("particles/all")
+        box = part.create_group("box")
+        box.attrs["dimension"] = np.int32(3)
+        box.attrs.create("boundary", ["none"] * 3, dtype=STRINGS)
+        lo, hi = np.array(scene.domain.lower), np.array(scene.domain.upper)
+        box.create_dataset("edges", data=hi - lo)
+        step = time = None
+        for name in self.elements:
+            dtype, trailing = PARTICLE_ELEMENTS[name]
+            g = _time_dependent(part, name, dtype, (n, *trailing), step, time)
+            step, time = g["step"], g["time"]
+        obs = f.create_group("observables")
+        step = time = None
+        for name, dtype in OBSERVABLE_TYPES.items():
+            g = _time_dependent(obs, name, dtype, (), step, time)
+            step, time = g["step"], g["time"]
+        g = _time_dependent(obs, "owned", np.int64, (self.n_devices,), step, time)
+        g.attrs["description"] = "owned particles per device"
+        obs["max_overlap"].attrs["unit"] = "m"
+        obs["max_overlap"].attrs["description"] = "largest particle-particle overlap (walls not included)"
+        obs["contact_count"].attrs["description"] = "particle-particle contacts (walls not included)"
+        obs["kinetic_energy"].attrs["unit"] = "J"
+        params = f.create_group("parameters")
+        params.attrs["program"] = "dem_warp"
+        params.attrs.create("scene_toml", scene.to_toml(), dtype=STRINGS)
+        params.create_dataset("domain_lower", data=lo)
+        params.create_dataset("domain_upper", data=hi)
+
+    def _reopen(self, after_step: int):
+        """Drop frames past `after_step` (written after the checkpoint) and check the layout."""
+        f = self.file
+        part = f["particles/all"]
+        have = [e for e in PARTICLE_ELEMENTS if e in part]
+        if have != self.elements or f["observables/owned/value"].shape[1] != self.n_devices:
+            raise ValueError(f"{self.path}: its layout (elements {have}, "
+                             f"{f['observables/owned/value'].shape[1]} devices) does not match this run")
+        steps = part["position/step"][()]
+        keep = int(np.searchsorted(steps, after_step, side="right"))
+        for group in (part, f["observables"]):
+            for name in group:
+                if "value" in group[name]:
+                    self._resize(group[name], keep)
+
+    @staticmethod
+    def _resize(g: h5py.Group, frames: int):
+        for key in ("step", "time", "value"):
+            d = g[key]
+            if d.shape[0] != frames:
+                d.resize(frames, axis=0)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.file["particles/all/position/step"].shape[0])
+
+    @property
+    def last_step(self) -> int | None:
+        steps = self.file["particles/all/position/step"]
+        return int(steps[-1]) if steps.shape[0] else None
+
+    # ---- frames
+    def write_frame(self, step: int, time: float, frame: dict, owned) -> dict:
+        """Append one gathered frame; returns its observables."""
+        f = self.file
+        k = self.n_frames
+        part, obs = f["particles/all"], f["observables"]
+        values = observables.frame_observables(frame, self.density)
+        values["owned"] = np.asarray(owned, np.int64)
+        shared = [part[self.elements[0]], obs["kinetic_energy"]]
+        for g in shared:
+            for key, v in (("step", step), ("time", time)):
+                g[key].resize(k + 1, axis=0)
+                g[key][k] = v
+        for name in self.elements:
+            d = part[name]["value"]
+            d.resize(k + 1, axis=0)
+            d[k] = frame[name]
+        for name, v in values.items():
+            d = obs[name]["value"]
+            d.resize(k + 1, axis=0)
+            d[k] = v
+        f.flush()
+        return values
+
+    def close(self):
+        if self.file.id.valid:
+            self.file.flush()
+            self.file.close()
+
+
+def read_frame(path: str | Path, frame: int = -1) -> dict:
+    """One frame of a traj.h5 as {step, time, position, velocity, id, radius[, angular_velocity]}."""
+    with h5py.File(path, "r") as f:
+        part = f["particles/all"]
+        n = part["position/step"].shape[0]
+        if n == 0:
+            raise ValueError(f"{path}: holds no frames")
+        k = frame + n if frame < 0 else frame
+        if not 0 <= k < n:
+            raise ValueError(f"{path}: frame {frame} out of range; it holds {n} frames (0..{n - 1}, or -1 for the last)")
+        out = {"frame": k, "step": int(part["position/step"][k]), "time": float(part["position/time"][k])}
+        for name in PARTICLE_ELEMENTS:
+            if name in part:
+                out[name] = part[name]["value"][k]
+        return out

@@ -1,0 +1,429 @@
+"""One run, start to finish: scene -> run folder with trajectory, checkpoint, summary and log.
+
+    run_dir/traj.h5         H5MD trajectory (frame 0, every simulation.output_every steps, the last step)
+    run_dir/traj.xdmf       XDMF index over traj.h5 for ParaView
+    run_dir/checkpoint.h5   full state at the last checkpoint (every output.checkpoint_every frames, and the end)
+    run_dir/scene.toml      the resolved scene (overrides applied)
+    run_dir/summary.json    stats, command, versions, date, status
+    run_dir/log.txt         what the run printed
+
+SIGINT / SIGTERM finish the current frame, write a checkpoint, close the files and end the run
+with status 130 / 143; a second signal stops at once (the files stay readable: every frame is
+flushed when written). `--restart checkpoint.h5` continues bit for bit: appending to traj.h5
+when the run folder is the checkpoint's, else starting a new folder whose frame 0 is the
+checkpoint's state.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import math
+import os
+import platform
+import signal
+import sys
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import io as dio
+from . import report
+from .monitor import StabilityError
+from .scene import Scene, SceneError, load_scene
+
+RUN_FILES = ("traj.h5", "traj.xdmf", "checkpoint.h5", "scene.toml", "summary.json", "log.txt")
+EXIT_OK, EXIT_INPUT, EXIT_UNSTABLE = 0, 2, 3
+
+
+class UsageError(Exception):
+    """Bad input (scene, options, files): reported as one line, exit status 2."""
+
+
+@dataclass
+class RunOptions:
+    scene: str | None = None
+    devices: str | int | list | None = None  # "2", "cpu,cpu", 2, ["cpu", "cpu"]
+    selection: str | None = None
+    steps: int | None = None
+    out: str | None = None
+    overrides: list = field(default_factory=list)
+    restart: str | None = None
+    quiet: bool = False
+    overwrite: bool = False
+    command: list = field(default_factory=list)
+    progress: bool | None = None  # None: a tqdm bar when stdout is a terminal
+
+
+def parse_devices(text) -> tuple[int | None, list | None]:
+    """"2" -> (2, None); "cpu,cpu" / "cuda:0,cuda:1" -> (2, [names]); None -> (None, None)."""
+    if text is None:
+        return None, None
+    if isinstance(text, int):
+        names = None
+        count = text
+    elif isinstance(text, (list, tuple)):
+        names = [str(t) for t in text]
+        count = len(names)
+    else:
+        s = str(text).strip()
+        if s.isdigit():
+            count, names = int(s), None
+        else:
+            names = [t.strip() for t in s.split(",")]
+            if not names or any(not n or not (n == "cpu" or n == "cuda" or n.startswith("cuda:")) for n in names):
+                raise UsageError(f"--devices {text!r}: expected a count (2) or Warp device names "
+                                 "(cpu,cpu or cuda:0,cuda:1)")
+            count = len(names)
+    if count < 1:
+        raise UsageError(f"--devices {text!r}: need at least one device")
+    if names and len({n.split(':')[0] for n in names}) > 1:
+        raise UsageError(f"--devices {text!r}: mix of CPU and CUDA devices; use one kind")
+    return count, names
+
+
+class _Log:
+    """Messages to stdout / stderr and to log.txt (once the run folder is known)."""
+
+    def __init__(self, quiet: bool):
+        self.quiet = quiet
+        self.file = None
+        self.pending = []
+
+    def open(self, path: Path, append: bool):
+        self.file = open(path, "a" if append else "w", encoding="utf-8")
+        for line in self.pending:
+            self.file.write(line + "\n")
+        self.pending = []
+        self.file.flush()
+
+    def _record(self, text: str):
+        for line in text.splitlines() or [""]:
+            if self.file is not None:
+                self.file.write(line + "\n")
+            else:
+                self.pending.append(line)
+        if self.file is not None:
+            self.file.flush()
+
+    def info(self, text: str, always: bool = False):
+        self._record(text)
+        if always or not self.quiet:
+            print(text, flush=True)
+
+    def error(self, text: str):
+        self._record("error: " + text)
+        print(f"dem-warp: error: {text}", file=sys.stderr, flush=True)
+
+    def close(self):
+        if self.file is not None:
+            self.file.close()
+            self.file = None
+
+
+class _Progress:
+    """A tqdm bar on a terminal, else a plain line at every ~10 % of the steps."""
+
+    def __init__(self, log: _Log, start: int, total: int, n_particles: int, enabled: bool | None):
+        self.log, self.start, self.total, self.n = log, start, total, n_particles
+        self.t0 = time.perf_counter()
+        tty = sys.stdout.isatty() if enabled is None else enabled
+        self.bar = None
+        self.next_mark = 1
+        if log.quiet:
+            return
+        if tty:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=start, unit="step", dynamic_ncols=True, file=sys.stdout)
+
+    def update(self, step: int, sim_time: float):
+        if self.log.quiet:
+            return
+        if self.bar is not None:
+            self.bar.update(step - self.bar.n)
+            return
+        span = max(1, self.total - self.start)
+        done = (step - self.start) / span
+        if done * 10 >= self.next_mark or step == self.total:
+            while self.next_mark <= done * 10:
+                self.next_mark += 1
+            wall = time.perf_counter() - self.t0
+            rate = self.n * (step - self.start) / wall if wall > 0 else 0.0
+            self.log.info(f"step {step}/{self.total} ({100 * step / max(1, self.total):.0f}%)  "
+                          f"t = {sim_time:.5g} s  wall {wall:.1f} s  {rate:.3g} particle-steps/s")
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+class _Signals:
+    """First SIGINT/SIGTERM: request a clean stop; a second one: KeyboardInterrupt now."""
+
+    def __init__(self):
+        self.received = None
+        self.old = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, _frame):
+        if self.received is not None:
+            raise KeyboardInterrupt
+        self.received = signum
+
+    def __exit__(self, *exc):
+        for sig, handler in self.old.items():
+            signal.signal(sig, handler)
+        return False
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _scene_from_text(text: str, source: str) -> Scene:
+    try:
+        return Scene.from_dict(tomllib.loads(text), source)
+    except tomllib.TOMLDecodeError as e:
+        raise UsageError(f"{source}: invalid scene TOML in the checkpoint ({e})") from None
+
+
+def _physics(scene: Scene) -> dict:
+    """What must match between a checkpoint's scene and the scene it restarts with."""
+    d = scene.to_dict()
+    sim = {k: v for k, v in d["simulation"].items() if k not in ("steps", "duration", "output_every")}
+    return {"simulation": sim, "dt": scene.dt, "domain": d["domain"], "material": d["material"],
+            "n_particles": scene.n_particles}
+
+
+def _default_dir(scene: Scene, scene_path: str | None) -> Path:
+    if scene.output.dir:
+        return Path(scene.output.dir)
+    stem = Path(scene_path).stem if scene_path else "run"
+    return Path("runs") / stem
+
+
+def _frame_steps(start: int, total: int, every: int):
+    """Steps after `start` at which a frame is written: multiples of `every`, and `total`."""
+    s = start
+    while s < total:
+        s = min((s // every + 1) * every, total)
+        yield s
+
+
+def _versions() -> dict:
+    import h5py
+    import warp as wp
+
+    from . import __version__
+
+    return {"dem_warp": __version__, "warp": wp.config.version, "h5py": h5py.__version__,
+            "numpy": np.__version__, "python": platform.python_version()}
+
+
+# --------------------------------------------------------------------------- the run
+
+
+def prepare(opts: RunOptions):
+    """Resolve scene, checkpoint and run folder; raises UsageError / SceneError on bad input."""
+    ck = dio.read_checkpoint(opts.restart) if opts.restart else None
+    if opts.scene is not None:
+        if not Path(opts.scene).is_file():
+            raise UsageError(f"{opts.scene}: no such scene file")
+        scene = load_scene(opts.scene)
+    elif ck is not None:
+        scene = _scene_from_text(ck["scene_toml"], f"{opts.restart} (scene)")
+    else:
+        raise UsageError("run: give a SCENE file (or --restart CHECKPOINT)")
+    count, names = parse_devices(opts.devices)
+    overrides = list(opts.overrides)
+    if ck is not None:
+        k = len(ck["splits"]) - 1
+        if count is not None and count != k:
+            raise UsageError(f"--devices {opts.devices}: the checkpoint {opts.restart} was written by {k} device(s); "
+                             f"a restart continues on {k}")
+        count = k
+    if count is not None:
+        overrides.append(f"devices.count={count}")
+    if names is not None and names[0].startswith("cuda"):
+        overrides.append('devices.kind="cuda"')
+    elif names is not None:
+        overrides.append('devices.kind="cpu"')
+    if opts.steps is not None:
+        if opts.steps < 0:
+            raise UsageError(f"--steps {opts.steps}: must be >= 0")
+        overrides.append(f"simulation.steps={opts.steps}")
+    if opts.selection is not None:
+        overrides.append(f'devices.selection="{opts.selection}"')
+    if overrides:
+        scene = scene.with_overrides(overrides)
+    if ck is not None:
+        saved = _scene_from_text(ck["scene_toml"], f"{opts.restart} (scene)")
+        a, b = _physics(saved), _physics(scene)
+        diff = [k for k in a if a[k] != b[k]]
+        if diff:
+            raise UsageError(f"--restart {opts.restart}: the scene differs from the checkpoint's in {', '.join(diff)}; "
+                             "a restart must simulate the same system (only steps, output and devices may change)")
+        if ck["step"] >= scene.n_steps:
+            raise UsageError(f"--restart {opts.restart}: the checkpoint is at step {ck['step']}, and the scene "
+                             f"ends at step {scene.n_steps}; pass --steps N with N > {ck['step']}")
+        if len(ck["initial"]["id"]) != scene.n_particles:
+            raise UsageError(f"--restart {opts.restart}: holds {len(ck['initial']['id'])} particles, "
+                             f"the scene {scene.n_particles}")
+    if opts.out:
+        run_dir = Path(opts.out)
+    elif ck is not None and opts.scene is None and not scene.output.dir:
+        run_dir = Path(ck["run_dir"])
+    else:
+        run_dir = _default_dir(scene, opts.scene)
+    append = (ck is not None and run_dir.resolve() == Path(ck["run_dir"]) and (run_dir / "traj.h5").is_file())
+    overwrite = opts.overwrite or scene.output.overwrite
+    if not append and run_dir.exists():
+        if not run_dir.is_dir():
+            raise UsageError(f"{run_dir}: exists and is not a folder; choose another --out")
+        present = [f for f in RUN_FILES if (run_dir / f).exists()]
+        if present and not overwrite:
+            raise UsageError(f"{run_dir}: already holds a run ({', '.join(present)}); pass --overwrite to replace "
+                             "it, --out DIR for another folder, or --restart its checkpoint.h5 to continue it")
+    return scene, ck, names, run_dir, append
+
+
+def execute(opts: RunOptions) -> int:
+    """Run a scene; returns the exit status. Bad input raises UsageError or SceneError."""
+    log = _Log(opts.quiet)
+    scene, ck, names, run_dir, append = prepare(opts)
+
+    from .simulation import Simulation  # Warp starts here, after the input is known to be good
+
+    start_step = ck["step"] if ck else 0
+    try:
+        sim = Simulation(scene, devices=names, courant_guard=scene.devices.courant_guard,
+                         initial=ck["initial"] if ck else None, step=start_step,
+                         splits=ck["splits"] if ck else None)
+    except ValueError as e:  # devices that are not there, too few columns for the devices, ...
+        raise UsageError(str(e)) from None
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not append:
+        for name in RUN_FILES:
+            path = run_dir / name
+            if path.exists() and not (ck is not None and path.resolve() == Path(opts.restart).resolve()):
+                path.unlink()
+    log.open(run_dir / "log.txt", append)
+    versions = _versions()
+    command = opts.command or ["dem-warp", "run", str(opts.scene)]
+    (run_dir / "scene.toml").write_text(scene.to_toml())
+    head = (f"dem_warp {versions['dem_warp']} (warp {versions['warp']}): {scene.source} -> {run_dir}/\n"
+            f"  {scene.n_particles} particles, {scene.material.model} law, dt = {sim.dt:.4g} s, "
+            f"steps {start_step} -> {scene.n_steps}, frame every {scene.simulation.output_every} steps, "
+            f"{sim.n_devices} device(s) {[str(d.device) for d in sim.devices]}, selection {sim.selection}")
+    if ck is not None:
+        head += f"\n  restarted from {opts.restart} at step {start_step}" + (" (appending)" if append else "")
+    log.info(head)
+
+    writer = dio.TrajectoryWriter(run_dir / "traj.h5", scene, sim.n_devices, sim.model.rotation,
+                                  versions["dem_warp"], append_after_step=start_step if append else None)
+    status, code, message = "completed", EXIT_OK, None
+    frames_this_run = 0
+    progress = None
+
+    def owned():
+        return [d["owned"] for d in sim.stats["devices"]]
+
+    def frame():
+        nonlocal frames_this_run
+        values = writer.write_frame(sim.step_count, sim.time, sim.gather(), owned())
+        dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
+        frames_this_run += 1
+        return values
+
+    def checkpoint():
+        dio.write_checkpoint(run_dir / "checkpoint.h5", sim.gather(), sim.step_count, sim.time, sim.dt,
+                             sim.decomposition.splits, scene.to_toml(), run_dir, versions["dem_warp"])
+
+    try:
+        with _Signals() as signals:
+            try:
+                if writer.last_step != sim.step_count:
+                    frame()
+                else:
+                    dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
+                progress = _Progress(log, start_step, scene.n_steps, scene.n_particles, opts.progress)
+                chunk = max(1, (scene.n_steps - start_step) // 200)
+                every_ck = scene.output.checkpoint_every
+                for target in _frame_steps(start_step, scene.n_steps, scene.simulation.output_every):
+                    while sim.step_count < target:
+                        sim.step(min(chunk, target - sim.step_count))
+                        progress.update(sim.step_count, sim.time)
+                    frame()
+                    if signals.received is not None:
+                        break
+                    if every_ck and frames_this_run % every_ck == 0 and sim.step_count < scene.n_steps:
+                        checkpoint()
+                progress.close()
+                checkpoint()
+                if signals.received is not None:
+                    name = signal.Signals(signals.received).name
+                    status, code = "interrupted", 128 + signals.received
+                    message = (f"{name}: stopped at step {sim.step_count} after finishing the frame; "
+                               f"continue with: dem-warp run --restart {run_dir / 'checkpoint.h5'}")
+            except StabilityError as e:
+                status, code, message = "unstable", EXIT_UNSTABLE, str(e)
+    except KeyboardInterrupt:  # a second signal: stop now; every written frame is already flushed
+        status, code = "interrupted", 130
+        message = (f"interrupted twice: stopped at step {sim.step_count} without a new checkpoint; "
+                   f"traj.h5 holds the frames written so far")
+    finally:
+        if progress is not None:
+            progress.close()
+        n_frames = writer.n_frames
+        writer.close()
+        stats = sim.stats
+        sim.close()
+
+    summary = {
+        "status": status,
+        "message": message,
+        "command": command,
+        "cwd": os.getcwd(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "versions": versions,
+        "warp_version": versions["warp"],
+        "scene": scene.source,
+        "run_dir": str(run_dir),
+        "restarted_from": {"checkpoint": str(opts.restart), "step": start_step, "appended": append} if ck else None,
+        "n_particles": scene.n_particles,
+        "n_steps": scene.n_steps,
+        "frames": n_frames,
+        "stats": stats,
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
+    if status == "completed" or not opts.quiet:
+        log.info(report.run_summary(stats, scene.n_particles, n_frames, run_dir), always=False)
+    if message is not None:
+        if status == "unstable":
+            log.error(message)
+        else:
+            log.info(message, always=True)
+    log.close()
+    return code
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        v = float(o)
+        return v if math.isfinite(v) else str(v)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
