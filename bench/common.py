@@ -198,3 +198,88 @@ def plt():
     import matplotlib.pyplot as pyplot
 
     return pyplot
+
+
+class PhaseTimer:
+    """Times the phases of Simulation._advance by wrapping sim._map (each phase is one _map call).
+
+    compute (grid + force + integrate), monitor (read_back), select, transfer (the neighbours'
+    pulls). On CUDA each phase is synchronised after it, so the times are device times (partitions
+    of one GPU then run one after another within a phase). `other` = step time not in a phase.
+    """
+
+    NAMES = {"compute": "compute", "read_back": "monitor", "<lambda>": "select", "pull": "transfer"}
+
+    def __init__(self, sim, device: str):
+        self.sim, self.device = sim, device
+        self.cuda = wp.get_device(device).is_cuda
+        self.times = {k: 0.0 for k in ("compute", "monitor", "select", "transfer")}
+        self.steps = 0
+        self.total = 0.0
+        self._orig = sim._map
+
+        def timed(fn, items=None):
+            name = self.NAMES.get(getattr(fn, "__name__", ""), getattr(fn, "__name__", "?"))
+            t0 = time.perf_counter()
+            out = self._orig(fn, items)
+            if self.cuda:
+                sync(self.device)
+            self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
+            return out
+
+        sim._map = timed
+
+    def run(self, n: int):
+        sync(self.device)
+        t0 = time.perf_counter()
+        for _ in range(n):
+            self.sim.step(1)
+        sync(self.device)
+        self.total += time.perf_counter() - t0
+        self.steps += n
+
+    def per_step(self) -> dict:
+        out = {k: v / self.steps for k, v in self.times.items()}
+        out["total"] = self.total / self.steps
+        out["other"] = out["total"] - sum(v for k, v in out.items() if k != "total")
+        return out
+
+    def detach(self):
+        self.sim._map = self._orig
+
+
+def exchange_counts(sim) -> tuple:
+    """(particles received, bytes received) summed over devices so far."""
+    ds = sim.stats["devices"]
+    return sum(d["received"] for d in ds), sum(d["bytes_received"] for d in ds)
+
+
+def gas_scene(dims, k_devices: int, radius=0.01, spacing_factor=1.1, courant=0.005, seed=1, law="hooke",
+              walls=True, extra=None):
+    """A lattice gas in a walled box: spacing 2 r * spacing_factor, uniform random velocities in
+    [-v0, v0]^3 with v0 = courant * d / dt. Returns (scene, initial)."""
+    r = radius
+    s = 2 * r * spacing_factor
+    ext = [n * s + 2 * r for n in dims]
+    upper = [e + 2 * r for e in ext]
+    d = {
+        "simulation": {"dt_fraction": 0.1, "steps": 1},
+        "domain": {"lower": [0.0, 0.0, 0.0], "upper": upper, "walls": list(("x-", "x+", "y-", "y+", "z-", "z+")) if walls else []},
+        "material": {"model": law, "density": 2500.0, "youngs_modulus": 1e7, "poisson_ratio": 0.3,
+                     "restitution": 0.9},
+        "particles": [{"kind": "lattice", "radius": r, "lower": [r, r, r], "upper": ext, "count": list(dims),
+                       "spacing": s}],
+        "devices": {"count": k_devices},
+    }
+    if extra:
+        for sec, kv in extra.items():
+            d[sec].update(kv)
+    scene = dw.Scene.from_dict(d)
+    p = scene.build_particles()
+    n = len(p["radius"])
+    v0 = courant * scene.voxel_size / scene.dt
+    rng = np.random.default_rng(seed)
+    initial = {"x": np.asarray(p["position"], np.float32),
+               "v": rng.uniform(-v0, v0, size=(n, 3)).astype(np.float32),
+               "id": np.arange(n, dtype=np.int32), "radius": np.asarray(p["radius"], np.float32)}
+    return scene, initial

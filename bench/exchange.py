@@ -1,0 +1,129 @@
+"""Selection + transfer cost per step: grid-column selection against the prefix-sum baseline.
+
+K = 2, 4, 8 slabs of a lattice gas (n particles per slab, cube-shaped slabs, random velocities,
+max Courant about 0.009, walled box). For each (K, n) both selections run the same scene; the
+phases of each step are timed by wrapping Simulation._map (synchronised per phase on CUDA, where
+the K partitions share one GPU). Reported per step: select and transfer time (summed over the
+partitions on one GPU; wall time of the thread pool on CPU), particles and bytes received, how
+many more the grid's two-column send moves than the exact (prefix) set, and the exchange share
+of the step.
+
+    python bench/exchange.py [--device cuda:0] [--quick]
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+import common as C
+
+dw = C.dw
+
+
+def run_case(scene, initial, k, device, selection, warm, steps):
+    sim = dw.Simulation(scene, devices=C.devices_for(device, k), selection=selection, initial=initial)
+    sim.step(warm)
+    # uninstrumented step time
+    t_plain = C.timed_steps(sim, steps, device) / steps
+    r0, b0 = C.exchange_counts(sim)
+    f0 = sim.counters["fallbacks"]
+    pt = C.PhaseTimer(sim, device)
+    pt.run(steps)
+    pt.detach()
+    r1, b1 = C.exchange_counts(sim)
+    ph = pt.per_step()
+    out = {
+        "selection": selection, "K": k, "N": scene.n_particles, "n_per_device": scene.n_particles // k,
+        "steps": steps, "step_s": t_plain, "phases_s": ph,
+        "select_s": ph["select"], "transfer_s": ph["transfer"], "exchange_s": ph["select"] + ph["transfer"],
+        "exchange_share": (ph["select"] + ph["transfer"]) / ph["total"],
+        "received_per_step": (r1 - r0) / steps, "bytes_per_step": (b1 - b0) / steps,
+        "fallbacks": sim.counters["fallbacks"] - f0, "max_courant": sim.counters["max_courant"],
+        "owned": [d["owned"] for d in sim.stats["devices"]],
+    }
+    sim.close()
+    return out
+
+
+def main():
+    ap = C.parser(__doc__.splitlines()[0])
+    args = ap.parse_args()
+    wp.init()
+    cuda = wp.get_device(args.device).is_cuda
+    if args.quick:
+        ks, ns, steps = [2, 4], [2000], 3
+    elif cuda:
+        ks, ns, steps = [2, 4, 8], [10_000, 100_000, 1_000_000], 20
+    else:
+        ks, ns, steps = [2, 4, 8], [10_000, 100_000], 5
+    res = C.Results(args, "exchange", K=ks, n_per_device=ns)
+    rows = []
+    for n in ns:
+        m = max(4, round(n ** (1 / 3)))
+        for k in ks:
+            if res.over_budget():
+                print("budget reached: skipping the rest")
+                break
+            scene, initial = C.gas_scene((k * m, m, m), k)
+            pair = {}
+            for sel in ("grid", "prefix"):
+                row = run_case(scene, initial, k, args.device, sel, 3, steps)
+                pair[sel] = row
+            g, p = pair["grid"], pair["prefix"]
+            for row in (g, p):
+                row["select_ratio_prefix_over_grid"] = p["select_s"] / g["select_s"] if g["select_s"] else float("inf")
+                row["exchange_ratio_prefix_over_grid"] = p["exchange_s"] / g["exchange_s"] if g["exchange_s"] else float("inf")
+                row["extra_sent_vs_exact"] = g["received_per_step"] - p["received_per_step"]
+                row["sent_ratio_vs_exact"] = g["received_per_step"] / p["received_per_step"] if p["received_per_step"] else float("inf")
+                res.add(row)
+                rows.append(row)
+            print(f"K={k} n={n}: select grid {g['select_s'] * 1e6:.1f} us, prefix {p['select_s'] * 1e6:.1f} us, "
+                  f"share grid {g['exchange_share']:.3f} prefix {p['exchange_share']:.3f}", flush=True)
+    for r in rows:
+        r["select us"] = r["select_s"] * 1e6
+        r["transfer us"] = r["transfer_s"] * 1e6
+        r["step ms"] = r["step_s"] * 1e3
+        r["KB/step"] = r["bytes_per_step"] / 1e3
+        r["share %"] = 100 * r["exchange_share"]
+        r["prefix/grid sel"] = r["select_ratio_prefix_over_grid"]
+        r["prefix/grid exch"] = r["exchange_ratio_prefix_over_grid"]
+    res.doc["table"] = C.table(rows, ["K", "n_per_device", "selection", "step ms", "select us", "transfer us",
+                                      "share %", "received_per_step", "KB/step", "sent_ratio_vs_exact",
+                                      "prefix/grid sel", "prefix/grid exch", "fallbacks"],
+                               f"exchange on {args.device} ({res.doc['machine']['device_name']})")
+    res.save()
+    plot(res, rows, ks)
+    print(f"wrote {res.path}")
+
+
+def plot(res, rows, ks):
+    plt = C.plt()
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
+    for k, c in zip(ks, ("C0", "C1", "C2", "C3")):
+        for sel, style in (("grid", "o-"), ("prefix", "s--")):
+            rs = [r for r in rows if r["K"] == k and r["selection"] == sel]
+            if not rs:
+                continue
+            x = [r["n_per_device"] for r in rs]
+            axes[0].plot(x, [r["select_s"] * 1e6 for r in rs], style, color=c, label=f"{sel} K={k}")
+            axes[1].plot(x, [r["exchange_share"] * 100 for r in rs], style, color=c, label=f"{sel} K={k}")
+            axes[2].plot(x, [r["bytes_per_step"] / 1e6 for r in rs], style, color=c, label=f"{sel} K={k}")
+    axes[0].set_ylabel("selection time per step [us]")
+    axes[1].set_ylabel("select + transfer, % of step")
+    axes[1].axhline(5, color="gray", ls=":")
+    axes[2].set_ylabel("MB received per step (all devices)")
+    for a in axes:
+        a.set_xscale("log")
+        a.set_yscale("log")
+        a.set_xlabel("particles per device")
+        a.grid(True, which="both", alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"exchange: grid vs prefix selection, {res.doc['machine']['device_name']}")
+    fig.tight_layout()
+    fig.savefig(res.png())
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

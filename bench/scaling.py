@@ -1,0 +1,99 @@
+"""Strong scaling: one scene on 1, 2, 4 devices, with and without exchange time (Harada Fig. 7.14).
+
+CPU: K partitions on "cpu", one thread each (this machine's core count bounds the speedup).
+CUDA: K partitions of one GPU (cuda:0, one stream each): there the "speedup" is below 1 and
+1 - T_1/T_K is the cost of partitioning (more launches, ghosts, exchange, host syncs).
+Step times are uninstrumented (synchronised at the ends); the exchange share comes from a
+second, phase-timed run of the same simulation, and "without exchange" subtracts that share.
+
+    python bench/scaling.py [--device cuda:0] [--quick]
+"""
+
+from __future__ import annotations
+
+import os
+
+import warp as wp
+
+import common as C
+
+dw = C.dw
+
+
+def main():
+    ap = C.parser(__doc__.splitlines()[0])
+    args = ap.parse_args()
+    wp.init()
+    cuda = wp.get_device(args.device).is_cuda
+    if args.quick:
+        sizes, steps = [(24, 12, 12)], 3
+    elif cuda:
+        sizes, steps = [(160, 80, 80), (256, 128, 128)], 20
+    else:
+        sizes, steps = [(96, 32, 32)], 8
+    ks = [1, 2, 4]
+    res = C.Results(args, "scaling", K=ks, cores=os.cpu_count())
+    rows = []
+    for dims in sizes:
+        if res.over_budget():
+            break
+        scene, initial = C.gas_scene(dims, 1)
+        base = None
+        for k in ks:
+            sim = dw.Simulation(scene, devices=C.devices_for(args.device, k), initial=initial)
+            sim.step(3)
+            t = C.timed_steps(sim, steps, args.device) / steps
+            pt = C.PhaseTimer(sim, args.device)
+            pt.run(steps)
+            pt.detach()
+            ph = pt.per_step()
+            share = (ph["select"] + ph["transfer"]) / ph["total"]
+            t_noex = t * (1 - share)
+            if base is None:
+                base = t
+            row = {"N": scene.n_particles, "K": k, "steps": steps, "step_s": t, "exchange_share": share,
+                   "step_without_exchange_s": t_noex, "speedup": base / t, "speedup_without_exchange": base / t_noex,
+                   "efficiency": base / t / k, "partition_cost": t / base - 1.0, "phases_s": ph,
+                   "particle_steps_per_s": scene.n_particles / t,
+                   "ghosts": sum(d["ghosts"] for d in sim.stats["devices"]),
+                   "fallbacks": sim.counters["fallbacks"]}
+            sim.close()
+            res.add(row)
+            rows.append(row)
+            print(f"N={row['N']} K={k}: {t * 1e3:.2f} ms/step speedup {row['speedup']:.2f} "
+                  f"(without exchange {row['speedup_without_exchange']:.2f})", flush=True)
+    for r in rows:
+        r["ms/step"] = r["step_s"] * 1e3
+        r["exch %"] = 100 * r["exchange_share"]
+        r["ms w/o exch"] = r["step_without_exchange_s"] * 1e3
+    cols = ["N", "K", "ms/step", "exch %", "ms w/o exch", "speedup", "speedup_without_exchange", "efficiency", "ghosts"]
+    if cuda:
+        cols.append("partition_cost")
+    res.doc["table"] = C.table(rows, cols, f"strong scaling on {args.device} ({res.doc['machine']['device_name']}, "
+                                           f"{os.cpu_count()} CPU cores)")
+    res.save()
+    plot(res, rows, ks)
+    print(f"wrote {res.path}")
+
+
+def plot(res, rows, ks):
+    plt = C.plt()
+    fig, a = plt.subplots(figsize=(6, 4.5))
+    for n in sorted({r["N"] for r in rows}):
+        rs = [r for r in rows if r["N"] == n]
+        a.plot([r["K"] for r in rs], [r["speedup"] for r in rs], "o-", label=f"N={n}, total")
+        a.plot([r["K"] for r in rs], [r["speedup_without_exchange"] for r in rs], "s--", label=f"N={n}, without exchange")
+    a.plot(ks, ks, ":", color="gray", label="ideal")
+    a.set_xlabel("devices (partitions)")
+    a.set_ylabel("speedup T1 / TK")
+    a.set_xticks(ks)
+    a.grid(True, alpha=0.3)
+    a.legend(fontsize=8)
+    a.set_title(f"strong scaling, {res.doc['machine']['device_name']} ({res.doc['machine']['cpu_count']} cores)")
+    fig.tight_layout()
+    fig.savefig(res.png())
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
