@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# All GPU benchmarks in one call, for the GPU machine (run from the project root after
+# `source .gpu/env`): throughput, exchange, scaling, accuracy, then stability, on cuda:0.
+# JSON + PNG + logs go to $OUT (default bench/results). Each script has a soft budget (it starts
+# no new case after it) and a hard timeout, so the whole call ends in about 7.5 minutes.
+set -u
+OUT="${OUT:-bench/results}"
+DEV="${DEVICE:-cuda:0}"
+TAG="${TAG:-}"
+cd "$(dirname "$0")/.."
+mkdir -p "$OUT"
+T0=$SECONDS
+nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv > "$OUT/nvidia_smi.txt" 2>&1 || true
+python3 -c "import warp as wp; wp.init(); print(wp.__version__, wp.get_device('$DEV').name)" 2>&1 | tail -1
+
+run() {
+  local name=$1 limit=$2; shift 2
+  local start=$SECONDS
+  echo "== $name (hard limit ${limit}s, at ${start}s)"
+  (cd bench && timeout -k 5 "$limit" python3 "$name.py" --out "$OUT_ABS" --device "$DEV" ${TAG:+--tag "$TAG"} "$@") \
+    > "$OUT/$name.log" 2>&1
+  local rc=$?
+  grep -v '^Module ' "$OUT/$name.log" | tail -45
+  echo "== $name rc=$rc in $((SECONDS - start))s"
+}
+OUT_ABS="$(cd "$OUT" && pwd)"
+
+run throughput 150 --budget 100
+run exchange   120 --budget 80
+run scaling     70 --budget 45
+run accuracy    75 --budget 55
+run stability   40 --budget 25
+echo "== all done in $((SECONDS - T0))s"
+ls -la "$OUT"
