@@ -67,8 +67,11 @@ def machine_info(device: str) -> dict:
         "command": " ".join(shlex.quote(a) for a in [sys.executable] + sys.argv),
     }
     if dev.is_cuda:
-        info["cuda_arch"] = dev.arch
-        info["gpu_memory_gib"] = round(dev.total_memory / 2**30, 1)
+        try:
+            info["cuda_arch"] = dev.arch
+            info["gpu_memory_gib"] = round(dev.total_memory / 2**30, 1)
+        except Exception as exc:  # noqa: BLE001
+            info["cuda_info_error"] = str(exc)
     return info
 
 

@@ -17,7 +17,7 @@ run() {
   local name=$1 limit=$2; shift 2
   local start=$SECONDS
   echo "== $name (hard limit ${limit}s, at ${start}s)"
-  (cd bench && timeout -k 5 "$limit" python3 "$name.py" --out "$OUT_ABS" --device "$DEV" ${TAG:+--tag "$TAG"} "$@") \
+  (cd bench && timeout -k 5 "$limit" python3 "$name.py" --out "$OUT_ABS" --device "$DEV" ${TAG:+--tag "$TAG"} ${QUICK:+--quick} "$@") \
     > "$OUT/$name.log" 2>&1
   local rc=$?
   grep -v '^Module ' "$OUT/$name.log" | tail -45

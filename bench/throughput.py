@@ -17,6 +17,7 @@ that bandwidth implies.
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import numpy as np
@@ -28,6 +29,8 @@ dw = C.dw
 
 # ---- Warp's example -------------------------------------------------------------------------
 try:  # the CPU machine's wheel has the examples; the GPU machine's copy of Warp does not
+    if os.environ.get("BENCH_VENDORED_EXAMPLE"):
+        raise ImportError("vendored copy requested")
     from warp.examples.core import example_dem as _ex
 
     EX_APPLY, EX_INTEGRATE, EX_SOURCE = _ex.apply_forces, _ex.integrate, "warp.examples.core.example_dem"

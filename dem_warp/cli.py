@@ -78,7 +78,10 @@ def _quiet_warp():
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # --help / --version (0) or a bad command line (2), already printed
+        return e.code if isinstance(e.code, int) else EXIT_INPUT
     try:
         return _dispatch(args, argv)
     except KeyboardInterrupt:

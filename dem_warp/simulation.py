@@ -210,7 +210,7 @@ class Simulation:
         self.counters["max_courant"] = max(self.counters["max_courant"], courant)
         if courant >= 1.0:
             self.counters["courant_violations"] += 1
-        monitor.check(merged, self.step_count, self.model, self.gather, 1.0 if self.strict_courant else None)
+        monitor.check(merged, self.step_count, self.model, self._integrated, 1.0 if self.strict_courant else None)
         for d in self.devices:
             d.reset_monitor((COURANT, OVERLAP))
         return courant
@@ -234,6 +234,18 @@ class Simulation:
         self._map(lambda d: d.receive(d.pending, copy_run))
         self.decomposition = new
         self.counters["rebalances"] += 1
+
+    def _integrated(self) -> dict:
+        """The particles integrated this step (each device's owned run, before any exchange)."""
+        runs = []
+        for d in self.devices:
+            d.read_back()
+            state, begin, count = d.owned_run()
+            with d.scoped():
+                runs.append(state.read(begin, begin + count))
+        return {"id": np.concatenate([r["id"] for r in runs]),
+                "position": np.concatenate([r["x"] for r in runs]),
+                "velocity": np.concatenate([r["v"] for r in runs])}
 
     def _owned_now(self, d: Device) -> dict:
         held = d.held()

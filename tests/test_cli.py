@@ -1,0 +1,259 @@
+"""The dem-warp command end to end: shipped scenes, restart, interrupt, errors, info, render.
+
+Runs go through `python -m dem_warp` in subprocesses (as a user would); error cases that fail
+before Warp starts call `cli.main` in-process, which is the same code path and much faster.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from dem_warp import cli, load_scene
+from test_io import check_xdmf
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = ROOT / "scenes"
+SHIPPED = ["two_sphere", "wall_drop", "settle", "dam_break", "hopper"]
+G = 9.81
+
+
+def dem(*args, cwd, timeout=240):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.run([sys.executable, "-m", "dem_warp", *map(str, args)], cwd=cwd, capture_output=True,
+                          text=True, timeout=timeout, env=env)
+
+
+def frames_of(run_dir, name="position"):
+    with h5py.File(Path(run_dir) / "traj.h5", "r") as f:
+        return f[f"particles/all/{name}/step"][()], f[f"particles/all/{name}/value"][()]
+
+
+# --------------------------------------------------------------------------- shipped scenes
+
+
+@pytest.fixture(scope="module")
+def shipped_runs(tmp_path_factory):
+    """Every shipped scene, shortened to 60 steps with a frame every 20 (dam_break rebalancing
+    every 20 steps on its 2 devices)."""
+    base = tmp_path_factory.mktemp("shipped")
+    out = {}
+    for name in SHIPPED:
+        extra = ["--set", "devices.rebalance_every=20"] if name == "dam_break" else []
+        r = dem("run", SCENES / f"{name}.toml", "--steps", 60, "--set", "simulation.output_every=20", *extra,
+                "--out", base / name, cwd=base)
+        assert r.returncode == 0, r.stderr
+        assert "Traceback" not in r.stderr
+        out[name] = (base / name, r)
+    return out
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_scene_output(shipped_runs, name):
+    run_dir, proc = shipped_runs[name]
+    scene = load_scene(run_dir / "scene.toml")  # the resolved scene reads back
+    assert scene.n_steps == 60 and scene.simulation.output_every == 20
+    n = scene.n_particles
+    with h5py.File(run_dir / "traj.h5", "r") as f:
+        part = f["particles/all"]
+        assert list(part["position/step"][()]) == [0, 20, 40, 60]
+        np.testing.assert_allclose(part["position/time"][()], np.arange(4) * 20 * scene.dt, rtol=1e-12)
+        ids = part["id/value"][()]
+        assert ids.shape == (4, n) and np.all(ids == np.arange(n))  # sorted by id, every frame
+        for element in ("position", "velocity", "radius"):
+            assert np.isfinite(part[f"{element}/value"][()]).all()
+        rotation = scene.material.friction > 0
+        assert ("angular_velocity" in part) == rotation
+        x = part["position/value"][()]
+        lo, hi = np.array(scene.domain.lower), np.array(scene.domain.upper)
+        assert np.all(x >= lo - 1e-6) and np.all(x <= hi + 1e-6)
+        np.testing.assert_array_equal(x[0], np.asarray(scene.build_particles()["position"], np.float32))
+        obs = f["observables"]
+        ke = obs["kinetic_energy/value"][()]
+        owned = obs["owned/value"][()]
+        assert owned.shape == (4, scene.devices.count) and np.all(owned.sum(axis=1) == n)
+        assert np.all(obs["contact_count/value"][()] >= 0) and np.all(obs["max_overlap_ratio/value"][()] < 0.25)
+    # Energy plausibility: kinetic + gravitational potential energy may only fall (contacts
+    # store or dissipate energy), within 1 % of the energy scale for the integrator.
+    r = scene.build_particles()["radius"]
+    m = scene.material.density * 4 / 3 * np.pi * r**3
+    g = np.array(scene.simulation.gravity)
+    potential = -(m[None, :, None] * g * x.astype(np.float64)).sum(axis=(1, 2))
+    change = (ke - ke[0]) + (potential - potential[0])
+    scale = max(ke.max(), np.abs(potential - potential[0]).max(), 1e-30)
+    assert np.all(change <= 0.01 * scale), (change, scale)
+    if not g.any():
+        assert ke[0] > 0  # two_sphere starts moving
+    check_xdmf(run_dir / "traj.xdmf", run_dir / "traj.h5", 4)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["frames"] == 4 and summary["stats"]["steps"] == 60
+    assert summary["warp_version"] and summary["command"][:2] == ["dem-warp", "run"] and summary["date"]
+    assert len(summary["stats"]["devices"]) == scene.devices.count
+    log = (run_dir / "log.txt").read_text()
+    assert "particle-steps/s" in log and "phase [s]" in log and "particle-steps/s" in proc.stdout
+    with h5py.File(run_dir / "checkpoint.h5", "r") as f:
+        assert int(f.attrs["step"]) == 60
+
+
+def test_info_and_render(shipped_runs, tmp_path):
+    run_dir, _ = shipped_runs["settle"]
+    assert cli.main(["info", str(run_dir)]) == 0
+    r = dem("info", run_dir / "traj.h5", cwd=tmp_path)
+    assert r.returncode == 0 and "4 frame(s), 1000 particles" in r.stdout and "kinetic_energy" in r.stdout
+    r = dem("info", run_dir / "checkpoint.h5", cwd=tmp_path)
+    assert r.returncode == 0 and "step 60" in r.stdout
+    pytest.importorskip("matplotlib")
+    png = tmp_path / "f.png"
+    assert cli.main(["render", str(run_dir), "--frame", "2", "-o", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_existing_run_folder_is_kept_unless_overwrite(shipped_runs, capsys):
+    run_dir, _ = shipped_runs["two_sphere"]
+    before = (run_dir / "traj.h5").stat().st_mtime_ns
+    code = cli.main(["run", str(SCENES / "two_sphere.toml"), "--out", str(run_dir), "--steps", "10"])
+    err = capsys.readouterr().err
+    assert code == 2 and "already holds a run" in err and "--overwrite" in err
+    assert (run_dir / "traj.h5").stat().st_mtime_ns == before
+
+
+# --------------------------------------------------------------------------- restart
+
+
+def test_restart_is_bitwise(tmp_path):
+    """dam_break on 2 devices, rebalancing every 30 steps: 200 steps straight vs 100 + restart
+    (into a new folder, and appending to the first folder). Exact equality, no tolerance."""
+    scene = SCENES / "dam_break.toml"
+    common = ["--set", "simulation.output_every=50", "--set", "devices.rebalance_every=30", "--quiet"]
+    r = dem("run", scene, "--steps", 200, "--out", tmp_path / "full", *common, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    r = dem("run", scene, "--steps", 100, "--out", tmp_path / "half", *common, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    ck = tmp_path / "half" / "checkpoint.h5"
+    r = dem("run", scene, "--restart", ck, "--steps", 200, "--out", tmp_path / "other", *common, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    r = dem("run", "--restart", ck, "--steps", 200, "--quiet", cwd=tmp_path)  # its scene, its folder
+    assert r.returncode == 0, r.stderr
+    full = {k: frames_of(tmp_path / "full", k) for k in ("position", "velocity", "angular_velocity")}
+    assert list(full["position"][0]) == [0, 50, 100, 150, 200]
+    for folder, steps in (("half", [0, 50, 100, 150, 200]), ("other", [100, 150, 200])):
+        for k, (full_steps, full_values) in full.items():
+            got_steps, got = frames_of(tmp_path / folder, k)
+            assert list(got_steps) == steps
+            for s, value in zip(got_steps, got):
+                np.testing.assert_array_equal(value, full_values[list(full_steps).index(s)], err_msg=f"{folder} {k} {s}")
+    summary = json.loads((tmp_path / "half" / "summary.json").read_text())
+    assert summary["restarted_from"]["appended"] and summary["stats"]["rebalances"] == 200 // 30 - 100 // 30
+    check_xdmf(tmp_path / "half" / "traj.xdmf", tmp_path / "half" / "traj.h5", 5)
+
+
+# --------------------------------------------------------------------------- interrupt
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_interrupt_checkpoints_and_restarts(tmp_path, sig, code):
+    out = tmp_path / "run"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "dem_warp", "run", str(SCENES / "settle.toml"), "--out", str(out),
+                             "--set", "simulation.output_every=100", "--quiet"], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (out / "traj.xdmf").exists():  # written right after the first frame
+        assert proc.poll() is None and time.time() < deadline, proc.stderr.read() if proc.poll() is not None else ""
+        time.sleep(0.05)
+    proc.send_signal(sig)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == code, stderr
+    assert "Traceback" not in stderr and "--restart" in stdout
+    steps, x = frames_of(out)
+    assert len(steps) >= 2 and steps[-1] < 13737 and np.isfinite(x).all()  # frame 0 + the finished frame
+    with h5py.File(out / "checkpoint.h5", "r") as f:
+        assert int(f.attrs["step"]) == steps[-1]
+    assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
+    check_xdmf(out / "traj.xdmf", out / "traj.h5", len(steps))
+    r = dem("run", "--restart", out / "checkpoint.h5", "--steps", int(steps[-1]) + 100, "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert list(frames_of(out)[0]) == list(steps) + [steps[-1] + 100]
+
+
+# --------------------------------------------------------------------------- errors
+
+
+def test_unstable_run_exits_3(tmp_path):
+    r = dem("run", SCENES / "two_sphere.toml", "--out", tmp_path / "u", "--set",
+            "particles[0].velocities=[[60.0,0,0],[-60.0,0,0]]", "--set", "simulation.output_every=1000", cwd=tmp_path)
+    assert r.returncode == 3, r.stderr
+    assert "Traceback" not in r.stderr and "overlap" in r.stderr
+    assert r.stderr.strip().count("\n") == 0 or "Warp CUDA warning" in r.stderr
+    assert json.loads((tmp_path / "u" / "summary.json").read_text())["status"] == "unstable"
+    assert frames_of(tmp_path / "u")[0][0] == 0  # the frames written so far stay readable
+
+
+BAD = {
+    "unknown key": (["--set", "material.colour=1"], "material.colour"),
+    "bad type": (["--set", "material.density=\"heavy\""], "material.density"),
+    "out of range": (["--set", "material.restitution=1.5"], "must be a number in (0, 1]"),
+    "bad choice": (["--set", "material.model=\"hertzz\""], "did you mean 'hertz'"),
+    "bad override path": (["--set", "nosuch.key=1"], "bad override"),
+    "override syntax": (["--set", "material.density"], "expected key.path=value"),
+    "overlapping spheres": (["--set", "particles[0].positions=[[0,0,0],[0.001,0,0]]"], "overlaps"),
+    "sphere outside domain": (["--set", "particles[0].positions=[[0.049,0,0],[0.01,0,0]]"], "leaves the domain"),
+    "dt too large": (["--set", "simulation.dt=1.0"], "exceeds the stability limit"),
+    "too many devices": (["--devices", "64"], "device(s)"),
+    "bad devices": (["--devices", "gpu0"], "--devices"),
+    "missing device": (["--devices", "cuda:7"], "cuda:7"),
+    "bad selection": (["--selection", "nearest"], "invalid choice"),
+    "bad steps": (["--steps", "-3"], "invalid step count"),
+    "missing checkpoint": (["--restart", "nope.h5"], "nope.h5"),
+    "unknown option": (["--frobnicate"], "unrecognized arguments"),
+    "bad courant_guard": (["--set", "devices.courant_guard=2"], "devices.courant_guard"),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(BAD))
+def test_bad_input_is_one_line_exit_2(kind, tmp_path, capsys):
+    args, expect = BAD[kind]
+    code = cli.main(["run", str(SCENES / "two_sphere.toml"), "--out", str(tmp_path / "r"), *args])
+    out, err = capsys.readouterr()
+    assert code == 2
+    lines = [line for line in err.splitlines() if line.strip() and "Warp CUDA warning" not in line]
+    assert len(lines) == 1 and lines[0].startswith("dem-warp: error: ") and expect in lines[0], err
+    assert "Traceback" not in err and not (tmp_path / "r" / "traj.h5").exists()
+
+
+@pytest.fixture
+def bad_scene_files(tmp_path):
+    (tmp_path / "broken.toml").write_text("[domain\nlower = 1\n")
+    (tmp_path / "nodomain.toml").write_text("[material]\nmodel = \"hooke\"\ndensity = 1.0\nstiffness = 1.0\n")
+    return tmp_path
+
+
+@pytest.mark.parametrize("argv, expect", [
+    (["run", "{d}/missing.toml"], "no such scene file"),
+    (["run", "{d}/broken.toml"], "invalid TOML"),
+    (["run", "{d}/nodomain.toml"], "domain: missing"),
+    (["run"], "give a SCENE"),
+    (["info", "{d}/missing.h5"], "no such file"),
+    (["info", "{d}/broken.toml"], "not an HDF5 file"),
+    (["render", "{d}/missing"], "no such file"),
+    (["frobnicate"], "invalid choice"),
+])
+def test_bad_files_and_commands(bad_scene_files, capsys, argv, expect):
+    code = cli.main([a.format(d=bad_scene_files) for a in argv])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and expect in err and "Traceback" not in err, err
+
+
+def test_subprocess_error_has_no_traceback(tmp_path):
+    """The same through the console entry point, as a user sees it."""
+    r = dem("run", SCENES / "two_sphere.toml", "--set", "material.restitution=0", cwd=tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip() == (f"dem-warp: error: {SCENES / 'two_sphere.toml'}: material.restitution = 0: must be a "
+                                "number in (0, 1] (after overrides ['material.restitution=0'])")
