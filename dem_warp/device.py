@@ -21,7 +21,7 @@ import warp as wp
 from . import grid as grid_mod
 from .contact import contact_kernel
 from .exchange import PrefixSelector
-from .integrate import COURANT, MONITOR_SIZE, OVERLAP, integrate_kernel
+from .integrate import MONITOR_SIZE, integrate_kernel
 from .state import State, gather
 
 OWNED_START, OWNED_END, LIVE, LEFT_SEND_END, RIGHT_SEND_START = range(5)
@@ -144,11 +144,10 @@ class Device:
             self.host_bounds = self.bounds.numpy().astype(np.int64)
             return self.monitor.numpy()
 
-    def reset_monitor(self, slots=(COURANT, OVERLAP)):
-        vals = self.monitor.numpy()
-        for k in slots:
-            vals[k] = 0.0
-        self.monitor.assign(vals)
+    def reset_monitor(self):
+        """Start a new monitoring interval (a non-finite count has already stopped the run)."""
+        with self.scoped():
+            self.monitor.zero_()
 
     def select(self, method: str, has_left: bool, has_right: bool) -> dict:
         """Send sets {"left": (state, begin, count), "right": ...} for the existing neighbours."""

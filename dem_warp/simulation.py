@@ -19,7 +19,7 @@ from . import monitor
 from .device import LIVE, OWNED_END, OWNED_START, Device
 from .domain import Decomposition
 from .exchange import SELECTIONS
-from .integrate import COURANT, OVERLAP
+from .integrate import COURANT
 from .model import Model
 from .transport import copy_run
 
@@ -212,7 +212,7 @@ class Simulation:
             self.counters["courant_violations"] += 1
         monitor.check(merged, self.step_count, self.model, self._integrated, 1.0 if self.strict_courant else None)
         for d in self.devices:
-            d.reset_monitor((COURANT, OVERLAP))
+            d.reset_monitor()
         return courant
 
     def _rebalance(self, courant: float):
