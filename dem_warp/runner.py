@@ -336,12 +336,17 @@ def execute(opts: RunOptions) -> int:
     frames_this_run = 0
     progress = None
 
-    def owned():
-        return [d["owned"] for d in sim.stats["devices"]]
+    def owned(gathered):
+        """Owned particles per device: the slab each particle's column falls in (sim.stats'
+        counts lag a step: before the first step they include the initial ghosts)."""
+        cols = sim.model.grid.columns_of(gathered["position"])
+        slab = np.searchsorted(np.asarray(sim.decomposition.splits[1:-1]), cols, side="right")
+        return np.bincount(slab, minlength=sim.n_devices)
 
     def frame():
         nonlocal frames_this_run
-        values = writer.write_frame(sim.step_count, sim.time, sim.gather(), owned())
+        gathered = sim.gather()
+        values = writer.write_frame(sim.step_count, sim.time, gathered, owned(gathered))
         dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
         frames_this_run += 1
         return values

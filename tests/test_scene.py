@@ -402,3 +402,49 @@ def test_error_from_toml_names_file(tmp_path):
     with pytest.raises(SceneError) as info:
         load_scene(path)
     assert str(info.value) == f"{path}: material.restitution = 1.5: must be a number in (0, 1]"
+
+
+# --------------------------------------------------------------------------- issue 4 extensions
+
+
+def test_courant_guard_default_and_values():
+    assert Scene.from_dict(scene_dict()).devices.courant_guard is True
+    assert Scene.from_dict(scene_dict(devices={"courant_guard": False})).devices.courant_guard is False
+    assert_message(error(scene_dict(devices={"courant_guard": 1})), "devices.courant_guard = 1", "must be true or false")
+
+
+def test_bounded_plane_parses_round_trips_and_reaches_the_model():
+    from dem_warp.model import UNBOUNDED, Model
+
+    planes = [{"point": [0, 0, 0.1], "normal": [0, 0, 1], "upper": [0.4, 1, 1]},
+              {"point": [0, 0, 0.1], "normal": [0, 0, 1], "lower": [0.6, 0, 0], "upper": [1, 1, 1]}]
+    s = Scene.from_dict(scene_dict(domain={**BASE["domain"], "planes": planes}))
+    left, right = s.domain.planes
+    assert left.lower is None and left.upper == (0.4, 1.0, 1.0)
+    assert right.lower == (0.6, 0.0, 0.0) and right.upper == (1.0, 1.0, 1.0)
+    assert Scene.from_dict(__import__("tomllib").loads(s.to_toml())) == s  # None bounds stay absent
+    walls = Model.from_scene(s).walls[1:]  # after the z- box wall
+    assert walls[0].lo == (-UNBOUNDED,) * 3 and walls[0].hi == (0.4, 1.0, 1.0)
+    assert walls[1].lo == (0.6, 0.0, 0.0) and walls[1].hi == (1.0, 1.0, 1.0)
+    assert Scene.from_dict(scene_dict(domain={**BASE["domain"], "planes": planes[:1]})).domain.planes[0] == Plane(
+        point=(0.0, 0.0, 0.1), normal=(0.0, 0.0, 1.0), upper=(0.4, 1.0, 1.0))
+
+
+def test_bounded_plane_errors():
+    bad = [{"point": [0, 0, 0], "normal": [0, 0, 1], "lower": [0.5, 0, 0], "upper": [0.4, 1, 1]}]
+    assert_message(error(scene_dict(domain={**BASE["domain"], "planes": bad})),
+                   "domain.planes[0].upper = [0.4, 1, 1]", "must be >= domain.planes[0].lower")
+    bad = [{"point": [0, 0, 0], "normal": [0, 0, 1], "lower": [0.5, 0]}]
+    assert_message(error(scene_dict(domain={**BASE["domain"], "planes": bad})),
+                   "domain.planes[0].lower", "must be a list of 3 numbers")
+    bad = [{"point": [0, 0, 0], "normal": [0, 0, 1], "uper": [1, 1, 1]}]
+    assert_message(error(scene_dict(domain={**BASE["domain"], "planes": bad})), "did you mean 'upper'?")
+
+
+def test_output_section():
+    s = Scene.from_dict(scene_dict(output={"dir": "runs/x", "checkpoint_every": 5, "overwrite": True}))
+    assert (s.output.dir, s.output.checkpoint_every, s.output.overwrite) == ("runs/x", 5, True)
+    assert Scene.from_dict(scene_dict()).output.overwrite is False
+    assert_message(error(scene_dict(output={"overwrite": "yes"})), "output.overwrite", "must be true or false")
+    assert_message(error(scene_dict(output={"dir": " "})), "output.dir", "non-empty path")
+    assert_message(error(scene_dict(output={"checkpoint_every": -1})), "output.checkpoint_every", ">= 0")
