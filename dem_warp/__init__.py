@@ -2,7 +2,7 @@
 
 import warp as _wp
 
-_wp.config.quiet = True
+_wp.config.log_level = _wp.LOG_WARNING  # no per-module compile/load lines
 _wp.config.enable_backward = False
 
 from .monitor import StabilityError

@@ -2,9 +2,10 @@
 
 Per step: every device builds its grid, computes forces on its owned particles and integrates
 them (in parallel: one thread per CPU partition, one stream per CUDA partition). Then each
-device selects what its neighbours need (grid columns or prefix sum), and each pulls its
-neighbours' send sets into the tail of its arrays; its next grid build merges them. One device
-is the same loop with no neighbours.
+device selects what its neighbours need (grid columns or prefix sum), the transport delivers
+the send sets, and each device appends its arrivals to the tail of its arrays; its next grid
+build merges them. One device is the same loop with no neighbours. Under MPI each rank runs
+this loop for its own slabs; only the transport knows.
 """
 
 from __future__ import annotations
@@ -16,12 +17,12 @@ import numpy as np
 import warp as wp
 
 from . import monitor
-from .device import LIVE, OWNED_END, OWNED_START, Device
+from .device import Device
 from .domain import Decomposition
 from .exchange import SELECTIONS
 from .integrate import COURANT
 from .model import Model
-from .transport import copy_run
+from .transport import LocalTransport, copy_run
 
 CUDA_MONITOR_EVERY = 10  # a monitor read is a host sync; on one GPU check every few steps
 
@@ -49,12 +50,17 @@ def resolve_devices(devices, kind: str, count: int) -> list:
 
 
 class Simulation:
-    """Advance a Scene on one or more (simulated) devices."""
+    """Advance a Scene on one or more (simulated) devices.
+
+    `devices` are this process's devices (a count or Warp device names); `transport` is None
+    for one process, or a transport.MpiTransport, in which case the slabs of all ranks together
+    form the decomposition and every rank calls the same methods in the same order.
+    """
 
     def __init__(self, scene, device: str | None = None, devices=None, selection: str | None = None,
                  rebalance_every: int | None = None, strict_courant: bool | None = None,
                  courant_guard: bool | None = None, initial: dict | None = None, step: int = 0,
-                 splits: tuple | None = None):
+                 splits: tuple | None = None, transport=None):
         wp.init()
         spec = scene.devices
         self.scene = scene
@@ -63,6 +69,9 @@ class Simulation:
         if device is not None and devices is None:
             devices = [device] * spec.count
         names = resolve_devices(devices, spec.kind, spec.count)
+        self.transport = transport or LocalTransport()
+        first = self.transport.first[self.transport.rank] if transport is not None else 0
+        self.n_slabs = self.transport.n_slabs if transport is not None else len(names)
         self.selection = selection or spec.selection
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection = {self.selection!r}: allowed {SELECTIONS}")
@@ -72,6 +81,7 @@ class Simulation:
         self.step_count = step
         self.counters = {"fallbacks": 0, "rebalances": 0, "courant_violations": 0, "max_courant": 0.0}
         self.wall_time = 0.0
+        self._steps_run = 0
 
         particles = initial if initial is not None else self._initial_particles()
         if float(np.max(particles["radius"])) > scene.radius_max * (1 + 1e-6):
@@ -82,15 +92,17 @@ class Simulation:
         g = self.model.grid
         cols = g.columns_of(particles["x"])
         if splits is None:
-            self.decomposition = Decomposition.balanced(np.bincount(cols, minlength=g.n_columns), len(names))
+            self.decomposition = Decomposition.balanced(np.bincount(cols, minlength=g.n_columns), self.n_slabs)
         else:
             self.decomposition = Decomposition(tuple(splits))
         self.devices = []
-        for i, name in enumerate(names):
+        for k, name in enumerate(names):
+            i = first + k
             lo, hi = self.decomposition.keep_window(i)
             mask = (cols >= lo) & (cols <= hi)
-            part = {k: v[mask] for k, v in particles.items()}
+            part = {key: v[mask] for key, v in particles.items()}
             self.devices.append(Device(self.model, i, name, self.decomposition.slab(i), (lo, hi), part))
+        self._by_index = {d.index: d for d in self.devices}
         self._pool = None
         if len(self.devices) > 1 and all(d.device.is_cpu for d in self.devices):
             self._pool = ThreadPoolExecutor(len(self.devices), thread_name_prefix="dem-device")
@@ -119,7 +131,7 @@ class Simulation:
 
     @property
     def n_devices(self) -> int:
-        return len(self.devices)
+        return self.n_slabs
 
     def step(self, n: int = 1):
         """Advance n steps; raises monitor.StabilityError when the run becomes unstable."""
@@ -131,30 +143,31 @@ class Simulation:
             self.wall_time += time.perf_counter() - t0
 
     def gather(self) -> dict:
-        """All owned particles as host arrays sorted by id: id, position, velocity[, angular_velocity]."""
-        parts = [self._owned_now(d) for d in self.devices]
-        merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        """All owned particles (of every rank) as host arrays sorted by id: id, position,
+        velocity, radius[, angular_velocity]."""
+        merged = self._collect([self._owned_now(d) for d in self.devices])
         order = np.argsort(merged["id"], kind="stable")
         names = {"id": "id", "x": "position", "v": "velocity", "radius": "radius", "omega": "angular_velocity"}
         return {names[k]: v[order] for k, v in merged.items()}
 
     @property
     def stats(self) -> dict:
+        """Counters and per-device phase times of this process's devices."""
         per_device = []
         for d in self.devices:
-            b = d.host_bounds
+            held = d.held()
+            owned = int(np.count_nonzero((held["cols"] >= d.slab[0]) & (held["cols"] < d.slab[1])))
             per_device.append({
-                "device": str(d.device), "slab": list(d.slab),
-                "owned": int(b[OWNED_END] - b[OWNED_START]), "ghosts": int(b[LIVE] - (b[OWNED_END] - b[OWNED_START])),
+                "device": str(d.device), "slab": list(d.slab), "owned": owned, "ghosts": len(held["id"]) - owned,
                 "times": dict(d.times), "migrated": int(d.migrated.numpy()[0]),
                 "received": d.counts["received"], "bytes_received": d.counts["bytes_received"],
                 "grows": d.counts["grows"],
             })
-        steps = self.step_count
         return {
-            "steps": steps, "time": self.time, "dt": self.dt, "wall_time": self.wall_time,
+            "steps": self.step_count, "time": self.time, "dt": self.dt, "wall_time": self.wall_time,
             "particle_steps_per_s": self.model.n_particles * self._steps_run / self.wall_time if self.wall_time else 0.0,
-            "selection": self.selection, "split_planes": self.decomposition.planes(self.model.grid.lower[0], self.model.grid.voxel).tolist(),
+            "selection": self.selection,
+            "split_planes": self.decomposition.planes(self.model.grid.lower[0], self.model.grid.voxel).tolist(),
             "devices": per_device, **self.counters,
         }
 
@@ -164,8 +177,6 @@ class Simulation:
             self._pool = None
 
     # ---- the step -------------------------------------------------------------------------
-    _steps_run = 0
-
     def _map(self, fn, items=None):
         items = self.devices if items is None else items
         if self._pool is None:
@@ -176,36 +187,36 @@ class Simulation:
         self._map(Device.compute)
         self.step_count += 1
         self._steps_run += 1
-        if len(self.devices) == 1:
+        if self.n_slabs == 1:
             d = self.devices[0]
             if d.device.is_cpu or self.step_count % CUDA_MONITOR_EVERY == 0:
                 self._judge([d.read_back()])
             return
         courant = self._judge(self._map(Device.read_back))
         method = self.selection
-        if courant >= 1.0:
-            if self.courant_guard and method == "grid":
-                method = "prefix"
-                self.counters["fallbacks"] += 1
+        if courant >= 1.0 and self.courant_guard and method == "grid":
+            method = "prefix"
+            self.counters["fallbacks"] += 1
         if self.rebalance_every and self.step_count % self.rebalance_every == 0:
             self._rebalance(courant)
             return
-        k = len(self.devices)
-        sends = self._map(lambda i: self.devices[i].select(method, i > 0, i < k - 1), range(k))
+        k = self.n_slabs
+        outgoing = {}
+        for d, sends in zip(self.devices, self._map(lambda d: d.select(method, d.index > 0, d.index < k - 1))):
+            for side, dst in (("left", d.index - 1), ("right", d.index + 1)):
+                if side in sends:
+                    outgoing[(d.index, dst)] = sends[side]
+        expected = [(src, d.index) for d in self.devices for src in (d.index - 1, d.index + 1) if 0 <= src < k]
+        self._deliver(outgoing, expected)
 
-        def pull(i):
-            runs = []
-            if i > 0:
-                runs.append(sends[i - 1]["right"])
-            if i < k - 1:
-                runs.append(sends[i + 1]["left"])
-            self.devices[i].receive(runs, copy_run)
-
-        self._map(pull, range(k))
+    def _deliver(self, outgoing: dict, expected: list):
+        """Move runs through the transport, then append each device's arrivals."""
+        incoming = self.transport.exchange(outgoing, expected, self._by_index)
+        self._map(lambda d: d.receive([run for (src, dst), run in sorted(incoming.items()) if dst == d.index], copy_run))
 
     def _judge(self, values: list) -> float:
-        """Apply the monitor to this step's per-device values; returns the Courant number."""
-        merged = np.max(np.stack(values), axis=0)
+        """Apply the monitor to this step's values (all ranks); returns the Courant number."""
+        merged = self.transport.allreduce_max(np.max(np.stack(values), axis=0))
         courant = float(merged[COURANT])
         self.counters["max_courant"] = max(self.counters["max_courant"], courant)
         if courant >= 1.0:
@@ -217,23 +228,31 @@ class Simulation:
 
     def _rebalance(self, courant: float):
         """Move the split planes to even out owned counts, then migrate accordingly."""
-        counts = np.concatenate([d.column_counts() for d in self.devices])
-        new = Decomposition.balanced(counts, len(self.devices))
+        local = {d.index: d.column_counts() for d in self.devices}
+        counts = {}
+        for part in self.transport.allgather(local):
+            counts.update(part)
+        new = Decomposition.balanced(np.concatenate([counts[i] for i in range(self.n_slabs)]), self.n_slabs)
         old = self.decomposition
         reach = 1 if courant < 1.0 else old.n_columns  # how far an owned particle may have moved
-        for i, d in enumerate(self.devices):
+        pairs = []
+        for i in range(self.n_slabs):
             lo, hi = new.keep_window(i)
-            runs = []
-            for j, other in enumerate(self.devices):
+            for j in range(self.n_slabs):
                 olo, ohi = old.slab(j)
                 if j != i and olo - reach <= hi and ohi - 1 + reach >= lo:
-                    runs.append(other.owned_run())
-            d.pending = runs
-        for i, d in enumerate(self.devices):
-            d.set_slab(new.slab(i), new.keep_window(i))
-        self._map(lambda d: d.receive(d.pending, copy_run))
+                    pairs.append((j, i))
+        outgoing = {(j, i): self._by_index[j].owned_run() for j, i in pairs if j in self._by_index}
+        for d in self.devices:
+            d.set_slab(new.slab(d.index), new.keep_window(d.index))
+        self._deliver(outgoing, [(j, i) for j, i in pairs if i in self._by_index])
         self.decomposition = new
         self.counters["rebalances"] += 1
+
+    def _collect(self, parts: list) -> dict:
+        """Concatenate host dicts of arrays from every local device and every rank."""
+        parts = [p for rank_parts in self.transport.allgather(parts) for p in rank_parts]
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
     def _integrated(self) -> dict:
         """The particles integrated this step (each device's owned run, before any exchange)."""
@@ -243,9 +262,8 @@ class Simulation:
             state, begin, count = d.owned_run()
             with d.scoped():
                 runs.append(state.read(begin, begin + count))
-        return {"id": np.concatenate([r["id"] for r in runs]),
-                "position": np.concatenate([r["x"] for r in runs]),
-                "velocity": np.concatenate([r["v"] for r in runs])}
+        merged = self._collect(runs)
+        return {"id": merged["id"], "position": merged["x"], "velocity": merged["v"]}
 
     def _owned_now(self, d: Device) -> dict:
         held = d.held()

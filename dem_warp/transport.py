@@ -1,13 +1,25 @@
 """Moving particle runs between devices: the one place that knows how bytes travel.
 
-A run is `count` consecutive entries of every carried field of a State. Locally (partitions on
-"cpu", or cuda:i -> cuda:j) it is one wp.copy per field: a peer copy between GPUs, a memcpy on
-the CPU. An MPI transport replaces this module's functions and nothing else.
+A run is (state, begin, count): `count` consecutive entries of every carried field of a State.
+The step loop hands a transport the runs its local devices send, keyed (source slab,
+destination slab), and gets back the runs its local devices receive.
+
+- LocalTransport: every slab lives in this process (partitions on "cpu", or cuda:i): the
+  receiver copies straight from the sender's arrays, one wp.copy per field (a memcpy on the
+  CPU, a peer copy between GPUs).
+- MpiTransport: one process (rank) per group of slabs, through mpi4py. Remote runs travel as
+  host buffers: counts first (so the receiver sizes its buffers), then each field, all
+  non-blocking, with bounded waits that abort the whole job instead of hanging.
 """
 
 from __future__ import annotations
 
+import time
+
+import numpy as np
 import warp as wp
+
+from .state import State
 
 
 def copy_run(src, begin: int, count: int, dst, offset: int, stream=None) -> int:
@@ -20,3 +32,114 @@ def copy_run(src, begin: int, count: int, dst, offset: int, stream=None) -> int:
         wp.copy(getattr(dst, name), a, dest_offset=offset, src_offset=begin, count=count, stream=stream)
         moved += count * wp.types.type_size_in_bytes(a.dtype)
     return moved
+
+
+class LocalTransport:
+    """All slabs in this process."""
+
+    rank, size = 0, 1
+
+    def owner(self, slab: int) -> int:
+        return 0
+
+    def exchange(self, outgoing: dict, expected: list, devices: dict) -> dict:
+        return {pair: outgoing[pair] for pair in expected}
+
+    def allgather(self, value) -> list:
+        return [value]
+
+    def allreduce_max(self, values: np.ndarray) -> np.ndarray:
+        return values
+
+
+class MpiTransport:
+    """Slabs spread over MPI ranks in contiguous blocks: rank r holds slabs [first[r], first[r+1])."""
+
+    TAG_COUNT, TAG_DATA = 11, 12
+
+    def __init__(self, comm, local_slabs: int, timeout: float = 60.0):
+        self.comm = comm
+        self.rank, self.size = comm.Get_rank(), comm.Get_size()
+        counts = comm.allgather(local_slabs)
+        self.first = np.concatenate([[0], np.cumsum(counts)]).astype(int)
+        self.timeout = timeout
+
+    @property
+    def n_slabs(self) -> int:
+        return int(self.first[-1])
+
+    @property
+    def local_slabs(self) -> range:
+        return range(self.first[self.rank], self.first[self.rank + 1])
+
+    def owner(self, slab: int) -> int:
+        return int(np.searchsorted(self.first, slab, side="right") - 1)
+
+    def _wait(self, requests):
+        """Wait for all requests, but abort every rank if a peer stops answering."""
+        from mpi4py import MPI
+
+        deadline = time.monotonic() + self.timeout
+        while requests and not MPI.Request.Testall(requests):
+            if time.monotonic() > deadline:
+                self.abort(f"rank {self.rank}: no answer from a neighbour rank within {self.timeout:g} s")
+            time.sleep(1e-4)
+
+    def exchange(self, outgoing: dict, expected: list, devices: dict) -> dict:
+        """outgoing: {(src, dst): run} for local src; expected: the (src, dst) pairs local
+        destinations receive. Returns {(src, dst): run}; remote arrivals are staged in a State on
+        the receiving device (`devices` maps local slab -> Device)."""
+        incoming, sends = {}, []
+        for (src, dst), (state, begin, count) in sorted(outgoing.items()):
+            peer = self.owner(dst)
+            if peer == self.rank:
+                continue
+            with devices[src].scoped():
+                host = state.read(begin, begin + count)
+            tag = src * self.n_slabs + dst
+            sends.append(self.comm.isend(count, dest=peer, tag=2 * tag))
+            for name in state.carried:
+                sends.append(self.comm.Isend(np.ascontiguousarray(host[name]), dest=peer, tag=2 * tag + 1))
+        for src, dst in expected:
+            if self.owner(src) == self.rank:
+                incoming[(src, dst)] = outgoing[(src, dst)]
+                continue
+            tag = src * self.n_slabs + dst
+            req = self.comm.irecv(source=self.owner(src), tag=2 * tag)
+            count = self._wait_value(req)
+            dev = devices[dst]
+            staged = State(max(count, 1), dev.model.rotation, dev.device)
+            host, reqs = {}, []
+            for name in staged.carried:
+                shape = (count, 3) if name in ("x", "v", "omega") else (count,)
+                host[name] = np.empty(shape, dtype=np.int32 if name == "id" else np.float32)
+                reqs.append(self.comm.Irecv(host[name], source=self.owner(src), tag=2 * tag + 1))
+            self._wait(reqs)
+            if count:
+                with dev.scoped():
+                    staged.load(host)
+            incoming[(src, dst)] = (staged, 0, count)
+        self._wait(sends)
+        return incoming
+
+    def _wait_value(self, request):
+        deadline = time.monotonic() + self.timeout
+        while True:
+            done, value = request.test()
+            if done:
+                return value
+            if time.monotonic() > deadline:
+                self.abort(f"rank {self.rank}: no answer from a neighbour rank within {self.timeout:g} s")
+            time.sleep(1e-4)
+
+    def allgather(self, value) -> list:
+        return self.comm.allgather(value)
+
+    def allreduce_max(self, values: np.ndarray) -> np.ndarray:
+        return np.max(np.stack(self.comm.allgather(np.asarray(values))), axis=0)
+
+    def abort(self, message, code: int = 1):
+        import sys
+
+        print(f"dem-warp: {message}", file=sys.stderr, flush=True)
+        self.comm.Abort(code)
