@@ -82,6 +82,13 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help / --version (0) or a bad command line (2), already printed
         return e.code if isinstance(e.code, int) else EXIT_INPUT
+    from . import mpi
+
+    if mpi.launched() and args.command == "run":
+        try:
+            return mpi.guard(lambda: _dispatch(args, argv))
+        except ImportError:
+            return _fail("dem-warp was started by mpirun but mpi4py is not installed: pip install 'dem-warp[mpi]'")
     try:
         return _dispatch(args, argv)
     except KeyboardInterrupt:

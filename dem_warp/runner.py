@@ -32,9 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from . import io as dio
-from . import report
+from . import mpi, report
 from .monitor import StabilityError
-from .scene import Scene, SceneError, load_scene
+from .scene import Scene, load_scene
 
 RUN_FILES = ("traj.h5", "traj.xdmf", "checkpoint.h5", "scene.toml", "summary.json", "log.txt")
 EXIT_OK, EXIT_INPUT, EXIT_UNSTABLE = 0, 2, 3
@@ -297,90 +297,129 @@ def prepare(opts: RunOptions):
     return scene, ck, names, run_dir, append
 
 
+def _rank_devices(names, scene, ck, size: int) -> list:
+    """This rank's devices under MPI: its share of the checkpoint's slabs, `--devices`, or one."""
+    if ck is not None:
+        total = len(ck["splits"]) - 1
+        if total % size:
+            raise UsageError(f"--restart: the checkpoint's {total} slabs cannot be shared evenly by {size} ranks")
+        per_rank = total // size
+    else:
+        per_rank = len(names) if names is not None else scene.devices.count if scene.devices.count > 1 else 1
+    if names is not None and len(names) == per_rank:
+        return names
+    if scene.devices.kind == "cuda":
+        import warp as wp
+
+        n_gpu = max(wp.get_cuda_device_count(), 1)
+        return [f"cuda:{(mpi.local_rank() * per_rank + k) % n_gpu}" for k in range(per_rank)]
+    return ["cpu"] * per_rank
+
+
 def execute(opts: RunOptions) -> int:
-    """Run a scene; returns the exit status. Bad input raises UsageError or SceneError."""
+    """Run a scene; returns the exit status. Bad input raises UsageError or SceneError.
+
+    Under mpirun every rank runs this with the same input and takes the same steps, gathers and
+    decisions; rank 0 alone writes the run folder.
+    """
     log = _Log(opts.quiet)
     scene, ck, names, run_dir, append = prepare(opts)
 
     from .simulation import Simulation  # Warp starts here, after the input is known to be good
 
+    transport = None
+    if mpi.launched():
+        size = int(next(os.environ[v] for v in mpi.SIZE_VARS if v in os.environ))
+        names = _rank_devices(names, scene, ck, size)
+        transport = mpi.start(len(names))
+        transport.comm.barrier()  # every rank has checked the run folder before rank 0 writes it
+    root = transport is None or transport.rank == 0
     start_step = ck["step"] if ck else 0
     try:
         sim = Simulation(scene, devices=names, courant_guard=scene.devices.courant_guard,
                          initial=ck["initial"] if ck else None, step=start_step,
-                         splits=ck["splits"] if ck else None)
+                         splits=ck["splits"] if ck else None, transport=transport)
     except ValueError as e:  # devices that are not there, too few columns for the devices, ...
         raise UsageError(str(e)) from None
 
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if not append:
-        for name in RUN_FILES:
-            path = run_dir / name
-            if path.exists() and not (ck is not None and path.resolve() == Path(opts.restart).resolve()):
-                path.unlink()
-    log.open(run_dir / "log.txt", append)
     versions = _versions()
+    writer = None
+    if root:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if not append:
+            for name in RUN_FILES:
+                path = run_dir / name
+                if path.exists() and not (ck is not None and path.resolve() == Path(opts.restart).resolve()):
+                    path.unlink()
+        log.open(run_dir / "log.txt", append)
+        (run_dir / "scene.toml").write_text(scene.to_toml())
+        writer = dio.TrajectoryWriter(run_dir / "traj.h5", scene, sim.n_devices, sim.model.rotation,
+                                      versions["dem_warp"], append_after_step=start_step if append else None)
+    else:
+        log.quiet = True
     command = opts.command or ["dem-warp", "run", str(opts.scene)]
-    (run_dir / "scene.toml").write_text(scene.to_toml())
+    ranks = f", {transport.size} MPI ranks" if transport is not None else ""
     head = (f"dem_warp {versions['dem_warp']} (warp {versions['warp']}): {scene.source} -> {run_dir}/\n"
             f"  {scene.n_particles} particles, {scene.material.model} law, dt = {sim.dt:.4g} s, "
             f"steps {start_step} -> {scene.n_steps}, frame every {scene.simulation.output_every} steps, "
-            f"{sim.n_devices} device(s) {[str(d.device) for d in sim.devices]}, selection {sim.selection}")
+            f"{sim.n_devices} device(s) {[str(d.device) for d in sim.devices]}{ranks}, selection {sim.selection}")
     if ck is not None:
         head += f"\n  restarted from {opts.restart} at step {start_step}" + (" (appending)" if append else "")
     log.info(head)
 
-    writer = dio.TrajectoryWriter(run_dir / "traj.h5", scene, sim.n_devices, sim.model.rotation,
-                                  versions["dem_warp"], append_after_step=start_step if append else None)
     status, code, message = "completed", EXIT_OK, None
     frames_this_run = 0
     progress = None
 
     def owned(gathered):
-        """Owned particles per device: the slab each particle's column falls in (sim.stats'
-        counts lag a step: before the first step they include the initial ghosts)."""
+        """Owned particles per slab: the slab each particle's column falls in."""
         cols = sim.model.grid.columns_of(gathered["position"])
         slab = np.searchsorted(np.asarray(sim.decomposition.splits[1:-1]), cols, side="right")
         return np.bincount(slab, minlength=sim.n_devices)
 
     def frame():
         nonlocal frames_this_run
-        gathered = sim.gather()
-        values = writer.write_frame(sim.step_count, sim.time, gathered, owned(gathered))
-        dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
+        gathered = sim.gather()  # collective under MPI
+        if root:
+            writer.write_frame(sim.step_count, sim.time, gathered, owned(gathered))
+            dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
         frames_this_run += 1
-        return values
 
     def checkpoint():
-        dio.write_checkpoint(run_dir / "checkpoint.h5", sim.gather(), sim.step_count, sim.time, sim.dt,
-                             sim.decomposition.splits, scene.to_toml(), run_dir, versions["dem_warp"])
+        gathered = sim.gather()
+        if root:
+            dio.write_checkpoint(run_dir / "checkpoint.h5", gathered, sim.step_count, sim.time, sim.dt,
+                                 sim.decomposition.splits, scene.to_toml(), run_dir, versions["dem_warp"])
 
     try:
         with _Signals() as signals:
             try:
-                if writer.last_step != sim.step_count:
+                # rank 0 decides from the file whether the current state is already its last frame
+                if sim.transport.allgather(writer.last_step != sim.step_count if root else None)[0]:
                     frame()
-                else:
+                elif root:
                     dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
-                progress = _Progress(log, start_step, scene.n_steps, scene.n_particles, opts.progress)
+                progress = _Progress(log, start_step, scene.n_steps, scene.n_particles, opts.progress if root else False)
                 chunk = max(1, (scene.n_steps - start_step) // 200)
                 every_ck = scene.output.checkpoint_every
+                stopped = False
                 for target in _frame_steps(start_step, scene.n_steps, scene.simulation.output_every):
                     while sim.step_count < target:
                         sim.step(min(chunk, target - sim.step_count))
                         progress.update(sim.step_count, sim.time)
                     frame()
-                    if signals.received is not None:
+                    stopped = _stop_requested(sim, signals.received)
+                    if stopped:
                         break
                     if every_ck and frames_this_run % every_ck == 0 and sim.step_count < scene.n_steps:
                         checkpoint()
                 progress.close()
                 checkpoint()
-                if signals.received is not None:
-                    name = signal.Signals(signals.received).name
-                    status, code = "interrupted", 128 + signals.received
-                    message = (f"{name}: stopped at step {sim.step_count} after finishing the frame; "
-                               f"continue with: dem-warp run --restart {run_dir / 'checkpoint.h5'}")
+                if stopped:
+                    signum = signals.received or signal.SIGINT
+                    status, code = "interrupted", 128 + signum
+                    message = (f"{signal.Signals(signum).name}: stopped at step {sim.step_count} after finishing "
+                               f"the frame; continue with: dem-warp run --restart {run_dir / 'checkpoint.h5'}")
             except StabilityError as e:
                 status, code, message = "unstable", EXIT_UNSTABLE, str(e)
     except KeyboardInterrupt:  # a second signal: stop now; every written frame is already flushed
@@ -390,10 +429,13 @@ def execute(opts: RunOptions) -> int:
     finally:
         if progress is not None:
             progress.close()
-        n_frames = writer.n_frames
-        writer.close()
-        stats = sim.stats
+        n_frames = writer.n_frames if writer is not None else frames_this_run
+        if writer is not None:
+            writer.close()
+        stats = _all_stats(sim)
         sim.close()
+    if not root:
+        return code
 
     summary = {
         "status": status,
@@ -405,6 +447,7 @@ def execute(opts: RunOptions) -> int:
         "warp_version": versions["warp"],
         "scene": scene.source,
         "run_dir": str(run_dir),
+        "mpi_ranks": transport.size if transport is not None else None,
         "restarted_from": {"checkpoint": str(opts.restart), "step": start_step, "appended": append} if ck else None,
         "n_particles": scene.n_particles,
         "n_steps": scene.n_steps,
@@ -421,6 +464,18 @@ def execute(opts: RunOptions) -> int:
             log.info(message, always=True)
     log.close()
     return code
+
+
+def _stop_requested(sim, received) -> bool:
+    """Whether any rank got SIGINT / SIGTERM (all ranks must stop at the same frame)."""
+    return any(r is not None for r in sim.transport.allgather(received))
+
+
+def _all_stats(sim) -> dict:
+    """sim.stats with the per-device entries of every rank."""
+    stats = sim.stats
+    stats["devices"] = [d for part in sim.transport.allgather(stats["devices"]) for d in part]
+    return stats
 
 
 def _json_default(o):

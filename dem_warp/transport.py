@@ -82,7 +82,7 @@ class MpiTransport:
         deadline = time.monotonic() + self.timeout
         while requests and not MPI.Request.Testall(requests):
             if time.monotonic() > deadline:
-                self.abort(f"rank {self.rank}: no answer from a neighbour rank within {self.timeout:g} s")
+                self.abort(f"no answer from a neighbour rank within {self.timeout:g} s")
             time.sleep(1e-4)
 
     def exchange(self, outgoing: dict, expected: list, devices: dict) -> dict:
@@ -129,7 +129,7 @@ class MpiTransport:
             if done:
                 return value
             if time.monotonic() > deadline:
-                self.abort(f"rank {self.rank}: no answer from a neighbour rank within {self.timeout:g} s")
+                self.abort(f"no answer from a neighbour rank within {self.timeout:g} s")
             time.sleep(1e-4)
 
     def allgather(self, value) -> list:
@@ -138,8 +138,7 @@ class MpiTransport:
     def allreduce_max(self, values: np.ndarray) -> np.ndarray:
         return np.max(np.stack(self.comm.allgather(np.asarray(values))), axis=0)
 
-    def abort(self, message, code: int = 1):
-        import sys
+    def abort(self, message: str, code: int = 1):
+        from .mpi import abort_on_error
 
-        print(f"dem-warp: {message}", file=sys.stderr, flush=True)
-        self.comm.Abort(code)
+        abort_on_error(self, message, code)
