@@ -17,7 +17,8 @@ and spin-up, but not sticking: a tangential load below mu F_n still creeps at th
 balances the viscous term, so static piles slowly slump.
 
 Walls are planes (box faces are planes too), optionally bounded to a box: the same laws with
-m* = m, R* = r and the rigid-wall E*. The factory compiles only the features a model has: no
+m* = m, R* = r and the rigid-wall E*, acting on particles whose centre is in front of the
+plane, along the line to the nearest point of the bounded plane (so edges act as rims). The factory compiles only the features a model has: no
 friction code or spin arrays for frictionless models, no wall loop without walls.
 """
 
@@ -162,15 +163,15 @@ def contact_kernel(law: str, friction: bool, walls: bool):
                             j += 1
         if wp.static(walls):
             for w in range(wall_point.shape[0]):
-                nw = wall_normal[w]
-                h = wp.dot(xi - wall_point[w], nw)
-                delta = ri - h
-                if h > 0.0 and delta > 0.0:
-                    cp = xi - nw * h
-                    lo = wall_lo[w]
-                    hi = wall_hi[w]
-                    inside = cp[0] >= lo[0] and cp[1] >= lo[1] and cp[2] >= lo[2]
-                    if inside and cp[0] <= hi[0] and cp[1] <= hi[1] and cp[2] <= hi[2]:
+                h = wp.dot(xi - wall_point[w], wall_normal[w])
+                if h > 0.0 and h < ri:
+                    # nearest point of the (bounded) plane: its edges and corners act like rims
+                    q = wp.min(wp.max(xi - wall_normal[w] * h, wall_lo[w]), wall_hi[w])
+                    gap = xi - q
+                    dist = wp.length(gap)
+                    if dist < ri and dist > 0.0:
+                        nw = gap / dist
+                        delta = ri - dist
                         fk = normal_law(delta, wp.dot(vi, nw), mi, ri, modulus_wall, stiffness, zeta, ln_e, dt)
                         fi = fi + nw * fk[0]
                         if wp.static(friction):
