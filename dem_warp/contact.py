@@ -10,16 +10,27 @@ Normal laws, with n pointing from j to i, overlap delta > 0 and v_n = (v_i - v_j
   at the very end of a contact; keeping that tension is what makes the rebound equal e.
 - hertz: F_n = 4/3 E* sqrt(R* delta) delta - 2 sqrt(5/6) zeta sqrt(S_n m*) v_n with
   S_n = 2 E* sqrt(R* delta) (the Tsuji / LIGGGHTS dashpot, zeta = -beta).
-Tangential (only compiled when mu > 0): history-free regularised Coulomb friction,
-F_t = -min(2 zeta_t sqrt(k_eff m*) |v_t|, mu |F_n|) v_t / |v_t|, on the relative velocity at
-the contact point including spin, with the matching torque. It reproduces sliding, rolling
-and spin-up, but not sticking: a tangential load below mu F_n still creeps at the speed that
-balances the viscous term, so static piles slowly slump.
+Tangential (only compiled when mu > 0), on the relative velocity v_t at the contact point
+(spin included), with the matching torque -r_i n x F_t:
+- "viscous" (default): history-free regularised Coulomb friction,
+  F_t = -min(2 zeta_t sqrt(k_eff m*) |v_t|, mu |F_n|) v_t / |v_t|. It reproduces sliding, rolling
+  and spin-up, but not sticking: a tangential load below mu F_n creeps at the speed that
+  balances the viscous term, so static piles slowly slump.
+- "history": a tangential spring per contact (Mindlin / LIGGGHTS tangential_history). Each
+  particle keeps, per contact, the partner's id and the spring displacement xi. Each step:
+  xi is rotated into the current tangent plane (projected, length kept), xi += v_t dt,
+  F_t = -k_t xi - g_t v_t; if |k_t xi| > mu |F_n| the contact slides: xi is scaled to
+  |k_t xi| = mu |F_n| and F_t = -k_t xi. k_t = 8 G* sqrt(R* delta) (hertz) or
+  tangential_stiffness_ratio * k (hooke); g_t = 2 sqrt(5/6) zeta sqrt(k_t m*) (hertz) or
+  2 zeta sqrt(k_t m*) (hooke). Wall contacts use slots too (partner -2 - wall index).
+Rolling resistance (only when material.rolling_friction mu_r > 0): a constant torque
+-mu_r R* |F_n| w_rel / |w_rel| against the relative spin (it can chatter about w_rel = 0).
 
 Walls are planes (box faces are planes too), optionally bounded to a box: the same laws with
 m* = m, R* = r and the rigid-wall E*, acting on particles whose centre is in front of the
-plane, along the line to the nearest point of the bounded plane (so edges act as rims). The factory compiles only the features a model has: no
-friction code or spin arrays for frictionless models, no wall loop without walls.
+plane, along the line to the nearest point of the bounded plane (so edges act as rims).
+The factory compiles only the features a model has: no friction code or spin arrays for
+frictionless models, no wall loop without walls, no slots without history.
 """
 
 from __future__ import annotations
@@ -75,10 +86,53 @@ def coulomb_friction(vrel: wp.vec3, n: wp.vec3, fn: float, k_eff: float, m_eff: 
     return ft
 
 
+@wp.func
+def history_friction(xi_old: wp.vec3, vrel: wp.vec3, n: wp.vec3, fn: float, kt: float, gt: float, mu: float, dt: float):
+    """(F_t, new xi) of the tangential spring-dashpot with a Coulomb cap (module doc)."""
+    vt = vrel - n * wp.dot(vrel, n)
+    xi = xi_old - n * wp.dot(xi_old, n)
+    old_len = wp.length(xi_old)
+    new_len = wp.length(xi)
+    if new_len > 0.0:
+        xi = xi * (old_len / new_len)
+    xi = xi + vt * dt
+    spring = xi * (-kt)
+    ft = spring - vt * gt
+    cap = mu * wp.abs(fn)
+    spring_len = wp.length(spring)
+    if spring_len > cap:
+        xi = xi * (cap / spring_len)
+        ft = xi * (-kt)
+    return ft, xi
+
+
+@wp.func
+def find_slot(hist_id: wp.array[wp.int32], base: int, slots: int, partner: int):
+    """Index of partner's slot among entry base's, or -1 (a new contact)."""
+    found = int(-1)
+    for k in range(slots):
+        if hist_id[base + k] == partner:
+            found = base + k
+    return found
+
+
+@wp.func
+def rolling_torque(w_rel: wp.vec3, fn: float, r_eff: float, mu_r: float):
+    w = wp.length(w_rel)
+    t = wp.vec3()
+    if w > 0.0:
+        t = w_rel * (-mu_r * r_eff * wp.abs(fn) / w)
+    return t
+
+
 @functools.cache
-def contact_kernel(law: str, friction: bool, walls: bool):
+def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False):
     """The contact_forces kernel for one feature set (cached: one module per variant)."""
     normal_law = hooke_normal if law == "hooke" else hertz_normal
+    hertz = law == "hertz"
+    history = friction and slots > 0
+    viscous = friction and slots == 0
+    rolling = friction and rolling
 
     @wp.kernel(enable_backward=False, module="unique")
     def contact_forces(
@@ -86,6 +140,7 @@ def contact_kernel(law: str, friction: bool, walls: bool):
         v: wp.array[wp.vec3],
         omega: wp.array[wp.vec3],
         radius: wp.array[wp.float32],
+        pid: wp.array[wp.int32],
         keys: wp.array[wp.int64],
         bounds: wp.array[wp.int32],
         lower: wp.vec3,
@@ -103,19 +158,27 @@ def contact_kernel(law: str, friction: bool, walls: bool):
         modulus_wall: float,
         mu: float,
         zeta_t: float,
+        shear_pair: float,
+        shear_wall: float,
+        kt_ratio: float,
+        mu_r: float,
         wall_point: wp.array[wp.vec3],
         wall_normal: wp.array[wp.vec3],
         wall_lo: wp.array[wp.vec3],
         wall_hi: wp.array[wp.vec3],
+        hist_id: wp.array[wp.int32],
+        hist_xi: wp.array[wp.vec3],
         f: wp.array[wp.vec3],
         torque: wp.array[wp.vec3],
+        hist_id_next: wp.array[wp.int32],
+        hist_xi_next: wp.array[wp.vec3],
         monitor: wp.array[wp.float32],
     ):
         i = wp.tid()
         if i < bounds[0] or i >= bounds[1]:
             return
         live = bounds[2]
-        xi = x[i]
+        xi_pos = x[i]
         vi = v[i]
         ri = radius[i]
         mi = sphere_mass(ri, density)
@@ -125,7 +188,9 @@ def contact_kernel(law: str, friction: bool, walls: bool):
         fi = wp.vec3()
         ti = wp.vec3()
         max_overlap = float(0.0)
-        c = cell_of(xi, lower, inv_voxel, dims)
+        base = i * slots
+        used = int(0)
+        c = cell_of(xi_pos, lower, inv_voxel, dims)
         z0 = wp.max(c[2] - 1, 0)
         z1 = wp.min(c[2] + 1, dims[2] - 1)
         for dx in range(-1, 2):
@@ -138,7 +203,7 @@ def contact_kernel(law: str, friction: bool, walls: bool):
                         j = lower_bound(keys, 0, live, cell_key(cx, cy, z0, shift_x, shift_y, id_bits))
                         while j < live and keys[j] < key_end:
                             if j != i:
-                                d = xi - x[j]
+                                d = xi_pos - x[j]
                                 rj = radius[j]
                                 rsum = ri + rj
                                 dist2 = wp.dot(d, d)
@@ -155,19 +220,40 @@ def contact_kernel(law: str, friction: bool, walls: bool):
                                     )
                                     fi = fi + n * fk[0]
                                     if wp.static(friction):
-                                        vrel = vrel - wp.cross(wi * ri + omega[j] * rj, n)
-                                        ft = coulomb_friction(vrel, n, fk[0], fk[1], m_eff, mu, zeta_t)
+                                        wj = omega[j]
+                                        vrel = vrel - wp.cross(wi * ri + wj * rj, n)
+                                        ft = wp.vec3()
+                                        if wp.static(viscous):
+                                            ft = coulomb_friction(vrel, n, fk[0], fk[1], m_eff, mu, zeta_t)
+                                        if wp.static(history):
+                                            kt = kt_ratio * stiffness
+                                            gt = 2.0 * zeta * wp.sqrt(kt * m_eff)
+                                            if wp.static(hertz):
+                                                kt = 8.0 * shear_pair * wp.sqrt(r_eff * delta)
+                                                gt = 1.8257418583505538 * zeta * wp.sqrt(kt * m_eff)
+                                            partner = pid[j]
+                                            k = find_slot(hist_id, base, slots, partner)
+                                            xi_old = wp.vec3()
+                                            if k >= 0:
+                                                xi_old = hist_xi[k]
+                                            ft, xi_new = history_friction(xi_old, vrel, n, fk[0], kt, gt, mu, dt)
+                                            if used < slots:
+                                                hist_id_next[base + used] = partner
+                                                hist_xi_next[base + used] = xi_new
+                                            used += 1
                                         fi = fi + ft
                                         ti = ti + wp.cross(n * (-ri), ft)
+                                        if wp.static(rolling):
+                                            ti = ti + rolling_torque(wi - wj, fk[0], r_eff, mu_r)
                                     max_overlap = wp.max(max_overlap, delta / wp.min(ri, rj))
                             j += 1
         if wp.static(walls):
             for w in range(wall_point.shape[0]):
-                h = wp.dot(xi - wall_point[w], wall_normal[w])
+                h = wp.dot(xi_pos - wall_point[w], wall_normal[w])
                 if h > 0.0 and h < ri:
                     # nearest point of the (bounded) plane: its edges and corners act like rims
-                    q = wp.min(wp.max(xi - wall_normal[w] * h, wall_lo[w]), wall_hi[w])
-                    gap = xi - q
+                    q = wp.min(wp.max(xi_pos - wall_normal[w] * h, wall_lo[w]), wall_hi[w])
+                    gap = xi_pos - q
                     dist = wp.length(gap)
                     if dist < ri and dist > 0.0:
                         nw = gap / dist
@@ -176,13 +262,38 @@ def contact_kernel(law: str, friction: bool, walls: bool):
                         fi = fi + nw * fk[0]
                         if wp.static(friction):
                             vrel = vi - wp.cross(wi * ri, nw)
-                            ft = coulomb_friction(vrel, nw, fk[0], fk[1], mi, mu, zeta_t)
+                            ft = wp.vec3()
+                            if wp.static(viscous):
+                                ft = coulomb_friction(vrel, nw, fk[0], fk[1], mi, mu, zeta_t)
+                            if wp.static(history):
+                                kt = kt_ratio * stiffness
+                                gt = 2.0 * zeta * wp.sqrt(kt * mi)
+                                if wp.static(hertz):
+                                    kt = 8.0 * shear_wall * wp.sqrt(ri * delta)
+                                    gt = 1.8257418583505538 * zeta * wp.sqrt(kt * mi)
+                                partner = -2 - w
+                                k = find_slot(hist_id, base, slots, partner)
+                                xi_old = wp.vec3()
+                                if k >= 0:
+                                    xi_old = hist_xi[k]
+                                ft, xi_new = history_friction(xi_old, vrel, nw, fk[0], kt, gt, mu, dt)
+                                if used < slots:
+                                    hist_id_next[base + used] = partner
+                                    hist_xi_next[base + used] = xi_new
+                                used += 1
                             fi = fi + ft
                             ti = ti + wp.cross(nw * (-ri), ft)
+                            if wp.static(rolling):
+                                ti = ti + rolling_torque(wi, fk[0], ri, mu_r)
                         max_overlap = wp.max(max_overlap, delta / ri)
         f[i] = fi
         if wp.static(friction):
             torque[i] = ti
+        if wp.static(history):
+            for k in range(used, slots):
+                hist_id_next[base + k] = -1
+            if used > slots:
+                wp.atomic_max(monitor, 3, float(used))
         # Read before the atomic: after the first few particles almost none need one.
         if max_overlap > monitor[1]:
             wp.atomic_max(monitor, 1, max_overlap)

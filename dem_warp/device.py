@@ -39,8 +39,8 @@ class Device:
         self.stream = wp.Stream(self.device) if self.device.is_cuda else None
         n = len(particles["id"])
         cap = _capacity_for(n)
-        self.state = State(cap, model.rotation, self.device)
-        self.spare = State(cap, model.rotation, self.device)
+        self.state = State(cap, model.rotation, self.device, model.slots)
+        self.spare = State(cap, model.rotation, self.device, model.slots)
         self.keys = wp.zeros(2 * cap, dtype=wp.int64, device=self.device)
         self.order = wp.zeros(2 * cap, dtype=wp.int32, device=self.device)
         self.bounds = wp.array(np.array([0, n, n, 0, 0], np.int32), device=self.device)
@@ -50,7 +50,7 @@ class Device:
         walls = model.wall_arrays()
         self.walls = [wp.array(walls[c], dtype=wp.vec3, device=self.device) for c in ("point", "normal", "lo", "hi")]
         self.grid_args = model.grid.kernel_args()
-        self.prefix = PrefixSelector(model.rotation, self.device)
+        self.prefix = PrefixSelector(model.rotation, model.slots, self.device)
         self.n = n
         self.host_bounds = np.array([0, n, n, 0, 0])
         self.times = defaultdict(float)
@@ -77,7 +77,7 @@ class Device:
             return
         cap = _capacity_for(n)
         self.state.grow(cap, keep=int(self.host_bounds[LIVE]))
-        self.spare = State(cap, self.model.rotation, self.device)
+        self.spare = State(cap, self.model.rotation, self.device, self.model.slots)
         self.keys = wp.zeros(2 * cap, dtype=wp.int64, device=self.device)
         self.order = wp.zeros(2 * cap, dtype=wp.int32, device=self.device)
         self.counts["grows"] += 1
@@ -112,11 +112,14 @@ class Device:
         wp.launch(
             contact_kernel(*m.features),
             dim=self.n,
-            inputs=[s.x, s.v, s.omega, s.radius, self.keys, self.bounds, lower, inv_voxel, dims,
+            inputs=[s.x, s.v, s.omega, s.radius, s.id, self.keys, self.bounds, lower, inv_voxel, dims,
                     shift_x, shift_y, id_bits, c.density, c.stiffness, c.damping_ratio, c.log_restitution, m.dt,
-                    c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping, *self.walls],
-            outputs=[s.f, s.torque, self.monitor],
+                    c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping, c.shear_pair, c.shear_wall,
+                    c.tangential_ratio, c.rolling_friction, *self.walls, s.hist_id, s.hist_xi],
+            outputs=[s.f, s.torque, s.hist_id_next, s.hist_xi_next, self.monitor],
         )
+        if m.slots:
+            s.swap_history()
         self._timed("force", t0)
 
     def integrate(self):

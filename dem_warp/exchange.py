@@ -84,11 +84,32 @@ def scatter_kernel(rotation: bool):
     return scatter_flagged
 
 
+@wp.kernel(enable_backward=False)
+def scatter_slots(
+    flags: wp.array[wp.int32],
+    slots: wp.array[wp.int32],
+    width: int,
+    hist_id: wp.array[wp.int32],
+    hist_xi: wp.array[wp.vec3],
+    hist_id_out: wp.array[wp.int32],
+    hist_xi_out: wp.array[wp.vec3],
+):
+    """The contact slots of flagged entries follow them into the send buffer."""
+    k = wp.tid()
+    i = k / width
+    if flags[i] == 0:
+        return
+    dst = (slots[i] - 1) * width + k % width
+    hist_id_out[dst] = hist_id[k]
+    hist_xi_out[dst] = hist_xi[k]
+
+
 class PrefixSelector:
     """Scratch arrays of the prefix-sum baseline for one device (allocated on first use)."""
 
-    def __init__(self, rotation: bool, device):
+    def __init__(self, rotation: bool, slots: int, device):
         self.rotation = rotation
+        self.slots = slots
         self.device = device
         self.capacity = 0
         self.buffers = {}
@@ -104,7 +125,7 @@ class PrefixSelector:
         for side in ("left", "right"):
             buf = self.buffers.get(side + "_state")
             if buf is None or buf.capacity < owned:
-                self.buffers[side + "_state"] = State(max(owned, 16), self.rotation, self.device)
+                self.buffers[side + "_state"] = State(max(owned, 16), self.rotation, self.device, self.slots)
 
     def select(self, state: State, bounds, n: int, owned: int, slab, grid_args):
         """Flag, scan and compact; returns {"left": (State, 0, count), "right": ...}."""
@@ -129,6 +150,10 @@ class PrefixSelector:
                 outputs=[out.x, out.v, out.id, out.radius, out.omega],
                 device=self.device,
             )
+            if self.slots:
+                wp.launch(scatter_slots, dim=n * self.slots,
+                          inputs=[flags, slots, self.slots, state.hist_id, state.hist_xi],
+                          outputs=[out.hist_id, out.hist_xi], device=self.device)
             count = int(slots[n - 1 : n].numpy()[0]) if n else 0
             sends[side] = (out, 0, count)
         return sends

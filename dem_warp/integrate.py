@@ -19,8 +19,8 @@ import warp as wp
 from .contact import sphere_mass
 
 #: monitor slots, one float32 array per device
-COURANT, OVERLAP, NONFINITE = 0, 1, 2
-MONITOR_SIZE = 3
+COURANT, OVERLAP, NONFINITE, SLOTS_NEEDED = 0, 1, 2, 3
+MONITOR_SIZE = 4
 
 
 @functools.cache

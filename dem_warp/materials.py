@@ -35,6 +35,12 @@ def effective_modulus(youngs_modulus: float, poisson_ratio: float, wall: bool = 
     return youngs_modulus / (factor * (1.0 - poisson_ratio**2))
 
 
+def effective_shear_modulus(youngs_modulus: float, poisson_ratio: float, wall: bool = False) -> float:
+    """Mindlin G* of two identical spheres (1/G* = 2 (2 - nu) / G), or a sphere on a rigid wall."""
+    shear = youngs_modulus / (2.0 * (1.0 + poisson_ratio))
+    return shear / ((1.0 if wall else 2.0) * (2.0 - poisson_ratio))
+
+
 def sphere_mass(radius: float, density: float) -> float:
     return density * 4.0 / 3.0 * math.pi * radius**3
 
@@ -79,6 +85,11 @@ class ContactParameters:
     friction: float  # Coulomb mu
     friction_damping: float  # tangential regularisation, fraction of critical damping
     density: float
+    slots: int = 0  # contact slots per particle when the tangential spring (history) is on
+    shear_pair: float = 0.0  # hertz history: Mindlin G* particle-particle [Pa]
+    shear_wall: float = 0.0  # hertz history: Mindlin G* particle-wall [Pa]
+    tangential_ratio: float = 0.0  # hooke history: k_t / k_n
+    rolling_friction: float = 0.0  # constant-torque rolling resistance mu_r
 
     @staticmethod
     def from_material(material, radius_min: float) -> "ContactParameters":
@@ -99,6 +110,12 @@ class ContactParameters:
             friction=float(material.friction),
             friction_damping=float(material.friction_damping),
             density=float(material.density),
+            # history and rolling resistance exist only where friction can act
+            slots=int(material.contact_slots) if material.tangential == "history" and material.friction > 0 else 0,
+            shear_pair=effective_shear_modulus(modulus, material.poisson_ratio),
+            shear_wall=effective_shear_modulus(modulus, material.poisson_ratio, wall=True),
+            tangential_ratio=float(material.tangential_stiffness_ratio),
+            rolling_friction=float(material.rolling_friction) if material.friction > 0 else 0.0,
         )
 
 

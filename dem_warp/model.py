@@ -56,9 +56,14 @@ class Model:
         return len(self.walls) > 0
 
     @property
+    def slots(self) -> int:
+        """Contact slots per particle (0: no tangential history)."""
+        return self.contact.slots
+
+    @property
     def features(self) -> tuple:
-        """The compile-time feature set: (law, friction, walls)."""
-        return (self.law, self.rotation, self.has_walls)
+        """The compile-time feature set: (law, friction, walls, history slots, rolling resistance)."""
+        return (self.law, self.rotation, self.has_walls, self.slots, self.contact.rolling_friction > 0)
 
     @staticmethod
     def from_scene(scene, n_particles: int | None = None) -> "Model":

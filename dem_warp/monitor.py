@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .integrate import COURANT, NONFINITE, OVERLAP
+from .integrate import COURANT, NONFINITE, OVERLAP, SLOTS_NEEDED
 
 
 class StabilityError(RuntimeError):
@@ -38,6 +38,12 @@ def check(values: np.ndarray, step: int, model, snapshot, courant_limit: float |
             f"step {step}: non-finite position or velocity for {int(values[NONFINITE])} particle(s) "
             f"(ids {ids}). The time step dt = {dt:.3g} s is probably too large: lower simulation.dt "
             "or simulation.dt_fraction."
+        )
+    if values[SLOTS_NEEDED] > model.slots:
+        raise StabilityError(
+            f"step {step}: a particle had {int(values[SLOTS_NEEDED])} contacts but keeps tangential history for "
+            f"material.contact_slots = {model.slots}; the history of the extra contacts would be lost. "
+            f"Raise material.contact_slots to at least {int(values[SLOTS_NEEDED])}."
         )
     if values[OVERLAP] > model.max_overlap:
         raise StabilityError(

@@ -113,6 +113,10 @@ class Material:
     friction: float = 0.0
     friction_damping: float = 0.2
     stiffness: float | None = None
+    tangential: str = "viscous"  # "viscous" (history-free) | "history" (tangential spring per contact)
+    contact_slots: int = 12  # history: contacts remembered per particle
+    tangential_stiffness_ratio: float = 2.0 / 7.0  # history with hooke: k_t / k_n
+    rolling_friction: float = 0.0  # constant-torque rolling resistance coefficient mu_r
 
 
 @dataclass(frozen=True)
@@ -525,6 +529,9 @@ def _plane(src, key, data) -> Plane:
     return Plane(point=point, normal=normal, lower=lower, upper=upper)
 
 
+TANGENTIAL_LAWS = ("viscous", "history")
+
+
 def _material(src, data) -> Material:
     t = _Table(src, "material", data, _keys(Material))
     model = t.choice("model", NORMAL_LAWS)
@@ -544,6 +551,10 @@ def _material(src, data) -> Material:
         friction=t.number("friction", 0.0, ge=0),
         friction_damping=t.number("friction_damping", 0.2, gt=0),
         stiffness=stiffness,
+        tangential=t.choice("tangential", TANGENTIAL_LAWS, "viscous"),
+        contact_slots=t.integer("contact_slots", 12, ge=1, le=64),
+        tangential_stiffness_ratio=t.number("tangential_stiffness_ratio", 2.0 / 7.0, gt=0, le=1),
+        rolling_friction=t.number("rolling_friction", 0.0, ge=0),
     )
 
 

@@ -22,6 +22,7 @@ from .domain import Decomposition
 from .exchange import SELECTIONS
 from .integrate import COURANT
 from .model import Model
+from .state import EMPTY_SLOT, GATHERED
 from .transport import LocalTransport, copy_run
 
 CUDA_MONITOR_EVERY = 10  # a monitor read is a host sync; on one GPU check every few steps
@@ -118,6 +119,9 @@ class Simulation:
         }
         if self.model.rotation:
             out["omega"] = np.zeros((n, 3), np.float32)
+        if self.model.slots:
+            out["hist_id"] = np.full((n, self.model.slots), EMPTY_SLOT, np.int32)
+            out["hist_xi"] = np.zeros((n, self.model.slots, 3), np.float32)
         return out
 
     # ---- public API -----------------------------------------------------------------------
@@ -144,11 +148,10 @@ class Simulation:
 
     def gather(self) -> dict:
         """All owned particles (of every rank) as host arrays sorted by id: id, position,
-        velocity, radius[, angular_velocity]."""
+        velocity, radius[, angular_velocity][, contact_partner, contact_displacement]."""
         merged = self._collect([self._owned_now(d) for d in self.devices])
         order = np.argsort(merged["id"], kind="stable")
-        names = {"id": "id", "x": "position", "v": "velocity", "radius": "radius", "omega": "angular_velocity"}
-        return {names[k]: v[order] for k, v in merged.items()}
+        return {GATHERED[k]: v[order] for k, v in merged.items()}
 
     @property
     def stats(self) -> dict:

@@ -1,8 +1,10 @@
 """State: what changes each step, for the particles one device holds (owned + ghosts).
 
 Carried fields travel with a particle through sorting, exchange and migration: position x,
-velocity v, global id, radius, and spin omega only when the model rotates (has friction).
-Scratch fields (force, torque) are recomputed each step and never travel.
+velocity v, global id, radius; spin omega only when the model rotates (has friction); and,
+with tangential history, `slots` contact slots per particle (partner id, tangential spring
+displacement) laid out as entry i's slots at [i * slots, (i + 1) * slots). Scratch fields
+(force, torque, the next step's slots) are recomputed each step and never travel.
 """
 
 from __future__ import annotations
@@ -12,53 +14,74 @@ import functools
 import numpy as np
 import warp as wp
 
-VEC3_FIELDS = ("x", "v", "omega")
+EMPTY_SLOT = -1  # partner id of an unused slot; walls are -2 - wall index
+
+#: carried field -> its name in Simulation.gather(); renamed back, gathered arrays restart a run
+GATHERED = {"x": "position", "v": "velocity", "id": "id", "radius": "radius", "omega": "angular_velocity",
+            "hist_id": "contact_partner", "hist_xi": "contact_displacement"}
 
 
 class State:
     """Particle arrays of one device, with room for `capacity` entries."""
 
-    def __init__(self, capacity: int, rotation: bool, device):
+    def __init__(self, capacity: int, rotation: bool, device, slots: int = 0):
         self.rotation = rotation
+        self.slots = slots
         self.device = device
-        self.capacity = capacity
-        self.carried = ("x", "v", "id", "radius") + (("omega",) if rotation else ())
-        for name in self.carried:
-            setattr(self, name, wp.zeros(capacity, dtype=self._dtype(name), device=device))
-        if not rotation:
-            self.omega = None
-        self.f = wp.zeros(capacity, dtype=wp.vec3, device=device)
-        self.torque = wp.zeros(capacity, dtype=wp.vec3, device=device) if rotation else None
+        self.capacity = 0
+        self.carried = ("x", "v", "id", "radius") + (("omega",) if rotation else ()) + (
+            ("hist_id", "hist_xi") if slots else ())
+        self.omega = self.torque = self.hist_id = self.hist_xi = self.hist_id_next = self.hist_xi_next = None
+        self.grow(capacity, keep=0)
 
     @staticmethod
     def _dtype(name):
-        return {"id": wp.int32, "radius": wp.float32}.get(name, wp.vec3)
+        return {"id": wp.int32, "radius": wp.float32, "hist_id": wp.int32}.get(name, wp.vec3)
+
+    def width(self, name) -> int:
+        """Array elements per particle entry."""
+        return self.slots if name.startswith("hist") else 1
 
     def grow(self, capacity: int, keep: int):
         """Enlarge to `capacity`, keeping the first `keep` entries of every carried field."""
         if capacity <= self.capacity:
             return
         for name in self.carried:
-            old = getattr(self, name)
-            new = wp.zeros(capacity, dtype=old.dtype, device=self.device)
+            new = wp.full(capacity * self.width(name), EMPTY_SLOT, dtype=wp.int32, device=self.device) \
+                if name == "hist_id" else wp.zeros(capacity * self.width(name), dtype=self._dtype(name), device=self.device)
             if keep:
-                wp.copy(new, old, count=keep)
+                wp.copy(new, getattr(self, name), count=keep * self.width(name))
             setattr(self, name, new)
         self.f = wp.zeros(capacity, dtype=wp.vec3, device=self.device)
         if self.rotation:
             self.torque = wp.zeros(capacity, dtype=wp.vec3, device=self.device)
+        if self.slots:
+            self.hist_id_next = wp.zeros(capacity * self.slots, dtype=wp.int32, device=self.device)
+            self.hist_xi_next = wp.zeros(capacity * self.slots, dtype=wp.vec3, device=self.device)
         self.capacity = capacity
 
+    def swap_history(self):
+        """Make the slots the contact kernel just wrote the current ones."""
+        self.hist_id, self.hist_id_next = self.hist_id_next, self.hist_id
+        self.hist_xi, self.hist_xi_next = self.hist_xi_next, self.hist_xi
+
     def load(self, arrays: dict, offset: int = 0):
-        """Write host arrays (keys as in `carried`) at `offset`."""
+        """Write host arrays (keys as in `carried`; slots (n, slots[, 3])) at `offset`."""
         n = len(arrays["id"])
         for name in self.carried:
-            src = wp.array(np.ascontiguousarray(arrays[name]), dtype=self._dtype(name), device=self.device)
-            wp.copy(getattr(self, name), src, dest_offset=offset, count=n)
+            w = self.width(name)
+            host = np.ascontiguousarray(arrays[name]).reshape((n * w, 3) if self._dtype(name) == wp.vec3 else (n * w,))
+            src = wp.array(host, dtype=self._dtype(name), device=self.device)
+            wp.copy(getattr(self, name), src, dest_offset=offset * w, count=n * w)
 
     def read(self, begin: int, end: int) -> dict:
-        """Host copies of entries [begin, end) of every carried field."""
-        return {name: getattr(self, name)[begin:end].numpy() for name in self.carried}
+        """Host copies of entries [begin, end) of every carried field (slots as (n, slots[, 3]))."""
+        out = {}
+        for name in self.carried:
+            w = self.width(name)
+            a = getattr(self, name)[begin * w:end * w].numpy()
+            out[name] = a.reshape((end - begin, w) + a.shape[1:]) if w > 1 else a
+        return out
 
 
 @functools.cache
@@ -91,6 +114,22 @@ def gather_kernel(rotation: bool):
     return gather_particles
 
 
+@wp.kernel(enable_backward=False)
+def gather_slots(
+    order: wp.array[wp.int32],
+    slots: int,
+    hist_id: wp.array[wp.int32],
+    hist_xi: wp.array[wp.vec3],
+    hist_id_out: wp.array[wp.int32],
+    hist_xi_out: wp.array[wp.vec3],
+):
+    """The contact slots of entry order[i] become entry i's (one thread per slot)."""
+    k = wp.tid()
+    src = order[k / slots] * slots + k % slots
+    hist_id_out[k] = hist_id[src]
+    hist_xi_out[k] = hist_xi[src]
+
+
 def gather(src: State, dst: State, order, count: int):
     wp.launch(
         gather_kernel(src.rotation),
@@ -99,3 +138,6 @@ def gather(src: State, dst: State, order, count: int):
         outputs=[dst.x, dst.v, dst.id, dst.radius, dst.omega],
         device=src.device,
     )
+    if src.slots:
+        wp.launch(gather_slots, dim=count * src.slots, inputs=[order, src.slots, src.hist_id, src.hist_xi],
+                  outputs=[dst.hist_id, dst.hist_xi], device=src.device)

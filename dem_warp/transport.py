@@ -28,9 +28,9 @@ def copy_run(src, begin: int, count: int, dst, offset: int, stream=None) -> int:
         return 0
     moved = 0
     for name in dst.carried:
-        a = getattr(src, name)
-        wp.copy(getattr(dst, name), a, dest_offset=offset, src_offset=begin, count=count, stream=stream)
-        moved += count * wp.types.type_size_in_bytes(a.dtype)
+        a, w = getattr(src, name), src.width(name)
+        wp.copy(getattr(dst, name), a, dest_offset=offset * w, src_offset=begin * w, count=count * w, stream=stream)
+        moved += count * w * wp.types.type_size_in_bytes(a.dtype)
     return moved
 
 
@@ -108,11 +108,12 @@ class MpiTransport:
             req = self.comm.irecv(source=self.owner(src), tag=2 * tag)
             count = self._wait_value(req)
             dev = devices[dst]
-            staged = State(max(count, 1), dev.model.rotation, dev.device)
+            staged = State(max(count, 1), dev.model.rotation, dev.device, dev.model.slots)
             host, reqs = {}, []
             for name in staged.carried:
-                shape = (count, 3) if name in ("x", "v", "omega") else (count,)
-                host[name] = np.empty(shape, dtype=np.int32 if name == "id" else np.float32)
+                w = staged.width(name)
+                shape = (count,) + ((w,) if w > 1 else ()) + ((3,) if name in ("x", "v", "omega", "hist_xi") else ())
+                host[name] = np.empty(shape, dtype=np.int32 if name in ("id", "hist_id") else np.float32)
                 reqs.append(self.comm.Irecv(host[name], source=self.owner(src), tag=2 * tag + 1))
             self._wait(reqs)
             if count:

@@ -2,7 +2,8 @@
 
 The engine sorts by (cell, id) every step, so the owned particles (sorted by id), the step
 count and the split planes are the whole state. Saved: x, v, id, radius[, omega] exactly as
-gathered, step, time, dt, splits, the resolved scene TOML and the run folder it belongs to.
+gathered (with the tangential contact history when the model keeps one), step, time, dt,
+splits, the resolved scene TOML and the run folder it belongs to.
 Written to a temporary name and renamed, so an interrupt never leaves half a checkpoint.
 """
 
@@ -14,8 +15,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from ..state import GATHERED
+
 FORMAT = "dem_warp-checkpoint-1"
-GATHERED = {"x": "position", "v": "velocity", "id": "id", "radius": "radius", "omega": "angular_velocity"}
 
 
 class CheckpointError(ValueError):
