@@ -292,6 +292,7 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         if wp.static(history):
             for k in range(used, slots):
                 hist_id_next[base + k] = -1
+                hist_xi_next[base + k] = wp.vec3()
             if used > slots:
                 wp.atomic_max(monitor, 3, float(used))
         # Read before the atomic: after the first few particles almost none need one.

@@ -36,7 +36,8 @@ def rng():
     return np.random.default_rng(1234)
 
 
-def dam_break(devices=1, selection="grid", rebalance_every=0, radius=0.004, width=0.08, height=0.16, twin=False):
+def dam_break(devices=1, selection="grid", rebalance_every=0, radius=0.004, width=0.08, height=0.16, twin=False,
+              tangential="viscous"):
     """A frictional granular column at the left of a long walled box, collapsing along x.
 
     twin: a second column at the right end collapses the other way, so that particles cross the
@@ -49,7 +50,8 @@ def dam_break(devices=1, selection="grid", rebalance_every=0, radius=0.004, widt
     return dw.Scene.from_dict({
         "simulation": {"dt_fraction": 0.1, "gravity": [0, 0, -9.81]},
         "domain": {"lower": [0, 0, 0], "upper": [0.4, 0.032, 0.2], "walls": ["x-", "x+", "y-", "y+", "z-"]},
-        "material": {"model": "hooke", "density": 2500.0, "stiffness": 500.0, "restitution": 0.5, "friction": 0.3},
+        "material": {"model": "hooke", "density": 2500.0, "stiffness": 500.0, "restitution": 0.5, "friction": 0.3,
+                     "tangential": tangential},
         "particles": blocks,
         "devices": {"count": devices, "selection": selection, "rebalance_every": rebalance_every},
     })

@@ -1,0 +1,149 @@
+"""Tangential contact history: analytic oblique and spinning impacts, sticking, and every
+guarantee the engine had (decomposition invariance, restart) with the slots travelling."""
+
+import math
+
+import numpy as np
+import pytest
+
+import dem_warp as dw
+from conftest import dam_break
+from dem_warp.state import GATHERED
+
+# Chung & Ooi (2011) test 4: aluminium oxide sphere on a rigid wall
+R, V, MU, E_REST = 2.5e-3, 3.9, 0.092, 0.98
+ALUMINA = {"model": "hertz", "density": 4000.0, "youngs_modulus": 3.8e11, "poisson_ratio": 0.23,
+           "restitution": E_REST, "friction": MU}
+ANGLES = np.radians(np.linspace(5, 85, 17))
+
+
+def wall_impacts(tangential, velocities, spins=None):
+    """Spheres side by side hitting the floor; returns (v, omega) after every one rebounded."""
+    n = len(velocities)
+    sc = dw.Scene.from_dict({
+        "simulation": {"dt_fraction": 0.02},
+        "domain": {"lower": [-0.01, -0.01, 0], "upper": [0.02 * n, 0.01, 0.02], "walls": ["z-"]},
+        "material": {**ALUMINA, "tangential": tangential},
+        "particles": [{"kind": "list", "radius": R, "positions": [[0.02 * k, 0.0, R * 1.0005] for k in range(n)],
+                       "velocities": [list(v) for v in velocities]}],
+    })
+    sim = dw.Simulation(sc)
+    if spins is not None:
+        snap = sim.gather()
+        initial = {k: snap[v] for k, v in GATHERED.items() if v in snap}
+        initial["omega"] = np.asarray(spins, np.float32)
+        sim = dw.Simulation(sc, initial=initial)
+    for _ in range(1000):
+        sim.step(5)
+        s = sim.gather()
+        if (s["position"][:, 2] > R * 1.001).all() and (s["velocity"][:, 2] > 0).all():
+            return s["velocity"].astype(float), s["angular_velocity"].astype(float)
+    raise AssertionError("no rebound")
+
+
+@pytest.mark.parametrize("tangential", ["history", "viscous"])
+def test_oblique_impacts_chung_ooi_test4(tangential):
+    v_t0, v_n0 = V * np.sin(ANGLES), V * np.cos(ANGLES)
+    v, w = wall_impacts(tangential, np.stack([v_t0, 0 * v_t0, -v_n0], 1))
+    v_t, spin = v[:, 0] / v_t0, w[:, 1] * R / v_t0
+    # Angular momentum about the contact point is conserved whatever the tangential law:
+    # m R v_t + I omega = m R v_t0 (tolerance 1e-3: float32 velocities).
+    assert np.allclose(v_t + 0.4 * spin, 1.0, atol=1e-3)
+    assert np.allclose(v[:, 2] / v_n0, E_REST, rtol=5e-3)  # normal restitution (Tsuji dashpot)
+    # Gross sliding above tan(theta) > 3.5 mu (1 + e) (theta > 32.5 deg): the analytic limits
+    # v_t / v_t0 = 1 - mu (1 + e) / tan(theta), omega R / v_t0 = 2.5 mu (1 + e) / tan(theta).
+    sliding = np.tan(ANGLES) > 3.5 * MU * (1 + E_REST)
+    assert sliding.sum() == 11
+    limit = MU * (1 + E_REST) / np.tan(ANGLES[sliding])
+    assert np.allclose(v_t[sliding], 1 - limit, atol=2e-3)
+    assert np.allclose(spin[sliding], 2.5 * limit, atol=2e-3)
+    # Below the transition the contact sticks: the tangential impulse stays under the Coulomb
+    # bound mu (1 + e) m v_n0 ...
+    stick = ~sliding
+    assert np.all(1 - v_t[stick] <= 1.002 * MU * (1 + E_REST) / np.tan(ANGLES[stick]))
+    slip_end = (v[stick, 0] - w[stick, 1] * R) / v_t0[stick]  # contact-point velocity after / before
+    if tangential == "viscous":
+        # ... and the history-free law ends rolling (the rigid sticking limit v_t / v_t0 = 5/7;
+        # 0.015: just below the transition its viscous regularisation barely finishes the job).
+        assert np.allclose(v_t[stick], 5 / 7, atol=0.015)
+    else:
+        # ... and the tangential spring recoils: the contact point leaves with a slip velocity of
+        # the same sign (a linear-spring estimate gives cos(pi sqrt(3.5 k_t/k_n)) = 0.69 of the
+        # incident one at grazing incidence for k_t/k_n = 2(1-nu)/(2-nu)); rolling would give 0.
+        assert 0.4 < slip_end[0] < 1.0
+        assert abs(v_t[0] - 5 / 7) > 0.1
+
+
+def test_spinning_sphere_normal_impact_sliding_limit():
+    # Normal impact with back-spin so strong that the contact slides throughout
+    # (R omega0 > 3.5 mu (1 + e) v_n): the analytic result is an impulse mu (1 + e) m v_n.
+    v_n = V
+    omegas = np.array([2.0, 4.0, 8.0]) * 3.5 * MU * (1 + E_REST) * v_n / R
+    v, w = wall_impacts("history", [[0, 0, -v_n]] * 3, spins=[[0, o, 0] for o in omegas])
+    impulse = MU * (1 + E_REST) * v_n
+    assert np.allclose(v[:, 0], impulse, rtol=5e-3)  # pushed towards +x by the spinning contact
+    assert np.allclose(w[:, 1], omegas - 2.5 * impulse / R, rtol=5e-3)
+
+
+def sandwiched_sphere(tangential):
+    """A sphere squeezed between the floor and a ceiling (so it cannot roll), pushed along x by
+    a body force of 0.26 of the Coulomb limit."""
+    r = 0.005
+    sc = dw.Scene.from_dict({
+        "simulation": {"dt_fraction": 0.1, "gravity": [100.0, 0, 0]},
+        "domain": {"lower": [-0.05, -0.05, 0], "upper": [0.05, 0.05, 0.05], "walls": ["z-"],
+                   "planes": [{"point": [0, 0, 2 * r * 0.99], "normal": [0, 0, -1]}]},
+        "material": {"model": "hooke", "density": 2500.0, "stiffness": 1e4, "restitution": 0.3, "friction": 0.5,
+                     "tangential": tangential},
+        "particles": [{"kind": "list", "radius": r, "positions": [[0, 0, r * 1.00001]]}],
+    })
+    sim = dw.Simulation(sc)
+    sim.step(2000)
+    x0 = float(sim.gather()["position"][0, 0])
+    sim.step(5000)
+    return float(sim.gather()["position"][0, 0]) - x0
+
+
+def test_push_below_coulomb_sticks_with_history_and_creeps_without():
+    assert abs(sandwiched_sphere("history")) < 1e-9  # held by the spring: no motion at all
+    assert sandwiched_sphere("viscous") > 1e-3  # creeps at the speed that balances the viscous term
+
+
+@pytest.mark.parametrize("devices,selection", [(2, "grid"), (3, "prefix"), (4, "grid")])
+def test_decomposition_invariance_with_history(devices, selection):
+    ref = dw.Simulation(dam_break(1, twin=True, tangential="history"))
+    ref.step(400)
+    sim = dw.Simulation(dam_break(devices, selection, rebalance_every=50, twin=True, tangential="history"))
+    sim.step(400)
+    a, b = ref.gather(), sim.gather()
+    for key in ("position", "velocity", "angular_velocity", "contact_partner", "contact_displacement"):
+        assert np.array_equal(a[key], b[key]), key
+    assert (a["contact_partner"] >= 0).sum() > 1000  # history is in use
+
+
+def test_restart_with_history_is_bitwise():
+    scene = dam_break(2, rebalance_every=50, twin=True, tangential="history")
+    whole = dw.Simulation(scene)
+    whole.step(300)
+    first = dw.Simulation(scene)
+    first.step(150)
+    snap = first.gather()
+    second = dw.Simulation(scene, initial={k: snap[v] for k, v in GATHERED.items() if v in snap},
+                           step=150, splits=first.decomposition.splits)
+    second.step(150)
+    a, b = whole.gather(), second.gather()
+    for key in a:
+        assert np.array_equal(a[key], b[key]), key
+
+
+def test_slot_overflow_is_reported():
+    scene = dam_break(1, tangential="history").with_overrides(["material.contact_slots=1"])
+    with pytest.raises(dw.StabilityError, match="contact_slots"):
+        dw.Simulation(scene).step(400)
+
+
+def test_no_history_no_slots():
+    assert dw.Simulation(dam_break(1)).devices[0].state.hist_id is None
+    frictionless = dam_break(1, tangential="history").with_overrides(["material.friction=0.0"])
+    assert dw.Simulation(frictionless).devices[0].state.hist_id is None
+    assert dw.Simulation(dam_break(1, tangential="history")).devices[0].state.hist_id is not None
