@@ -147,3 +147,35 @@ def test_no_history_no_slots():
     frictionless = dam_break(1, tangential="history").with_overrides(["material.friction=0.0"])
     assert dw.Simulation(frictionless).devices[0].state.hist_id is None
     assert dw.Simulation(dam_break(1, tangential="history")).devices[0].state.hist_id is not None
+
+
+def pile_angles(tangential):
+    """Pour 240 spheres onto a floor (quasi-2D box, rolling resistance mu_r = 0.3); returns the
+    pile's angle atan(height / half base width) in degrees at t ~ 0.52 s and ~ 1.04 s."""
+    r = 0.004
+    sc = dw.Scene.from_dict({
+        "simulation": {"dt_fraction": 0.15, "gravity": [0, 0, -9.81]},
+        "domain": {"lower": [-0.15, 0, 0], "upper": [0.15, 0.032, 0.2], "walls": ["x-", "x+", "y-", "y+", "z-"]},
+        "material": {"model": "hooke", "density": 2500.0, "stiffness": 2000.0, "restitution": 0.3, "friction": 0.5,
+                     "rolling_friction": 0.3, "tangential": tangential},
+        "particles": [{"kind": "lattice", "radius": r, "lower": [-0.02, 0, 0.0], "upper": [0.02, 0.032, 0.2],
+                       "count": [4, 3, 20], "spacing": 2.2 * r, "jitter": 0.1, "seed": 1}],
+    })
+    sim = dw.Simulation(sc)
+    angles = []
+    for steps in (6000, 6000):
+        sim.step(steps)
+        s = sim.gather()
+        x, z = s["position"][:, 0], s["position"][:, 2]
+        half_width = np.percentile(np.abs(x[z < 3 * r]), 98)
+        angles.append(math.degrees(math.atan2(z.max(), half_width)))
+    return angles
+
+
+def test_poured_pile_stands_with_history_and_slumps_without():
+    # Measured: history 23.58 -> 23.50 deg; viscous 22.09 -> 19.80 deg and still falling.
+    # Limits: a standing pile changes by < 0.5 deg over the second half second and keeps an
+    # angle > 15 deg; the history-free pile loses > 1 deg in the same time.
+    (h1, h2), (v1, v2) = pile_angles("history"), pile_angles("viscous")
+    assert h2 > 15 and abs(h2 - h1) < 0.5
+    assert v1 - v2 > 1.0
