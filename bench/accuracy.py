@@ -12,7 +12,8 @@ One integrator (symplectic Euler), two laws (hooke, hertz). Per law and steps-pe
     E = kinetic + elastic energy of every overlap (the law's own potential).
 Cost = wall seconds per simulated second of the box run at that dt (its own measurement).
 The default dt (dt_fraction = 0.1 of the engine's critical step) is added to each sweep and
-marked; the recommended dt_fraction is the largest whose worst error is below --tolerance.
+marked; the recommended dt_fraction is the largest whose errors (and those of every smaller dt
+swept) are below --tolerance, for the phase-mean and for the worst-phase errors.
 
     python bench/accuracy.py [--device cuda:0] [--quick] [--tolerance 0.01]
 """
@@ -204,16 +205,26 @@ def main():
             print(f"{law} S={spc:.4g}: e err {row['restitution_error_mean']:.2e} (worst {row['restitution_error_worst']:.2e}), "
                   f"t_c err {row['contact_time_error_mean']:.2e}, energy {row['energy_max_error']:.2e}, "
                   f"cost {row['cost_s_per_sim_s']:.3g} s/s", flush=True)
-    # recommendation: the largest dt_fraction whose worst error is within the tolerance
+    # recommendation: the largest dt whose error, and that of every smaller dt swept, is within the
+    # tolerance (the hooke restitution error is not monotonic in S, so "first point below" is not enough)
     rec = {}
-    for law in LAWS:
-        ok = [r for r in rows if r["law"] == law and r["worst_error"] <= args.tolerance]
-        if ok:
-            best = min(ok, key=lambda r: r["steps_per_contact"])
-            rec[law] = {"steps_per_contact": best["steps_per_contact"], "dt_fraction": best["dt_fraction"],
-                        "box_dt_fraction": best["box_dt_fraction"], "worst_error": best["worst_error"]}
+    for stat, keys in (("mean", ("restitution_error_mean", "contact_time_error_mean", "energy_max_error")),
+                       ("worst", ("restitution_error_worst", "contact_time_error_worst", "energy_max_error"))):
+        for law in LAWS:
+            rs = sorted([r for r in rows if r["law"] == law], key=lambda r: -r["steps_per_contact"])  # small dt first
+            best = None
+            for r in rs:
+                if max(r[k] for k in keys) > args.tolerance:
+                    break
+                best = r
+            if best is not None:
+                rec.setdefault(stat, {})[law] = {
+                    "steps_per_contact": best["steps_per_contact"], "dt_fraction": best["dt_fraction"],
+                    "box_dt_fraction": best["box_dt_fraction"], "error": max(best[k] for k in keys)}
     res.doc["recommended"] = rec
-    res.doc["recommended_dt_fraction"] = min((min(v["dt_fraction"], v["box_dt_fraction"]) for v in rec.values()), default=None)
+    res.doc["recommended_dt_fraction"] = {
+        stat: min((min(v["dt_fraction"], v["box_dt_fraction"]) for v in laws.values()), default=None)
+        for stat, laws in rec.items()}
     for r in rows:
         r["S"] = r["steps_per_contact"]
         r["e err"] = r["restitution_error_mean"]
@@ -227,7 +238,7 @@ def main():
     res.doc["table"] = C.table(rows, ["law", "S", "dflt", "dt_fraction", "e err", "e worst", "tc err", "tc worst",
                                       "E err", "E drift", "cost s/s"],
                                f"accuracy on {args.device} ({res.doc['machine']['device_name']})")
-    print("recommended (worst error <= %g):" % args.tolerance, rec)
+    print("recommended (errors <= %g at this and every smaller dt swept):" % args.tolerance, res.doc["recommended_dt_fraction"], rec)
     res.save()
     plot(res, rows)
     print(f"wrote {res.path}")

@@ -64,6 +64,7 @@ def machine_info(device: str) -> dict:
         "warp_version": wp.__version__,
         "numpy_version": np.__version__,
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "load_average_at_start": list(os.getloadavg()),
         "command": " ".join(shlex.quote(a) for a in [sys.executable] + sys.argv),
     }
     if dev.is_cuda:

@@ -22,6 +22,7 @@ dw = C.dw
 
 def main():
     ap = C.parser(__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved timing rounds (best is kept)")
     args = ap.parse_args()
     wp.init()
     cuda = wp.get_device(args.device).is_cuda
@@ -30,7 +31,7 @@ def main():
     elif cuda:
         sizes, steps = [(160, 80, 80), (256, 128, 128)], 20
     else:
-        sizes, steps = [(96, 32, 32)], 8
+        sizes, steps = [(96, 32, 32)], 10
     ks = [1, 2, 4]
     res = C.Results(args, "scaling", K=ks, cores=os.cpu_count())
     rows = []
@@ -38,30 +39,38 @@ def main():
         if res.over_budget():
             break
         scene, initial = C.gas_scene(dims, 1)
-        base = None
+        sims = {}
         for k in ks:
-            sim = dw.Simulation(scene, devices=C.devices_for(args.device, k), initial=initial)
-            sim.step(3)
-            t = C.timed_steps(sim, steps, args.device) / steps
+            sims[k] = dw.Simulation(scene, devices=C.devices_for(args.device, k), initial=initial)
+            sims[k].step(3)
+        # interleaved repeats, best of each: the CPU machine is shared, so take the least-disturbed
+        best = {k: float("inf") for k in ks}
+        for _ in range(args.repeats):
+            for k in ks:
+                best[k] = min(best[k], C.timed_steps(sims[k], steps, args.device) / steps)
+        base = best[1]
+        for k in ks:
+            sim, t = sims[k], best[k]
             pt = C.PhaseTimer(sim, args.device)
             pt.run(steps)
             pt.detach()
             ph = pt.per_step()
             share = (ph["select"] + ph["transfer"]) / ph["total"]
             t_noex = t * (1 - share)
-            if base is None:
-                base = t
-            row = {"N": scene.n_particles, "K": k, "steps": steps, "step_s": t, "exchange_share": share,
-                   "step_without_exchange_s": t_noex, "speedup": base / t, "speedup_without_exchange": base / t_noex,
+            row = {"N": scene.n_particles, "K": k, "steps": steps, "repeats": args.repeats, "step_s": t,
+                   "exchange_share": share, "step_without_exchange_s": t_noex, "speedup": base / t,
+                   "speedup_without_exchange": base / t_noex,
                    "efficiency": base / t / k, "partition_cost": t / base - 1.0, "phases_s": ph,
                    "particle_steps_per_s": scene.n_particles / t,
                    "ghosts": sum(d["ghosts"] for d in sim.stats["devices"]),
-                   "fallbacks": sim.counters["fallbacks"]}
+                   "owned": [d["owned"] for d in sim.stats["devices"]],
+                   "fallbacks": sim.counters["fallbacks"], "load_average": list(os.getloadavg())}
             sim.close()
             res.add(row)
             rows.append(row)
             print(f"N={row['N']} K={k}: {t * 1e3:.2f} ms/step speedup {row['speedup']:.2f} "
                   f"(without exchange {row['speedup_without_exchange']:.2f})", flush=True)
+        del sims
     for r in rows:
         r["ms/step"] = r["step_s"] * 1e3
         r["exch %"] = 100 * r["exchange_share"]

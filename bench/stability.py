@@ -225,13 +225,14 @@ def plot(res, rows_dt, rows_c):
         if rs:
             b.plot([r["courant"] for r in rs], [r["lost"] + r["duplicated"] + r["misplaced"] for r in rs], style,
                    label=f"{m}: lost + duplicated + misplaced")
-            b.plot([r["courant"] for r in rs], [r["ghost_misses"] for r in rs], style.replace("-", ":"), alpha=0.6,
+            b.plot([r["courant"] for r in rs], [r["ghost_misses"] for r in rs], style[0] + ":", alpha=0.6,
                    label=f"{m}: missed deliveries (summed over steps)")
     gon = [r for r in rows_c if r["method"] == "grid, guard on"]
     if gon:
         b.plot([r["courant"] for r in gon], [r["fallbacks"] for r in gon], ":", color="gray", label="guard on: fallbacks (steps)")
     b.axvline(1.0, color="gray", ls=":")
     b.set_yscale("symlog", linthresh=1)
+    b.set_ylim(bottom=0)
     b.set_xlabel("Courant number max |v| dt / d")
     b.set_ylabel("particles wrong vs one device")
     b.set_title("exchange correctness vs Courant number (4 slabs)")

@@ -104,6 +104,8 @@ class Simulation:
             part = {key: v[mask] for key, v in particles.items()}
             self.devices.append(Device(self.model, i, name, self.decomposition.slab(i), (lo, hi), part))
         self._by_index = {d.index: d for d in self.devices}
+        if isinstance(self.transport, LocalTransport):
+            self.transport.connect(self.devices)
         self._pool = None
         if len(self.devices) > 1 and all(d.device.is_cpu for d in self.devices):
             self._pool = ThreadPoolExecutor(len(self.devices), thread_name_prefix="dem-device")
@@ -143,6 +145,10 @@ class Simulation:
         try:
             for _ in range(n):
                 self._advance()
+            if n and self.n_slabs == 1 and self.step_count % CUDA_MONITOR_EVERY:
+                d = self.devices[0]
+                if d.device.is_cuda:  # the loop checks a GPU run every few steps: check the last one
+                    self._judge([d.read_back()])
         finally:
             self.wall_time += time.perf_counter() - t0
 

@@ -39,6 +39,21 @@ class LocalTransport:
 
     rank, size = 0, 1
 
+    def __init__(self):
+        self.peer_pairs = {}  # (device a, device b) -> True (peer access) / False (driver-staged copy)
+
+    def connect(self, devices: list):
+        """Enable peer access between neighbouring slabs on different GPUs where supported;
+        elsewhere wp.copy between GPUs is staged by the driver through host memory."""
+        for a, b in zip(devices, devices[1:]):
+            da, db = a.device, b.device
+            if da.is_cuda and db.is_cuda and da != db and (str(da), str(db)) not in self.peer_pairs:
+                ok = wp.is_peer_access_supported(da, db) and wp.is_peer_access_supported(db, da)
+                if ok:
+                    wp.set_peer_access_enabled(da, db, True)
+                    wp.set_peer_access_enabled(db, da, True)
+                self.peer_pairs[(str(da), str(db))] = ok
+
     def owner(self, slab: int) -> int:
         return 0
 
