@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # All GPU benchmarks in one call, for the GPU machine (run from the project root after
-# `source .gpu/env`): throughput, exchange, scaling, accuracy, then stability, on cuda:0.
+# `source .gpu/env`): GPU correctness checks, throughput, exchange, scaling, accuracy, on cuda:0
+# (stability is a property of the method, measured on the CPU).
 # JSON + PNG + logs go to $OUT (default bench/results). Each script has a soft budget (it starts
 # no new case after it) and a hard timeout, so the whole call ends in about 7.5 minutes.
 set -u
@@ -25,10 +26,10 @@ run() {
 }
 OUT_ABS="$(cd "$OUT" && pwd)"
 
-run throughput 150 --budget 100
+run gpu_checks  60
+run throughput 170 --budget 120
 run exchange   120 --budget 80
-run scaling     70 --budget 45
-run accuracy    75 --budget 55
-run stability   40 --budget 25
+run scaling     80 --budget 50
+run accuracy    50 --budget 30
 echo "== all done in $((SECONDS - T0))s"
 ls -la "$OUT"

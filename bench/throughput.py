@@ -3,9 +3,10 @@
 The Warp example (warp/examples/core/example_dem.py) is timed with its own kernels
 (`apply_forces`, `integrate`) and its HashGrid (cell 5 r), the grid rebuilt every step, on its
 own jittered 2r lattice. dem_warp runs the same particles (same positions, radius, mass, k,
-gravity, floor, dt) as a Scene. Two dem_warp variants: frictionless (hooke, no spin), and with
+gravity, floor, dt) as a Scene. Three dem_warp variants: frictionless (hooke, no spin), with
 Coulomb friction mu = 0.5 (spin + torque), which is the like-for-like one: the example has
-friction too (viscous k_f = 1 capped by k_mu |F_n|, k_mu = 1e5, and no spin).
+friction too (viscous k_f = 1 capped by k_mu |F_n|, k_mu = 1e5, and no spin), and the same with
+tangential history (12 contact slots per particle): the cost of history.
 
 Also: a per-phase breakdown of one dem_warp step (synchronised after each phase), the radix sort
 alone, the device's measured copy bandwidth, the bytes a step moves per particle and the floor
@@ -145,7 +146,7 @@ def example_restitution() -> float:
     return math.exp(-math.pi * z / math.sqrt(1.0 - z * z))
 
 
-def dem_scene(dims, points, friction: float):
+def dem_scene(dims, points, friction: float, tangential: str = "viscous"):
     r = EX["radius"]
     hi = points.max(axis=0)
     m = 1.0 / EX["inv_mass"]
@@ -154,7 +155,7 @@ def dem_scene(dims, points, friction: float):
         "simulation": {"dt": EX["dt"], "gravity": list(EX["gravity"]), "steps": 1},
         "domain": {"lower": [-1.0, 0.0, -1.0], "upper": upper, "walls": ["y-"]},
         "material": {"model": "hooke", "density": m / (4.0 / 3.0 * math.pi * r**3), "stiffness": EX["k_contact"],
-                     "restitution": example_restitution(), "friction": friction},
+                     "restitution": example_restitution(), "friction": friction, "tangential": tangential},
         # the block only fixes N, the radius and the id width; the positions are the example's
         "particles": [{"kind": "lattice", "radius": r, "lower": [0.0, 0.5, 0.0], "upper": upper,
                        "count": list(dims), "spacing": 2 * r}],
@@ -165,6 +166,10 @@ def dem_scene(dims, points, friction: float):
                "id": np.arange(n, dtype=np.int32), "radius": np.full(n, r, np.float32)}
     if friction > 0:
         initial["omega"] = np.zeros((n, 3), np.float32)
+    slots = scene.material.contact_slots
+    if tangential == "history":
+        initial["hist_id"] = np.full((n, slots), -1, np.int32)
+        initial["hist_xi"] = np.zeros((n, slots, 3), np.float32)
     return scene, initial
 
 
@@ -275,8 +280,9 @@ def main():
         res.add(base)
         rows.append(base)
         del ex
-        for label, mu in (("dem_warp_frictionless", 0.0), ("dem_warp_friction", 0.5)):
-            scene, initial = dem_scene(dims, points, mu)
+        for label, mu, tangential in (("dem_warp_frictionless", 0.0, "viscous"), ("dem_warp_friction", 0.5, "viscous"),
+                                      ("dem_warp_history", 0.5, "history")):
+            scene, initial = dem_scene(dims, points, mu, tangential)
             sim = dw.Simulation(scene, devices=[args.device], initial=initial)
             t_step, k = time_dem(sim, args.device, target)
             phases = dem_phases(sim, args.device, max(2, min(k, 10)))
@@ -313,7 +319,8 @@ def main():
 def plot(res, rows):
     plt = C.plt()
     fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5))
-    for m, style in (("warp_example", "s--"), ("dem_warp_frictionless", "o-"), ("dem_warp_friction", "^-")):
+    for m, style in (("warp_example", "s--"), ("dem_warp_frictionless", "o-"), ("dem_warp_friction", "^-"),
+                     ("dem_warp_history", "v-")):
         rs = [r for r in rows if r["method"] == m]
         if rs:
             a.plot([r["N"] for r in rs], [r["particle_steps_per_s"] for r in rs], style, label=m)

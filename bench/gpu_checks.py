@@ -1,0 +1,46 @@
+"""Correctness on the GPU: K partitions of one CUDA device give bitwise the same trajectory as
+one partition (both selections, rebalancing, tangential history), as the CPU tests assert."""
+
+import json
+import sys
+import time
+
+import numpy as np
+import warp as wp
+
+import common as C
+import dem_warp as dw
+
+sys.path.insert(0, "../tests")
+from conftest import dam_break  # noqa: E402
+
+
+def main():
+    ap = C.parser(__doc__.splitlines()[0])
+    args = ap.parse_args()
+    wp.init()
+    res = C.Results(args, "gpu_checks")
+    rows = []
+    for tangential in ("viscous", "history"):
+        ref = dw.Simulation(dam_break(1, twin=True, tangential=tangential), devices=[args.device])
+        ref.step(400)
+        a = ref.gather()
+        for k in (2, 4):
+            for selection in ("grid", "prefix"):
+                t0 = time.perf_counter()
+                sim = dw.Simulation(dam_break(k, selection, rebalance_every=50, twin=True, tangential=tangential),
+                                    devices=[args.device] * k)
+                sim.step(400)
+                b = sim.gather()
+                equal = all(np.array_equal(a[key], b[key]) for key in a)
+                row = {"tangential": tangential, "partitions": k, "selection": selection, "bitwise_equal": equal,
+                       "migrated": sum(d["migrated"] for d in sim.stats["devices"]), "s": time.perf_counter() - t0}
+                rows.append(row)
+                res.add(row)
+    res.doc["table"] = C.table(rows, list(rows[0]), f"K partitions on {args.device} == 1 partition")
+    res.save()
+    print(json.dumps(rows))
+
+
+if __name__ == "__main__":
+    main()
