@@ -39,7 +39,7 @@ import functools
 
 import warp as wp
 
-from .grid import cell_key, cell_of, lower_bound
+from .grid import cell_key, cell_of, gallop, lower_bound
 
 FOUR_THIRDS_PI = 4.18879020478639
 
@@ -196,11 +196,16 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         for dx in range(-1, 2):
             cx = c[0] + dx
             if cx >= 0 and cx < dims[0]:
+                j = int(-1)  # the three (x, y) rows of a column are searched in key order
                 for dy in range(-1, 2):
                     cy = c[1] + dy
                     if cy >= 0 and cy < dims[1]:
                         key_end = cell_key(cx, cy, z1, shift_x, shift_y, id_bits) + (wp.int64(1) << wp.int64(id_bits))
-                        j = lower_bound(keys, 0, live, cell_key(cx, cy, z0, shift_x, shift_y, id_bits))
+                        key_begin = cell_key(cx, cy, z0, shift_x, shift_y, id_bits)
+                        if j < 0:
+                            j = lower_bound(keys, 0, live, key_begin)
+                        else:
+                            j = gallop(keys, j, live, key_begin)
                         while j < live and keys[j] < key_end:
                             if j != i:
                                 d = xi_pos - x[j]

@@ -115,6 +115,18 @@ def lower_bound(keys: wp.array[wp.int64], begin: int, end: int, key: wp.int64) -
     return lo
 
 
+@wp.func
+def gallop(keys: wp.array[wp.int64], begin: int, end: int, key: wp.int64) -> int:
+    """lower_bound starting from `begin`, for a key known to lie a short way ahead of it
+    (the next (x, y) row of the same column): O(log distance) instead of O(log n)."""
+    step = int(1)
+    lo = begin
+    while lo + step < end and keys[lo + step] < key:
+        lo = lo + step
+        step = step * 2
+    return lower_bound(keys, lo, wp.min(lo + step + 1, end), key)
+
+
 @wp.kernel
 def compute_cell_keys(
     x: wp.array[wp.vec3],
