@@ -193,25 +193,39 @@ class Simulation:
         return list(self._pool.map(fn, items))
 
     def _advance(self):
-        self._map(Device.compute)
         self.step_count += 1
         self._steps_run += 1
         if self.n_slabs == 1:
             d = self.devices[0]
+            d.compute()
             if d.device.is_cpu or self.step_count % CUDA_MONITOR_EVERY == 0:
                 self._judge([d.read_back()])
             return
-        courant = self._judge(self._map(Device.read_back))
-        method = self.selection
-        if courant >= 1.0 and self.courant_guard and method == "grid":
-            method = "prefix"
+        k = self.n_slabs
+        rebalance = bool(self.rebalance_every) and self.step_count % self.rebalance_every == 0
+
+        def local(d):
+            """Compute, then pick this device's sends: a device whose own particles moved a
+            voxel this step falls back to prefix selection (the guard is local: its sends hold
+            only its own particles)."""
+            d.compute()
+            values = d.read_back()
+            if rebalance:
+                return values, None
+            method = self.selection
+            if self.courant_guard and values[COURANT] >= 1.0:
+                method = "prefix"
+            return values, d.select(method, d.index > 0, d.index < k - 1)
+
+        results = self._map(local)
+        courant = self._judge([values for values, _ in results])
+        if courant >= 1.0 and self.courant_guard and self.selection == "grid":
             self.counters["fallbacks"] += 1
-        if self.rebalance_every and self.step_count % self.rebalance_every == 0:
+        if rebalance:
             self._rebalance(courant)
             return
-        k = self.n_slabs
         outgoing = {}
-        for d, sends in zip(self.devices, self._map(lambda d: d.select(method, d.index > 0, d.index < k - 1))):
+        for d, (_, sends) in zip(self.devices, results):
             for side, dst in (("left", d.index - 1), ("right", d.index + 1)):
                 if side in sends:
                     outgoing[(d.index, dst)] = sends[side]
