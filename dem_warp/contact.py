@@ -107,13 +107,47 @@ def history_friction(xi_old: wp.vec3, vrel: wp.vec3, n: wp.vec3, fn: float, kt: 
 
 
 @wp.func
-def find_slot(hist_id: wp.array[wp.int32], base: int, slots: int, partner: int):
-    """Index of partner's slot among entry base's, or -1 (a new contact)."""
-    found = int(-1)
+def hooke_tangential(delta: float, r_eff: float, m_eff: float, k: float, ratio: float, shear: float, zeta: float):
+    """(k_t, g_t) of the hooke tangential spring: k_t = ratio k, g_t = 2 zeta sqrt(k_t m*)."""
+    kt = ratio * k
+    return wp.vec2(kt, 2.0 * zeta * wp.sqrt(kt * m_eff))
+
+
+@wp.func
+def hertz_tangential(delta: float, r_eff: float, m_eff: float, k: float, ratio: float, shear: float, zeta: float):
+    """(k_t, g_t) of Mindlin's spring: k_t = 8 G* sqrt(R* delta), g_t = 2 sqrt(5/6) zeta sqrt(k_t m*)."""
+    kt = 8.0 * shear * wp.sqrt(r_eff * delta)
+    return wp.vec2(kt, 1.8257418583505538 * zeta * wp.sqrt(kt * m_eff))
+
+
+@wp.func
+def history_contact(
+    hist_id: wp.array[wp.int32],
+    hist_xi: wp.array[wp.vec3],
+    hist_id_next: wp.array[wp.int32],
+    hist_xi_next: wp.array[wp.vec3],
+    base: int,
+    slots: int,
+    used: int,
+    partner: int,
+    vrel: wp.vec3,
+    n: wp.vec3,
+    fn: float,
+    kg: wp.vec2,
+    mu: float,
+    dt: float,
+):
+    """F_t of one contact: finds the partner's slot (none: a new contact), advances the spring
+    and stores it in slot `used` of the next step's slots (if there is room)."""
+    xi_old = wp.vec3()
     for k in range(slots):
         if hist_id[base + k] == partner:
-            found = base + k
-    return found
+            xi_old = hist_xi[base + k]
+    ft, xi_new = history_friction(xi_old, vrel, n, fn, kg[0], kg[1], mu, dt)
+    if used < slots:
+        hist_id_next[base + used] = partner
+        hist_xi_next[base + used] = xi_new
+    return ft
 
 
 @wp.func
@@ -129,7 +163,7 @@ def rolling_torque(w_rel: wp.vec3, fn: float, r_eff: float, mu_r: float):
 def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False):
     """The contact_forces kernel for one feature set (cached: one module per variant)."""
     normal_law = hooke_normal if law == "hooke" else hertz_normal
-    hertz = law == "hertz"
+    tangential_law = hooke_tangential if law == "hooke" else hertz_tangential
     history = friction and slots > 0
     viscous = friction and slots == 0
     rolling = friction and rolling
@@ -231,20 +265,9 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                         if wp.static(viscous):
                                             ft = coulomb_friction(vrel, n, fk[0], fk[1], m_eff, mu, zeta_t)
                                         if wp.static(history):
-                                            kt = kt_ratio * stiffness
-                                            gt = 2.0 * zeta * wp.sqrt(kt * m_eff)
-                                            if wp.static(hertz):
-                                                kt = 8.0 * shear_pair * wp.sqrt(r_eff * delta)
-                                                gt = 1.8257418583505538 * zeta * wp.sqrt(kt * m_eff)
-                                            partner = pid[j]
-                                            k = find_slot(hist_id, base, slots, partner)
-                                            xi_old = wp.vec3()
-                                            if k >= 0:
-                                                xi_old = hist_xi[k]
-                                            ft, xi_new = history_friction(xi_old, vrel, n, fk[0], kt, gt, mu, dt)
-                                            if used < slots:
-                                                hist_id_next[base + used] = partner
-                                                hist_xi_next[base + used] = xi_new
+                                            kg = tangential_law(delta, r_eff, m_eff, stiffness, kt_ratio, shear_pair, zeta)
+                                            ft = history_contact(hist_id, hist_xi, hist_id_next, hist_xi_next, base, slots,
+                                                                 used, pid[j], vrel, n, fk[0], kg, mu, dt)
                                             used += 1
                                         fi = fi + ft
                                         ti = ti + wp.cross(n * (-ri), ft)
@@ -271,20 +294,9 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                             if wp.static(viscous):
                                 ft = coulomb_friction(vrel, nw, fk[0], fk[1], mi, mu, zeta_t)
                             if wp.static(history):
-                                kt = kt_ratio * stiffness
-                                gt = 2.0 * zeta * wp.sqrt(kt * mi)
-                                if wp.static(hertz):
-                                    kt = 8.0 * shear_wall * wp.sqrt(ri * delta)
-                                    gt = 1.8257418583505538 * zeta * wp.sqrt(kt * mi)
-                                partner = -2 - w
-                                k = find_slot(hist_id, base, slots, partner)
-                                xi_old = wp.vec3()
-                                if k >= 0:
-                                    xi_old = hist_xi[k]
-                                ft, xi_new = history_friction(xi_old, vrel, nw, fk[0], kt, gt, mu, dt)
-                                if used < slots:
-                                    hist_id_next[base + used] = partner
-                                    hist_xi_next[base + used] = xi_new
+                                kg = tangential_law(delta, ri, mi, stiffness, kt_ratio, shear_wall, zeta)
+                                ft = history_contact(hist_id, hist_xi, hist_id_next, hist_xi_next, base, slots,
+                                                     used, -2 - w, vrel, nw, fk[0], kg, mu, dt)
                                 used += 1
                             fi = fi + ft
                             ti = ti + wp.cross(nw * (-ri), ft)
