@@ -108,6 +108,7 @@ def info(path: str | Path) -> str:
 
 def render(path: str | Path, frame: int = -1, out: str | Path | None = None) -> Path:
     """A PNG of one frame: a 3D scatter of the particles coloured by speed."""
+    p = _resolve_traj(path)  # a wrong path is reported before a missing extra
     try:
         import matplotlib
 
@@ -120,7 +121,6 @@ def render(path: str | Path, frame: int = -1, out: str | Path | None = None) -> 
 
     from .io import read_frame
 
-    p = _resolve_traj(path)
     data = read_frame(p, frame)
     with h5py.File(p, "r") as f:
         lower = f["parameters/domain_lower"][()] if "parameters/domain_lower" in f else data["position"].min(axis=0)
