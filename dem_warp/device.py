@@ -69,7 +69,8 @@ class Device:
         g = self.model.grid
         lo, hi = slab
         q = [g.column_key(lo), g.column_key(hi), g.dead_key, g.column_key(min(lo + 2, hi)), g.column_key(max(hi - 2, lo))]
-        self.queries.assign(np.array(q, np.int64))
+        with self.scoped():
+            self.queries.assign(np.array(q, np.int64))
 
     def ensure_capacity(self, n: int):
         """Room for n entries, keeping the live ones (buffers grow, nothing is lost)."""
