@@ -205,33 +205,43 @@ def plt():
 
 
 class PhaseTimer:
-    """Times the phases of Simulation._advance by wrapping sim._map (each phase is one _map call).
+    """Times the phases of a step by wrapping each device's phase methods.
 
-    compute (grid + force + integrate), monitor (read_back), select, transfer (the neighbours'
-    pulls). On CUDA each phase is synchronised after it, so the times are device times (partitions
-    of one GPU then run one after another within a phase). `other` = step time not in a phase.
+    compute (grid + force + integrate), monitor (read_back), select, transfer (receive: the
+    copies of the neighbours' send sets). On CUDA each phase is synchronised after it, so the
+    times are device times, and partitions of one GPU, which run one after another, add up; on
+    the CPU the partitions run in parallel threads and a phase costs its slowest device.
+    `other` = step time not in a phase.
     """
 
-    NAMES = {"compute": "compute", "read_back": "monitor", "<lambda>": "select", "pull": "transfer"}
+    PHASES = {"compute": "compute", "read_back": "monitor", "select": "select", "receive": "transfer"}
 
     def __init__(self, sim, device: str):
         self.sim, self.device = sim, device
         self.cuda = wp.get_device(device).is_cuda
-        self.times = {k: 0.0 for k in ("compute", "monitor", "select", "transfer")}
+        self.per_device = {name: [0.0] * len(sim.devices) for name in self.PHASES.values()}
         self.steps = 0
         self.total = 0.0
-        self._orig = sim._map
+        self._patched = []
+        for k, d in enumerate(sim.devices):
+            for method, name in self.PHASES.items():
+                original = getattr(d, method)
 
-        def timed(fn, items=None):
-            name = self.NAMES.get(getattr(fn, "__name__", ""), getattr(fn, "__name__", "?"))
-            t0 = time.perf_counter()
-            out = self._orig(fn, items)
-            if self.cuda:
-                sync(self.device)
-            self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
-            return out
+                def timed(*args, _original=original, _name=name, _k=k, **kwargs):
+                    t0 = time.perf_counter()
+                    out = _original(*args, **kwargs)
+                    if self.cuda:
+                        sync(self.device)
+                    self.per_device[_name][_k] += time.perf_counter() - t0
+                    return out
 
-        sim._map = timed
+                setattr(d, method, timed)  # the instance attribute shadows the method
+                self._patched.append((d, method))
+
+    @property
+    def times(self) -> dict:
+        combine = sum if self.cuda else max
+        return {name: combine(v) for name, v in self.per_device.items()}
 
     def run(self, n: int):
         sync(self.device)
@@ -249,7 +259,8 @@ class PhaseTimer:
         return out
 
     def detach(self):
-        self.sim._map = self._orig
+        for d, method in self._patched:
+            delattr(d, method)
 
 
 def exchange_counts(sim) -> tuple:
