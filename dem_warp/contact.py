@@ -160,8 +160,12 @@ def rolling_torque(w_rel: wp.vec3, fn: float, r_eff: float, mu_r: float):
 
 
 @functools.cache
-def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False):
-    """The contact_forces kernel for one feature set (cached: one module per variant)."""
+def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False, dense: bool = False):
+    """The contact_forces kernel for one feature set (cached: one module per variant).
+
+    dense: the grid also has a cell-start table over the device's window (grid.py), so a row of
+    three cells is one table read instead of a search.
+    """
     normal_law = hooke_normal if law == "hooke" else hertz_normal
     tangential_law = hooke_tangential if law == "hooke" else hertz_tangential
     history = friction and slots > 0
@@ -177,6 +181,8 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         pid: wp.array[wp.int32],
         keys: wp.array[wp.int64],
         bounds: wp.array[wp.int32],
+        cell_start: wp.array[wp.int32],
+        window_lo: int,
         lower: wp.vec3,
         inv_voxel: float,
         dims: wp.vec3i,
@@ -234,13 +240,22 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                 for dy in range(-1, 2):
                     cy = c[1] + dy
                     if cy >= 0 and cy < dims[1]:
+                        j_end = live
                         key_end = cell_key(cx, cy, z1, shift_x, shift_y, id_bits) + (wp.int64(1) << wp.int64(id_bits))
-                        key_begin = cell_key(cx, cy, z0, shift_x, shift_y, id_bits)
-                        if j < 0:
-                            j = lower_bound(keys, 0, live, key_begin)
+                        if wp.static(dense):
+                            row = ((cx - window_lo) * dims[1] + cy) * dims[2]
+                            j = cell_start[row + z0]
+                            j_end = cell_start[row + z1 + 1]
                         else:
-                            j = gallop(keys, j, live, key_begin)
-                        while j < live and keys[j] < key_end:
+                            key_begin = cell_key(cx, cy, z0, shift_x, shift_y, id_bits)
+                            if j < 0:
+                                j = lower_bound(keys, 0, live, key_begin)
+                            else:
+                                j = gallop(keys, j, live, key_begin)
+                        while j < j_end:
+                            if wp.static(not dense):
+                                if keys[j] >= key_end:
+                                    break
                             if j != i:
                                 d = xi_pos - x[j]
                                 rj = radius[j]

@@ -55,6 +55,7 @@ class Device:
         self.host_bounds = np.array([0, n, n, 0, 0])
         self.times = defaultdict(float)
         self.counts = defaultdict(int)
+        self.cell_start = None
         self.set_slab(slab, window)
         with self.scoped():
             self.state.load(particles)
@@ -66,6 +67,10 @@ class Device:
     def set_slab(self, slab: tuple, window: tuple):
         """Own columns [slab) and keep [window]; takes effect at the next grid build."""
         self.slab, self.window = slab, window
+        g = self.model.grid
+        cells = g.window_cells(window) + 1 if g.dense else 1
+        if self.cell_start is None or self.cell_start.shape[0] != cells:
+            self.cell_start = wp.zeros(cells, dtype=wp.int32, device=self.device)
         g = self.model.grid
         lo, hi = slab
         q = [g.column_key(lo), g.column_key(hi), g.dead_key, g.column_key(min(lo + 2, hi)), g.column_key(max(hi - 2, lo))]
@@ -104,6 +109,10 @@ class Device:
         gather(self.state, self.spare, self.order, n)
         self.state, self.spare = self.spare, self.state
         wp.launch(grid_mod.search_keys, dim=5, inputs=[self.keys, n, self.queries], outputs=[self.bounds])
+        if g.dense:
+            wp.launch(grid_mod.cell_starts, dim=self.cell_start.shape[0],
+                      inputs=[self.keys, self.bounds, self.window[0], dims, shift_x, shift_y, id_bits],
+                      outputs=[self.cell_start])
         self._timed("grid", t0)
 
     def compute_forces(self):
@@ -113,7 +122,8 @@ class Device:
         wp.launch(
             contact_kernel(*m.features),
             dim=self.n,
-            inputs=[s.x, s.v, s.omega, s.radius, s.id, self.keys, self.bounds, lower, inv_voxel, dims,
+            inputs=[s.x, s.v, s.omega, s.radius, s.id, self.keys, self.bounds, self.cell_start, self.window[0],
+                    lower, inv_voxel, dims,
                     shift_x, shift_y, id_bits, c.density, c.stiffness, c.damping_ratio, c.log_restitution, m.dt,
                     c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping, c.shear_pair, c.shear_wall,
                     c.tangential_ratio, c.rolling_friction, *self.walls, s.hist_id, s.hist_xi],

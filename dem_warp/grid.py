@@ -20,6 +20,9 @@ import numpy as np
 import warp as wp
 
 
+DENSE_CELLS = 8  # a cell-start table when the domain has at most this many cells per particle
+
+
 @dataclass(frozen=True)
 class GridSpec:
     """The global voxel lattice: the same origin and side on every device."""
@@ -42,6 +45,16 @@ class GridSpec:
                 "shrink the domain or enlarge the particles"
             )
         return GridSpec(tuple(float(v) for v in lower), float(voxel), dims, bits, id_bits)
+
+    @property
+    def dense(self) -> bool:
+        """Whether a cell-start table pays: the domain holds at most DENSE_CELLS cells per
+        particle, so the table stays O(particles). Sparse domains use binary search only."""
+        return self.dims[0] * self.dims[1] * self.dims[2] <= DENSE_CELLS * (1 << self.id_bits)
+
+    def window_cells(self, window: tuple) -> int:
+        """Cells of the columns [window[0], window[1]]: the size of a device's cell-start table."""
+        return (window[1] - window[0] + 1) * self.dims[1] * self.dims[2]
 
     @property
     def key_bits(self) -> int:
@@ -161,6 +174,25 @@ def compute_cell_keys(
         keys[i] = cell_key(c[0], c[1], c[2], shift_x, shift_y, id_bits) | wp.int64(pid[i])
         if i >= prev_bounds[2] and c[0] >= slab_lo and c[0] < slab_hi:
             wp.atomic_add(migrated, 0, 1)
+
+
+@wp.kernel
+def cell_starts(
+    keys: wp.array[wp.int64],
+    bounds: wp.array[wp.int32],
+    window_lo: int,
+    dims: wp.vec3i,
+    shift_x: int,
+    shift_y: int,
+    id_bits: int,
+    cell_start: wp.array[wp.int32],
+):
+    """cell_start[c] = first sorted index at or after cell c of the window (c in x, y, z order)."""
+    c = wp.tid()
+    plane = dims[1] * dims[2]
+    rem = c % plane
+    key = cell_key(window_lo + c / plane, rem / dims[2], rem % dims[2], shift_x, shift_y, id_bits)
+    cell_start[c] = lower_bound(keys, 0, bounds[2], key)
 
 
 @wp.kernel

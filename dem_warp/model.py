@@ -62,8 +62,9 @@ class Model:
 
     @property
     def features(self) -> tuple:
-        """The compile-time feature set: (law, friction, walls, history slots, rolling resistance)."""
-        return (self.law, self.rotation, self.has_walls, self.slots, self.contact.rolling_friction > 0)
+        """The compile-time feature set: (law, friction, walls, history slots, rolling resistance,
+        dense cell table)."""
+        return (self.law, self.rotation, self.has_walls, self.slots, self.contact.rolling_friction > 0, self.grid.dense)
 
     @staticmethod
     def from_scene(scene, n_particles: int | None = None) -> "Model":

@@ -92,3 +92,22 @@ def test_huge_domain_allocates_per_particle_not_per_voxel():
     assert sim.model.grid.dims[0] == 50000
     sizes = [a.size for a in (d.state.x, d.spare.x, d.keys, d.order)]
     assert max(sizes) < 1000
+
+
+def test_cell_table_and_binary_search_agree_bitwise(monkeypatch):
+    # The dense cell-start table and the binary search must visit the same neighbours in the
+    # same order: one device searching vs three devices with tables, bitwise equal.
+    import dem_warp.grid as grid
+    from conftest import dam_break
+
+    monkeypatch.setattr(grid, "DENSE_CELLS", 0)
+    sparse = dw.Simulation(dam_break(1, twin=True))
+    assert not sparse.model.grid.dense
+    sparse.step(300)
+    monkeypatch.setattr(grid, "DENSE_CELLS", 10**9)
+    dense = dw.Simulation(dam_break(3, rebalance_every=50, twin=True))
+    assert dense.model.grid.dense
+    dense.step(300)
+    a, b = sparse.gather(), dense.gather()
+    for key in ("position", "velocity", "angular_velocity"):
+        assert np.array_equal(a[key], b[key]), key
