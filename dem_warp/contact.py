@@ -36,6 +36,7 @@ frictionless models, no wall loop without walls, no slots without history.
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import warp as wp
 
@@ -122,7 +123,7 @@ def hertz_tangential(delta: float, r_eff: float, m_eff: float, k: float, ratio: 
 
 @wp.func
 def history_contact(
-    hist_id: wp.array[wp.int32],
+    own: Any,
     hist_xi: wp.array[wp.vec3],
     hist_id_next: wp.array[wp.int32],
     hist_xi_next: wp.array[wp.vec3],
@@ -137,11 +138,12 @@ def history_contact(
     mu: float,
     dt: float,
 ):
-    """F_t of one contact: finds the partner's slot (none: a new contact), advances the spring
-    and stores it in slot `used` of the next step's slots (if there is room)."""
+    """F_t of one contact: finds the partner's slot among `own` (the particle's slot ids, held in
+    registers; none: a new contact), advances the spring and stores it in slot `used` of the
+    next step's slots (if there is room)."""
     xi_old = wp.vec3()
     for k in range(slots):
-        if hist_id[base + k] == partner:
+        if own[k] == partner:
             xi_old = hist_xi[base + k]
     ft, xi_new = history_friction(xi_old, vrel, n, fn, kg[0], kg[1], mu, dt)
     if used < slots:
@@ -163,14 +165,15 @@ def rolling_torque(w_rel: wp.vec3, fn: float, r_eff: float, mu_r: float):
 def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False, dense: bool = False):
     """The contact_forces kernel for one feature set (cached: one module per variant).
 
-    dense: the grid also has a cell-start table over the device's window (grid.py), so a row of
-    three cells is one table read instead of a search.
+    dense: the grid also has a cell-start table over the device's window (a count per cell and
+    an exclusive scan), so a row of three cells is two table reads instead of a search.
     """
     normal_law = hooke_normal if law == "hooke" else hertz_normal
     tangential_law = hooke_tangential if law == "hooke" else hertz_tangential
     history = friction and slots > 0
     viscous = friction and slots == 0
     rolling = friction and rolling
+    SlotIds = wp.types.vector(length=max(slots, 1), dtype=wp.int32)
 
     @wp.kernel(enable_backward=False, module="unique")
     def contact_forces(
@@ -230,6 +233,10 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         max_overlap = float(0.0)
         base = i * slots
         used = int(0)
+        own = SlotIds()
+        if wp.static(history):
+            for k in range(slots):
+                own[k] = hist_id[base + k]
         c = cell_of(xi_pos, lower, inv_voxel, dims)
         z0 = wp.max(c[2] - 1, 0)
         z1 = wp.min(c[2] + 1, dims[2] - 1)
@@ -281,7 +288,7 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                             ft = coulomb_friction(vrel, n, fk[0], fk[1], m_eff, mu, zeta_t)
                                         if wp.static(history):
                                             kg = tangential_law(delta, r_eff, m_eff, stiffness, kt_ratio, shear_pair, zeta)
-                                            ft = history_contact(hist_id, hist_xi, hist_id_next, hist_xi_next, base, slots,
+                                            ft = history_contact(own, hist_xi, hist_id_next, hist_xi_next, base, slots,
                                                                  used, pid[j], vrel, n, fk[0], kg, mu, dt)
                                             used += 1
                                         fi = fi + ft
@@ -310,7 +317,7 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                 ft = coulomb_friction(vrel, nw, fk[0], fk[1], mi, mu, zeta_t)
                             if wp.static(history):
                                 kg = tangential_law(delta, ri, mi, stiffness, kt_ratio, shear_wall, zeta)
-                                ft = history_contact(hist_id, hist_xi, hist_id_next, hist_xi_next, base, slots,
+                                ft = history_contact(own, hist_xi, hist_id_next, hist_xi_next, base, slots,
                                                      used, -2 - w, vrel, nw, fk[0], kg, mu, dt)
                                 used += 1
                             fi = fi + ft

@@ -71,6 +71,7 @@ class Device:
         cells = g.window_cells(window) + 1 if g.dense else 1
         if self.cell_start is None or self.cell_start.shape[0] != cells:
             self.cell_start = wp.zeros(cells, dtype=wp.int32, device=self.device)
+            self.cell_count = wp.zeros(cells, dtype=wp.int32, device=self.device)
         g = self.model.grid
         lo, hi = slab
         q = [g.column_key(lo), g.column_key(hi), g.dead_key, g.column_key(min(lo + 2, hi)), g.column_key(max(hi - 2, lo))]
@@ -110,9 +111,10 @@ class Device:
         self.state, self.spare = self.spare, self.state
         wp.launch(grid_mod.search_keys, dim=5, inputs=[self.keys, n, self.queries], outputs=[self.bounds])
         if g.dense:
-            wp.launch(grid_mod.cell_starts, dim=self.cell_start.shape[0],
-                      inputs=[self.keys, self.bounds, self.window[0], dims, shift_x, shift_y, id_bits],
-                      outputs=[self.cell_start])
+            self.cell_count.zero_()
+            wp.launch(grid_mod.count_cells, dim=n, inputs=[self.state.x, self.bounds, self.window[0], lower, inv_voxel, dims],
+                      outputs=[self.cell_count])
+            wp.utils.array_scan(self.cell_count, self.cell_start, inclusive=False)
         self._timed("grid", t0)
 
     def compute_forces(self):

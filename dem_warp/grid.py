@@ -177,22 +177,20 @@ def compute_cell_keys(
 
 
 @wp.kernel
-def cell_starts(
-    keys: wp.array[wp.int64],
+def count_cells(
+    x: wp.array[wp.vec3],
     bounds: wp.array[wp.int32],
     window_lo: int,
+    lower: wp.vec3,
+    inv_voxel: float,
     dims: wp.vec3i,
-    shift_x: int,
-    shift_y: int,
-    id_bits: int,
-    cell_start: wp.array[wp.int32],
+    counts: wp.array[wp.int32],
 ):
-    """cell_start[c] = first sorted index at or after cell c of the window (c in x, y, z order)."""
-    c = wp.tid()
-    plane = dims[1] * dims[2]
-    rem = c % plane
-    key = cell_key(window_lo + c / plane, rem / dims[2], rem % dims[2], shift_x, shift_y, id_bits)
-    cell_start[c] = lower_bound(keys, 0, bounds[2], key)
+    """Particles per cell of the window (x, y, z order); an exclusive scan makes them starts."""
+    i = wp.tid()
+    if i < bounds[2]:
+        c = cell_of(x[i], lower, inv_voxel, dims)
+        wp.atomic_add(counts, ((c[0] - window_lo) * dims[1] + c[1]) * dims[2] + c[2], 1)
 
 
 @wp.kernel
