@@ -130,6 +130,62 @@ def gather_slots(
     hist_xi_out[k] = hist_xi[src]
 
 
+@functools.cache
+def copy_kernel(rotation: bool):
+    """dst[offset + i] = src[begin + i] for every carried field: a run in one launch."""
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def copy_particles(
+        begin: int,
+        offset: int,
+        x: wp.array[wp.vec3],
+        v: wp.array[wp.vec3],
+        pid: wp.array[wp.int32],
+        radius: wp.array[wp.float32],
+        omega: wp.array[wp.vec3],
+        x_out: wp.array[wp.vec3],
+        v_out: wp.array[wp.vec3],
+        pid_out: wp.array[wp.int32],
+        radius_out: wp.array[wp.float32],
+        omega_out: wp.array[wp.vec3],
+    ):
+        i = wp.tid()
+        s = begin + i
+        d = offset + i
+        x_out[d] = x[s]
+        v_out[d] = v[s]
+        pid_out[d] = pid[s]
+        radius_out[d] = radius[s]
+        if wp.static(rotation):
+            omega_out[d] = omega[s]
+
+    return copy_particles
+
+
+@wp.kernel(enable_backward=False)
+def copy_slots(
+    begin: int,
+    offset: int,
+    hist_id: wp.array[wp.int32],
+    hist_xi: wp.array[wp.vec3],
+    hist_id_out: wp.array[wp.int32],
+    hist_xi_out: wp.array[wp.vec3],
+):
+    k = wp.tid()
+    hist_id_out[offset + k] = hist_id[begin + k]
+    hist_xi_out[offset + k] = hist_xi[begin + k]
+
+
+def copy_within_device(src: State, begin: int, count: int, dst: State, offset: int):
+    """A run between two States of one device, in one or two launches (not one per field)."""
+    wp.launch(copy_kernel(src.rotation), dim=count, inputs=[begin, offset, src.x, src.v, src.id, src.radius, src.omega],
+              outputs=[dst.x, dst.v, dst.id, dst.radius, dst.omega], device=dst.device)
+    if src.slots:
+        w = src.slots
+        wp.launch(copy_slots, dim=count * w, inputs=[begin * w, offset * w, src.hist_id, src.hist_xi],
+                  outputs=[dst.hist_id, dst.hist_xi], device=dst.device)
+
+
 def gather(src: State, dst: State, order, count: int):
     wp.launch(
         gather_kernel(src.rotation),

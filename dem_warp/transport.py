@@ -19,18 +19,24 @@ import time
 import numpy as np
 import warp as wp
 
-from .state import State
+from .state import State, copy_within_device
 
 
 def copy_run(src, begin: int, count: int, dst, offset: int, stream=None) -> int:
-    """Copy entries [begin, begin + count) of `src` to `dst` at `offset`; returns bytes moved."""
+    """Copy entries [begin, begin + count) of `src` to `dst` at `offset`; returns bytes moved.
+
+    Within one device (partitions) one kernel copies every field; between devices each field is
+    one wp.copy (a peer copy between GPUs)."""
     if count <= 0:
         return 0
-    moved = 0
+    moved = sum(count * src.width(n) * wp.types.type_size_in_bytes(getattr(src, n).dtype) for n in dst.carried)
+    if src.device == dst.device:
+        copy_within_device(src, begin, count, dst, offset)
+        return moved
     for name in dst.carried:
-        a, w = getattr(src, name), src.width(name)
-        wp.copy(getattr(dst, name), a, dest_offset=offset * w, src_offset=begin * w, count=count * w, stream=stream)
-        moved += count * w * wp.types.type_size_in_bytes(a.dtype)
+        w = src.width(name)
+        wp.copy(getattr(dst, name), getattr(src, name), dest_offset=offset * w, src_offset=begin * w, count=count * w,
+                stream=stream)
     return moved
 
 
