@@ -10,6 +10,10 @@ One integrator (symplectic Euler), two laws (hooke, hertz). Per law and steps-pe
   - energy error of an elastic box (e = 1, no friction, no gravity, 6 walls, a few hundred
     particles, random velocities) over 30 contact times: max |E - E0| / E0 and the final drift,
     E = kinetic + elastic energy of every overlap (the law's own potential).
+  - oblique impacts (Chung & Ooi 2011 test 4: alumina sphere, 3.9 m/s, e = 0.98, mu = 0.092, on a
+    rigid wall, hertz) at 17 angles, for each tangential law (viscous, history): the largest
+    error of the rebound tangential velocity and spin against the analytic gross-sliding limits
+    over the angles above the transition (tan theta > 3.5 mu (1 + e)).
 Cost = wall seconds per simulated second of the box run at that dt (its own measurement).
 The default dt (dt_fraction = 0.1 of the engine's critical step) is added to each sweep and
 marked; the recommended dt_fraction is the largest whose errors (and those of every smaller dt
@@ -162,6 +166,41 @@ def box_run(law, dt, t_c, device, dims, contacts):
             "particle_steps_per_s": n * (steps - 1) / wall}
 
 
+OBLIQUE = {"radius": 2.5e-3, "speed": 3.9, "mu": 0.092, "e": 0.98, "E": 3.8e11, "nu": 0.23, "rho": 4000.0}
+
+
+def oblique_error(tangential: str, steps_per_contact: float, device) -> dict:
+    """Chung & Ooi test 4 at dt = t_c / S: worst sliding-regime error of v_t'/v_t and omega R / v_t."""
+    o = OBLIQUE
+    r, v, mu, e = o["radius"], o["speed"], o["mu"], o["e"]
+    m = o["rho"] * 4 / 3 * math.pi * r**3
+    e_star = M.effective_modulus(o["E"], o["nu"], wall=True)
+    delta = (15 * m * v * v / (16 * e_star * math.sqrt(r))) ** 0.4
+    dt = HERTZ_TC * delta / v / steps_per_contact
+    angles = np.radians(np.linspace(5, 85, 17))
+    scene = dw.Scene.from_dict({
+        "simulation": {"dt": dt, "force_dt": True, "max_overlap": 1.0},
+        "domain": {"lower": [-0.01, -0.01, 0], "upper": [0.35, 0.01, 0.02], "walls": ["z-"]},
+        "material": {"model": "hertz", "density": o["rho"], "youngs_modulus": o["E"], "poisson_ratio": o["nu"],
+                     "restitution": e, "friction": mu, "tangential": tangential},
+        "particles": [{"kind": "list", "radius": r, "positions": [[0.02 * k, 0.0, r * 1.0005] for k in range(17)],
+                       "velocities": [[v * math.sin(a), 0.0, -v * math.cos(a)] for a in angles]}],
+    })
+    sim = dw.Simulation(scene, devices=[device])
+    for _ in range(int(20 * steps_per_contact) + 20):
+        sim.step(1)
+        s = sim.gather()
+        if (s["position"][:, 2] > r * 1.001).all() and (s["velocity"][:, 2] > 0).all():
+            break
+    v_t0 = v * np.sin(angles)
+    sliding = np.tan(angles) > 3.5 * mu * (1 + e)
+    limit = mu * (1 + e) / np.tan(angles[sliding])
+    vt_err = np.abs(s["velocity"][sliding, 0] / v_t0[sliding] - (1 - limit))
+    spin_err = np.abs(s["angular_velocity"][sliding, 1] * r / v_t0[sliding] - 2.5 * limit)
+    return {"tangential": tangential, "steps_per_contact": steps_per_contact, "dt": dt,
+            "oblique_vt_error": float(vt_err.max()), "oblique_spin_error": float(spin_err.max())}
+
+
 def main():
     ap = C.parser(__doc__.splitlines()[0])
     ap.add_argument("--tolerance", type=float, default=0.01, help="error bound of the recommended dt")
@@ -221,6 +260,11 @@ def main():
                 rec.setdefault(stat, {})[law] = {
                     "steps_per_contact": best["steps_per_contact"], "dt_fraction": best["dt_fraction"],
                     "box_dt_fraction": best["box_dt_fraction"], "error": max(best[k] for k in keys)}
+    res.doc["oblique"] = [oblique_error(t, spc, args.device) for t in ("viscous", "history")
+                          for spc in ([5, 20] if args.quick else [5, 10, 20, 50, 100])]
+    for o in res.doc["oblique"]:
+        print(f"oblique {o['tangential']} S={o['steps_per_contact']:g}: v_t err {o['oblique_vt_error']:.2e}, "
+              f"spin err {o['oblique_spin_error']:.2e}", flush=True)
     res.doc["recommended"] = rec
     res.doc["recommended_dt_fraction"] = {
         stat: min((min(v["dt_fraction"], v["box_dt_fraction"]) for v in laws.values()), default=None)
@@ -274,6 +318,22 @@ def plot(res, rows):
         fig.tight_layout()
         fig.savefig(res.png(["_restitution", "_contact_time", "_energy"][i]))
         plt.close(fig)
+    fig, a = plt.subplots(figsize=(6.5, 4.8))
+    for law, c in (("viscous", "C2"), ("history", "C3")):
+        rs = [o for o in res.doc["oblique"] if o["tangential"] == law]
+        x = [o["steps_per_contact"] for o in rs]
+        a.plot(x, [max(o["oblique_vt_error"], 1e-9) for o in rs], "o-", color=c, label=f"{law}: rebound v_t")
+        a.plot(x, [max(o["oblique_spin_error"], 1e-9) for o in rs], "x:", color=c, label=f"{law}: rebound spin")
+    a.set_xscale("log")
+    a.set_yscale("log")
+    a.set_xlabel("steps per (normal) contact")
+    a.set_ylabel("max error against the sliding limits")
+    a.set_title(f"oblique impacts (Chung & Ooi test 4), hertz\n{res.doc['machine']['device_name']}", fontsize=9)
+    a.grid(True, which="both", alpha=0.3)
+    a.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(res.png("_oblique"))
+    plt.close(fig)
 
 
 if __name__ == "__main__":
