@@ -46,6 +46,9 @@ class Device:
         self.bounds = wp.array(np.array([0, n, n, 0, 0], np.int32), device=self.device)
         self.queries = wp.zeros(5, dtype=wp.int64, device=self.device)
         self.monitor = wp.zeros(MONITOR_SIZE, dtype=wp.float32, device=self.device)
+        if self.stream is not None:  # page-locked mirrors: the per-step read-back is two async copies and one sync
+            self.pinned_bounds = wp.zeros(5, dtype=wp.int32, device="cpu", pinned=True)
+            self.pinned_monitor = wp.zeros(MONITOR_SIZE, dtype=wp.float32, device="cpu", pinned=True)
         self.migrated = wp.zeros(1, dtype=wp.int32, device=self.device)
         walls = model.wall_arrays()
         self.walls = [wp.array(walls[c], dtype=wp.vec3, device=self.device) for c in ("point", "normal", "lo", "hi")]
@@ -155,10 +158,15 @@ class Device:
             self.integrate()
 
     def read_back(self) -> np.ndarray:
-        """Bounds to the host (a sync); returns the monitor values of this step."""
-        with self.scoped():
+        """Bounds to the host (one sync); returns the monitor values of this step."""
+        if self.stream is None:  # CPU arrays are host memory already
             self.host_bounds = self.bounds.numpy().astype(np.int64)
-            return self.monitor.numpy()
+            return self.monitor.numpy().copy()
+        wp.copy(self.pinned_bounds, self.bounds, stream=self.stream)
+        wp.copy(self.pinned_monitor, self.monitor, stream=self.stream)
+        wp.synchronize_stream(self.stream)
+        self.host_bounds = self.pinned_bounds.numpy().astype(np.int64)
+        return self.pinned_monitor.numpy().copy()
 
     def reset_monitor(self):
         """Start a new monitoring interval (a non-finite count has already stopped the run)."""

@@ -208,7 +208,8 @@ class Simulation:
             """Compute, then pick this device's sends: a device whose own particles moved a
             voxel this step falls back to prefix selection (the guard is local: its sends hold
             only its own particles)."""
-            d.compute()
+            if self._pool is not None:
+                d.compute()
             values = d.read_back()
             if rebalance:
                 return values, None
@@ -217,6 +218,9 @@ class Simulation:
                 method = "prefix"
             return values, d.select(method, d.index > 0, d.index < k - 1)
 
+        if self._pool is None:  # GPUs: enqueue every device's work before the first sync
+            for d in self.devices:
+                d.compute()
         results = self._map(local)
         courant = self._judge([values for values, _ in results])
         if courant >= 1.0 and self.courant_guard and self.selection == "grid":
