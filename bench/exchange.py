@@ -13,7 +13,6 @@ of the step.
 
 from __future__ import annotations
 
-import numpy as np
 import warp as wp
 
 import common as C

@@ -73,7 +73,6 @@ def _quiet_warp():
     import warp as wp
 
     wp.config.log_level = wp.LOG_ERROR  # no init banner or module-load lines in the run's output
-    wp.config.quiet = True
 
 
 def main(argv: list[str] | None = None) -> int:

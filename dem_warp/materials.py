@@ -24,11 +24,6 @@ def damping_ratio(restitution: float) -> float:
     return -ln_e / math.sqrt(math.pi**2 + ln_e**2)
 
 
-def hertz_damping_beta(restitution: float) -> float:
-    """beta = ln e / sqrt(ln^2 e + pi^2) of the Tsuji / LIGGGHTS Hertz dashpot (<= 0)."""
-    return -damping_ratio(restitution)
-
-
 def effective_modulus(youngs_modulus: float, poisson_ratio: float, wall: bool = False) -> float:
     """E* of two identical spheres (1/E* = 2 (1 - nu^2) / E), or a sphere on a rigid wall."""
     factor = 1.0 if wall else 2.0

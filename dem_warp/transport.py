@@ -76,8 +76,6 @@ class LocalTransport:
 class MpiTransport:
     """Slabs spread over MPI ranks in contiguous blocks: rank r holds slabs [first[r], first[r+1])."""
 
-    TAG_COUNT, TAG_DATA = 11, 12
-
     def __init__(self, comm, local_slabs: int, timeout: float = 60.0):
         self.comm = comm
         self.rank, self.size = comm.Get_rank(), comm.Get_size()

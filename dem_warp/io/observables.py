@@ -12,10 +12,6 @@ import math
 
 import numpy as np
 
-#: Frame observables written to /observables, in this order; "owned" is added by the writer.
-NAMES = ("kinetic_energy", "contact_count", "max_overlap", "max_overlap_ratio")
-
-
 def kinetic_energy(frame: dict, density: float) -> float:
     """Translational + rotational kinetic energy [J] of a gathered frame (float64 sums)."""
     r = frame["radius"].astype(np.float64)
