@@ -36,8 +36,6 @@ frictionless models, no wall loop without walls, no slots without history.
 from __future__ import annotations
 
 import functools
-from typing import Any
-
 import warp as wp
 
 from .grid import cell_key, cell_of, gallop, lower_bound
@@ -123,8 +121,7 @@ def hertz_tangential(delta: float, r_eff: float, m_eff: float, k: float, ratio: 
 
 @wp.func
 def history_contact(
-    own: Any,
-    hist_xi: wp.array[wp.vec3],
+    xi_old: wp.vec3,
     hist_id_next: wp.array[wp.int32],
     hist_xi_next: wp.array[wp.vec3],
     base: int,
@@ -138,13 +135,8 @@ def history_contact(
     mu: float,
     dt: float,
 ):
-    """F_t of one contact: finds the partner's slot among `own` (the particle's slot ids, held in
-    registers; none: a new contact), advances the spring and stores it in slot `used` of the
-    next step's slots (if there is room)."""
-    xi_old = wp.vec3()
-    for k in range(slots):
-        if own[k] == partner:
-            xi_old = hist_xi[base + k]
+    """F_t of one contact whose spring was xi_old (zero for a new contact): advances the spring
+    and stores it in slot `used` of the next step's slots (if there is room)."""
     ft, xi_new = history_friction(xi_old, vrel, n, fn, kg[0], kg[1], mu, dt)
     if used < slots:
         hist_id_next[base + used] = partner
@@ -288,8 +280,13 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                             ft = coulomb_friction(vrel, n, fk[0], fk[1], m_eff, mu, zeta_t)
                                         if wp.static(history):
                                             kg = tangential_law(delta, r_eff, m_eff, stiffness, kt_ratio, shear_pair, zeta)
-                                            ft = history_contact(own, hist_xi, hist_id_next, hist_xi_next, base, slots,
-                                                                 used, pid[j], vrel, n, fk[0], kg, mu, dt)
+                                            partner = pid[j]
+                                            xi_old = wp.vec3()
+                                            for k in range(slots):  # a constant bound: unrolled, own in registers
+                                                if own[k] == partner:
+                                                    xi_old = hist_xi[base + k]
+                                            ft = history_contact(xi_old, hist_id_next, hist_xi_next, base, slots,
+                                                                 used, partner, vrel, n, fk[0], kg, mu, dt)
                                             used += 1
                                         fi = fi + ft
                                         ti = ti + wp.cross(n * (-ri), ft)
@@ -317,7 +314,11 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                 ft = coulomb_friction(vrel, nw, fk[0], fk[1], mi, mu, zeta_t)
                             if wp.static(history):
                                 kg = tangential_law(delta, ri, mi, stiffness, kt_ratio, shear_wall, zeta)
-                                ft = history_contact(own, hist_xi, hist_id_next, hist_xi_next, base, slots,
+                                xi_old = wp.vec3()
+                                for k in range(slots):
+                                    if own[k] == -2 - w:
+                                        xi_old = hist_xi[base + k]
+                                ft = history_contact(xi_old, hist_id_next, hist_xi_next, base, slots,
                                                      used, -2 - w, vrel, nw, fk[0], kg, mu, dt)
                                 used += 1
                             fi = fi + ft
