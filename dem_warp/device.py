@@ -22,7 +22,7 @@ from . import grid as grid_mod
 from .contact import contact_kernel
 from .exchange import PrefixSelector
 from .integrate import MONITOR_SIZE, integrate_kernel
-from .state import State, gather
+from .state import State, move
 
 OWNED_START, OWNED_END, LIVE, LEFT_SEND_END, RIGHT_SEND_START = range(5)
 
@@ -110,7 +110,7 @@ class Device:
             outputs=[self.keys, self.order, self.migrated],
         )
         wp.utils.radix_sort_pairs(self.keys, self.order, n, end_bit=g.key_bits + 1)
-        gather(self.state, self.spare, self.order, n)
+        move(self.state, self.spare, n, "gather", index=self.order)
         self.state, self.spare = self.spare, self.state
         wp.launch(grid_mod.search_keys, dim=5, inputs=[self.keys, n, self.queries], outputs=[self.bounds])
         if g.dense:

@@ -17,12 +17,11 @@ A send is (state, begin, count): the receiver copies it with transport.copy_run.
 
 from __future__ import annotations
 
-import functools
 
 import warp as wp
 
 from .grid import cell_of
-from .state import State
+from .state import State, move
 
 SELECTIONS = ("grid", "prefix")
 
@@ -51,57 +50,6 @@ def flag_outgoing(
             right = 1
     to_left[i] = left
     to_right[i] = right
-
-
-@functools.cache
-def scatter_kernel(rotation: bool):
-    @wp.kernel(enable_backward=False, module="unique")
-    def scatter_flagged(
-        flags: wp.array[wp.int32],
-        slots: wp.array[wp.int32],
-        x: wp.array[wp.vec3],
-        v: wp.array[wp.vec3],
-        pid: wp.array[wp.int32],
-        radius: wp.array[wp.float32],
-        omega: wp.array[wp.vec3],
-        x_out: wp.array[wp.vec3],
-        v_out: wp.array[wp.vec3],
-        pid_out: wp.array[wp.int32],
-        radius_out: wp.array[wp.float32],
-        omega_out: wp.array[wp.vec3],
-    ):
-        i = wp.tid()
-        if flags[i] == 0:
-            return
-        s = slots[i] - 1  # inclusive scan
-        x_out[s] = x[i]
-        v_out[s] = v[i]
-        pid_out[s] = pid[i]
-        radius_out[s] = radius[i]
-        if wp.static(rotation):
-            omega_out[s] = omega[i]
-
-    return scatter_flagged
-
-
-@wp.kernel(enable_backward=False)
-def scatter_slots(
-    flags: wp.array[wp.int32],
-    slots: wp.array[wp.int32],
-    width: int,
-    hist_id: wp.array[wp.int32],
-    hist_xi: wp.array[wp.vec3],
-    hist_id_out: wp.array[wp.int32],
-    hist_xi_out: wp.array[wp.vec3],
-):
-    """The contact slots of flagged entries follow them into the send buffer."""
-    k = wp.tid()
-    i = k / width
-    if flags[i] == 0:
-        return
-    dst = (slots[i] - 1) * width + k % width
-    hist_id_out[dst] = hist_id[k]
-    hist_xi_out[dst] = hist_xi[k]
 
 
 class PrefixSelector:
@@ -143,17 +91,7 @@ class PrefixSelector:
         for side, flags, slots in (("left", fl, sl), ("right", fr, sr)):
             wp.utils.array_scan(flags[:n], slots[:n], inclusive=True)
             out = self.buffers[side + "_state"]
-            wp.launch(
-                scatter_kernel(self.rotation),
-                dim=n,
-                inputs=[flags, slots, state.x, state.v, state.id, state.radius, state.omega],
-                outputs=[out.x, out.v, out.id, out.radius, out.omega],
-                device=self.device,
-            )
-            if self.slots:
-                wp.launch(scatter_slots, dim=n * self.slots,
-                          inputs=[flags, slots, self.slots, state.hist_id, state.hist_xi],
-                          outputs=[out.hist_id, out.hist_xi], device=self.device)
+            move(state, out, n, "scatter", index=slots, flags=flags)
             count = int(slots[n - 1 : n].numpy()[0]) if n else 0
             sends[side] = (out, 0, count)
         return sends

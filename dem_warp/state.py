@@ -85,57 +85,15 @@ class State:
 
 
 @functools.cache
-def gather_kernel(rotation: bool):
-    """dst[i] = src[order[i]] for every carried field: applies the grid's sort permutation."""
+def move_kernel(rotation: bool, mode: str):
+    """dst[d] = src[s] for every carried field but the slots; the pair (s, d) by mode:
+    "gather" s = index[i], d = i (the grid's sort permutation); "scatter" flagged i only,
+    s = i, d = index[i] - 1 (an inclusive scan of the flags); "copy" s = begin + i, d = offset + i."""
 
     @wp.kernel(enable_backward=False, module="unique")
-    def gather_particles(
-        order: wp.array[wp.int32],
-        x: wp.array[wp.vec3],
-        v: wp.array[wp.vec3],
-        pid: wp.array[wp.int32],
-        radius: wp.array[wp.float32],
-        omega: wp.array[wp.vec3],
-        x_out: wp.array[wp.vec3],
-        v_out: wp.array[wp.vec3],
-        pid_out: wp.array[wp.int32],
-        radius_out: wp.array[wp.float32],
-        omega_out: wp.array[wp.vec3],
-    ):
-        i = wp.tid()
-        s = order[i]
-        x_out[i] = x[s]
-        v_out[i] = v[s]
-        pid_out[i] = pid[s]
-        radius_out[i] = radius[s]
-        if wp.static(rotation):
-            omega_out[i] = omega[s]
-
-    return gather_particles
-
-
-@wp.kernel(enable_backward=False)
-def gather_slots(
-    order: wp.array[wp.int32],
-    slots: int,
-    hist_id: wp.array[wp.int32],
-    hist_xi: wp.array[wp.vec3],
-    hist_id_out: wp.array[wp.int32],
-    hist_xi_out: wp.array[wp.vec3],
-):
-    """The contact slots of entry order[i] become entry i's (one thread per slot)."""
-    k = wp.tid()
-    src = order[k / slots] * slots + k % slots
-    hist_id_out[k] = hist_id[src]
-    hist_xi_out[k] = hist_xi[src]
-
-
-@functools.cache
-def copy_kernel(rotation: bool):
-    """dst[offset + i] = src[begin + i] for every carried field: a run in one launch."""
-
-    @wp.kernel(enable_backward=False, module="unique")
-    def copy_particles(
+    def move_particles(
+        index: wp.array[wp.int32],
+        flags: wp.array[wp.int32],
         begin: int,
         offset: int,
         x: wp.array[wp.vec3],
@@ -152,6 +110,12 @@ def copy_kernel(rotation: bool):
         i = wp.tid()
         s = begin + i
         d = offset + i
+        if wp.static(mode == "gather"):
+            s = index[i]
+        if wp.static(mode == "scatter"):
+            if flags[i] == 0:
+                return
+            d = index[i] - 1
         x_out[d] = x[s]
         v_out[d] = v[s]
         pid_out[d] = pid[s]
@@ -159,41 +123,46 @@ def copy_kernel(rotation: bool):
         if wp.static(rotation):
             omega_out[d] = omega[s]
 
-    return copy_particles
+    return move_particles
 
 
-@wp.kernel(enable_backward=False)
-def copy_slots(
-    begin: int,
-    offset: int,
-    hist_id: wp.array[wp.int32],
-    hist_xi: wp.array[wp.vec3],
-    hist_id_out: wp.array[wp.int32],
-    hist_xi_out: wp.array[wp.vec3],
-):
-    k = wp.tid()
-    hist_id_out[offset + k] = hist_id[begin + k]
-    hist_xi_out[offset + k] = hist_xi[begin + k]
+@functools.cache
+def move_slots_kernel(mode: str):
+    """The contact slots follow their particles, one thread per slot, (s, d) as move_kernel."""
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def move_slots(
+        index: wp.array[wp.int32],
+        flags: wp.array[wp.int32],
+        begin: int,
+        offset: int,
+        width: int,
+        hist_id: wp.array[wp.int32],
+        hist_xi: wp.array[wp.vec3],
+        hist_id_out: wp.array[wp.int32],
+        hist_xi_out: wp.array[wp.vec3],
+    ):
+        k = wp.tid()
+        i = k / width
+        s = begin + i
+        d = offset + i
+        if wp.static(mode == "gather"):
+            s = index[i]
+        if wp.static(mode == "scatter"):
+            if flags[i] == 0:
+                return
+            d = index[i] - 1
+        hist_id_out[d * width + k % width] = hist_id[s * width + k % width]
+        hist_xi_out[d * width + k % width] = hist_xi[s * width + k % width]
+
+    return move_slots
 
 
-def copy_within_device(src: State, begin: int, count: int, dst: State, offset: int):
-    """A run between two States of one device, in one or two launches (not one per field)."""
-    wp.launch(copy_kernel(src.rotation), dim=count, inputs=[begin, offset, src.x, src.v, src.id, src.radius, src.omega],
+def move(src: State, dst: State, count: int, mode: str, index=None, flags=None, begin: int = 0, offset: int = 0):
+    """Move `count` particles (all carried fields) from src to dst on their device; see move_kernel."""
+    args = [index, flags, begin, offset]
+    wp.launch(move_kernel(src.rotation, mode), dim=count, inputs=args + [src.x, src.v, src.id, src.radius, src.omega],
               outputs=[dst.x, dst.v, dst.id, dst.radius, dst.omega], device=dst.device)
     if src.slots:
-        w = src.slots
-        wp.launch(copy_slots, dim=count * w, inputs=[begin * w, offset * w, src.hist_id, src.hist_xi],
+        wp.launch(move_slots_kernel(mode), dim=count * src.slots, inputs=args + [src.slots, src.hist_id, src.hist_xi],
                   outputs=[dst.hist_id, dst.hist_xi], device=dst.device)
-
-
-def gather(src: State, dst: State, order, count: int):
-    wp.launch(
-        gather_kernel(src.rotation),
-        dim=count,
-        inputs=[order, src.x, src.v, src.id, src.radius, src.omega],
-        outputs=[dst.x, dst.v, dst.id, dst.radius, dst.omega],
-        device=src.device,
-    )
-    if src.slots:
-        wp.launch(gather_slots, dim=count * src.slots, inputs=[order, src.slots, src.hist_id, src.hist_xi],
-                  outputs=[dst.hist_id, dst.hist_xi], device=src.device)

@@ -19,7 +19,7 @@ import time
 import numpy as np
 import warp as wp
 
-from .state import State, copy_within_device
+from .state import State, move
 
 
 def copy_run(src, begin: int, count: int, dst, offset: int, stream=None) -> int:
@@ -31,7 +31,7 @@ def copy_run(src, begin: int, count: int, dst, offset: int, stream=None) -> int:
         return 0
     moved = sum(count * src.width(n) * wp.types.type_size_in_bytes(getattr(src, n).dtype) for n in dst.carried)
     if src.device == dst.device:
-        copy_within_device(src, begin, count, dst, offset)
+        move(src, dst, count, "copy", begin=begin, offset=offset)
         return moved
     for name in dst.carried:
         w = src.width(name)
