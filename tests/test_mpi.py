@@ -55,3 +55,19 @@ def test_a_failing_rank_stops_every_rank(how):
     assert time.monotonic() - t0 < 60
     if how == "raise":
         assert "error on rank 1: RuntimeError: injected failure" in done.stderr
+
+
+def test_checkpoint_restart_across_ranks_is_bitwise(tmp_path, one_device):
+    run = tmp_path / "restart"
+    base = [MPIRUN, "-n", "2", str(BIN / "dem-warp"), "run"]
+    first = subprocess.run(base + [str(ROOT / "scenes" / "dam_break.toml"), "--steps", "150", "--devices", "1",
+                                   "--out", str(run), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr
+    second = subprocess.run(base + ["--restart", str(run / "checkpoint.h5"), "--steps", STEPS, "--quiet"],
+                            capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0, second.stderr
+    with h5py.File(run / "traj.h5") as f:
+        a = f["particles/all"]
+        assert list(a["position"]["step"][:]) == [0, 150, 300]  # appended to the same trajectory
+        for key, value in one_device.items():
+            assert np.array_equal(a[key]["value"][-1], value), key
