@@ -127,11 +127,14 @@ def test_existing_run_folder_is_kept_unless_overwrite(shipped_runs, capsys):
 # --------------------------------------------------------------------------- restart
 
 
-def test_restart_is_bitwise(tmp_path):
+@pytest.mark.parametrize("tangential", ["viscous", "history"])
+def test_restart_is_bitwise(tmp_path, tangential):
     """dam_break on 2 devices, rebalancing every 30 steps: 200 steps straight vs 100 + restart
-    (into a new folder, and appending to the first folder). Exact equality, no tolerance."""
+    (into a new folder, and appending to the first folder). Exact equality, no tolerance. With
+    tangential history the checkpoint must carry every particle's contact slots."""
     scene = SCENES / "dam_break.toml"
-    common = ["--set", "simulation.output_every=50", "--set", "devices.rebalance_every=30", "--quiet"]
+    common = ["--set", "simulation.output_every=50", "--set", "devices.rebalance_every=30",
+              "--set", f'material.tangential="{tangential}"', "--quiet"]
     r = dem("run", scene, "--steps", 200, "--out", tmp_path / "full", *common, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     r = dem("run", scene, "--steps", 100, "--out", tmp_path / "half", *common, cwd=tmp_path)
