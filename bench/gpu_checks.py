@@ -4,6 +4,7 @@ one partition (both selections, rebalancing, tangential history), as the CPU tes
 import json
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import warp as wp
@@ -11,7 +12,7 @@ import warp as wp
 import common as C
 import dem_warp as dw
 
-sys.path.insert(0, "../tests")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from conftest import dam_break  # noqa: E402
 
 

@@ -1,0 +1,29 @@
+"""The benchmark scripts keep working: each runs its --quick case on the CPU and writes a JSON
+whose rows hold the ratio against its in-run baseline. (Speeds are not asserted here: timing
+belongs to the benchmarks, not to tests.)"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parent.parent / "bench"
+
+
+@pytest.mark.parametrize("script,check", [
+    ("throughput", lambda d: all(r["ratio_vs_example"] > 0 for r in d["rows"] if r["method"] != "warp_example")),
+    ("exchange", lambda d: {r["selection"] for r in d["rows"]} == {"grid", "prefix"}),
+    ("scaling", lambda d: d["rows"][0]["speedup"] == 1.0),
+    ("accuracy", lambda d: min(r["restitution_error_mean"] for r in d["rows"]) < 0.01 and d["oblique"]),
+    ("stability", lambda d: not {r.get("outcome") for r in d["rows"]} & {"blown up", "undetected"}),
+    ("gpu_checks", lambda d: all(r["bitwise_equal"] for r in d["rows"])),
+])
+def test_benchmark_runs_quick(tmp_path, script, check):
+    done = subprocess.run([sys.executable, str(BENCH / f"{script}.py"), "--quick", "--device", "cpu", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-2000:]
+    (path,) = tmp_path.glob(f"{script}_*.json")
+    doc = json.loads(path.read_text())
+    assert doc["machine"]["warp_version"] and doc["rows"] and check(doc)
