@@ -17,7 +17,7 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
     ("exchange", lambda d: {r["selection"] for r in d["rows"]} == {"grid", "prefix"}),
     ("scaling", lambda d: d["rows"][0]["speedup"] == 1.0),
     ("accuracy", lambda d: min(r["restitution_error_mean"] for r in d["rows"]) < 0.01 and d["oblique"]),
-    ("stability", lambda d: not {r.get("outcome") for r in d["rows"]} & {"blown up", "undetected"}),
+    ("stability", lambda d: not {r.get("outcome") for r in d["rows"]} & {"blown_up", "undetected"}),
     ("gpu_checks", lambda d: all(r["bitwise_equal"] for r in d["rows"])),
 ])
 def test_benchmark_runs_quick(tmp_path, script, check):
