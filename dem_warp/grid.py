@@ -32,6 +32,7 @@ class GridSpec:
     dims: tuple  # voxels per axis covering the domain
     bits: tuple  # key bits per axis
     id_bits: int
+    n_particles: int
 
     @staticmethod
     def build(lower, upper, voxel: float, n_particles: int) -> "GridSpec":
@@ -44,13 +45,13 @@ class GridSpec:
                 f"the (cell, id) sort key needs {sum(bits) + id_bits} bits, at most 62 are available; "
                 "shrink the domain or enlarge the particles"
             )
-        return GridSpec(tuple(float(v) for v in lower), float(voxel), dims, bits, id_bits)
+        return GridSpec(tuple(float(v) for v in lower), float(voxel), dims, bits, id_bits, n_particles)
 
     @property
     def dense(self) -> bool:
         """Whether a cell-start table pays: the domain holds at most DENSE_CELLS cells per
         particle, so the table stays O(particles). Sparse domains use binary search only."""
-        return self.dims[0] * self.dims[1] * self.dims[2] <= DENSE_CELLS * (1 << self.id_bits)
+        return self.dims[0] * self.dims[1] * self.dims[2] <= DENSE_CELLS * self.n_particles
 
     def window_cells(self, window: tuple) -> int:
         """Cells of the columns [window[0], window[1]]: the size of a device's cell-start table."""

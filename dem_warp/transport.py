@@ -60,9 +60,6 @@ class LocalTransport:
                     wp.set_peer_access_enabled(db, da, True)
                 self.peer_pairs[(str(da), str(db))] = ok
 
-    def owner(self, slab: int) -> int:
-        return 0
-
     def exchange(self, outgoing: dict, expected: list, devices: dict) -> dict:
         return {pair: outgoing[pair] for pair in expected}
 
@@ -86,10 +83,6 @@ class MpiTransport:
     @property
     def n_slabs(self) -> int:
         return int(self.first[-1])
-
-    @property
-    def local_slabs(self) -> range:
-        return range(self.first[self.rank], self.first[self.rank + 1])
 
     def owner(self, slab: int) -> int:
         return int(np.searchsorted(self.first, slab, side="right") - 1)

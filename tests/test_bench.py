@@ -15,7 +15,8 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
 @pytest.mark.parametrize("script,check", [
     ("throughput", lambda d: all(r["ratio_vs_example"] > 0 for r in d["rows"] if r["method"] != "warp_example")),
     ("exchange", lambda d: {r["selection"] for r in d["rows"]} == {"grid", "prefix"}),
-    ("scaling", lambda d: d["rows"][0]["speedup"] == 1.0),
+    # every particle owned exactly once, and slabs beyond the first hold ghosts
+    ("scaling", lambda d: all(sum(r["owned"]) == r["N"] and (r["K"] == 1) == (r["ghosts"] == 0) for r in d["rows"])),
     ("accuracy", lambda d: min(r["restitution_error_mean"] for r in d["rows"]) < 0.01 and d["oblique"]),
     ("stability", lambda d: not {r.get("outcome") for r in d["rows"]} & {"blown_up", "undetected"}),
     ("gpu_checks", lambda d: all(r["bitwise_equal"] for r in d["rows"])),
