@@ -42,7 +42,8 @@ __all__ = [
 INTEGRATORS = ("symplectic_euler",)
 WALLS = ("x-", "x+", "y-", "y+", "z-", "z+")
 BLOCK_KINDS = ("lattice", "random", "list")
-DEVICE_KINDS = ("cpu", "cuda")
+DEVICE_KINDS = ("auto", "cpu", "cuda")
+TANGENTIAL_LAWS = ("viscous", "history")
 SELECTIONS = ("grid", "prefix")
 SPLIT_AXES = ("x",)
 
@@ -145,7 +146,7 @@ class ParticleBlock:
 @dataclass(frozen=True)
 class DeviceSpec:
     count: int = 1
-    kind: str = "cpu"
+    kind: str = "auto"  # "auto": CUDA when Warp finds a CUDA device, else the CPU
     selection: str = "grid"
     split_axis: str = "x"
     rebalance_every: int = 0
@@ -160,16 +161,205 @@ class OutputSpec:
     overwrite: bool = False  # replace an existing run folder instead of refusing
 
 
-_BLOCK_KEYS = {
-    "lattice": ("kind", "radius", "lower", "upper", "count", "spacing", "jitter", "velocity", "seed"),
-    "random": ("kind", "radius", "lower", "upper", "count", "velocity", "seed"),
-    "list": ("kind", "radius", "positions", "velocities"),
-}
 _SECTIONS = ("simulation", "domain", "material", "particles", "devices", "output")
 
 
-def _keys(cls) -> tuple[str, ...]:
-    return tuple(f.name for f in dataclasses.fields(cls))
+@dataclass(frozen=True)
+class Key:
+    """One scene key. The section readers validate it with these bounds and choices, and
+    `reference()` (docs/scene-reference.md, `dem-warp keys`) is written from the same entry, so
+    a key the validator accepts cannot go undocumented."""
+
+    name: str
+    type: str  # number | integer | vector | choice | boolean | string | other (see `allowed`)
+    meaning: str
+    example: str  # TOML text of a valid value
+    default: object = _MISSING  # _MISSING: required; None: absent unless given
+    unit: str = ""
+    bounds: Mapping = field(default_factory=dict)  # gt / ge / lt / le, as the readers take them
+    choices: tuple = ()
+    allowed: str = ""  # for type "other": what the reader accepts
+    default_text: str = ""  # what an absent key means, where that is not a plain value
+    kinds: tuple = ()  # [[particles]] only: the block kinds that use the key
+
+    def allowed_text(self) -> str:
+        if self.type == "other":
+            return self.allowed
+        if self.type in ("number", "integer"):
+            text = f"a{'n' if self.type == 'integer' else ''} {self.type}" + _bounds_text(**self.bounds)
+        else:
+            text = {"vector": "a list of 3 numbers", "choice": f"one of {', '.join(map(repr, self.choices))}",
+                    "boolean": "true or false", "string": "a string"}[self.type]
+        return f"{text} ({self.allowed})" if self.allowed else text
+
+    def default_shown(self) -> str:
+        if self.default_text:
+            return self.default_text
+        if self.default is _MISSING:
+            return "required"
+        return "absent" if self.default is None else _show(self.default)
+
+
+SCHEMA: dict[str, tuple[Key, ...]] = {
+    "simulation": (
+        Key("dt", "number", "Time step. Give dt or dt_fraction (dt wins when both are given).", "dt = 1.0e-5",
+            None, "s", {"gt": 0}, default_text="dt_fraction x the critical time step"),
+        Key("dt_fraction", "number", "Time step as a fraction of the critical time step of the stiffest contact "
+            "(hooke: the symplectic-Euler limit of two of the smallest spheres; hertz: the Rayleigh step of the "
+            "smallest sphere). Above 1 the validator refuses unless force_dt = true.", "dt_fraction = 0.1",
+            0.1, "", {"gt": 0}),
+        Key("steps", "integer", "Steps to run. Give steps or duration, not both.", "steps = 20000",
+            1000, "", {"ge": 0}, default_text="1000 when duration is absent"),
+        Key("duration", "number", "Simulated time to run: steps = ceil(duration / dt).", "duration = 0.5",
+            None, "s", {"gt": 0}),
+        Key("gravity", "vector", "Gravitational acceleration.", "gravity = [0.0, 0.0, -9.81]",
+            (0.0, 0.0, 0.0), "m/s^2"),
+        Key("output_every", "integer", "Steps between trajectory frames (frame 0 and the last step are always "
+            "written).", "output_every = 500", 100, "", {"ge": 1}),
+        Key("force_dt", "boolean", "Run with a dt above the critical time step (for stability studies).",
+            "force_dt = true", False),
+        Key("max_overlap", "number", "Stop the run when an overlap exceeds this fraction of the smaller radius "
+            "(contacts too soft or dt too large).", "max_overlap = 0.1", 0.25, "of a radius", {"gt": 0, "le": 1}),
+        Key("integrator", "choice", "Time integration: symplectic Euler (leapfrog), second order in position.",
+            'integrator = "symplectic_euler"', "symplectic_euler", choices=INTEGRATORS),
+    ),
+    "domain": (
+        Key("lower", "vector", "Lower corner of the simulation box; every sphere must lie inside the box.",
+            "lower = [0.0, 0.0, 0.0]", unit="m"),
+        Key("upper", "vector", "Upper corner of the box, > lower on every axis.", "upper = [0.4, 0.03, 0.2]",
+            unit="m"),
+        Key("walls", "other", "Box faces that are walls (same contact law as particle pairs, rigid); the other "
+            "faces are open.", 'walls = ["x-", "x+", "z-"]', (), allowed="a list of distinct names from "
+            + ", ".join(map(repr, WALLS))),
+        Key("planes", "other", "Extra wall planes, each a table of the keys in [domain.planes] below.",
+            "planes = [{point = [0.0, 0.0, 0.0], normal = [0.0, 0.0, 1.0]}]", (),
+            allowed="an array of tables (point, normal, lower, upper)"),
+    ),
+    "domain.planes": (
+        Key("point", "vector", "A point on the plane.", "point = [0.0, 0.0, 0.0]", unit="m"),
+        Key("normal", "vector", "Normal pointing to the side where particles are (normalised when read).",
+            "normal = [0.0, 0.0, 1.0]", allowed="non-zero"),
+        Key("lower", "vector", "With upper: the plane acts only where the contact point lies in this box "
+            "(its edges act as rims).", "lower = [0.0125, -1.0, -1.0]", None, "m", default_text="unbounded"),
+        Key("upper", "vector", "Upper corner of that box, >= lower on every axis.", "upper = [-0.0125, 1.0, 1.0]",
+            None, "m", default_text="unbounded"),
+    ),
+    "material": (
+        Key("model", "choice", "Normal contact law: hooke (linear spring-dashpot) or hertz (Hertz spring, "
+            "Tsuji dashpot).", 'model = "hertz"', choices=NORMAL_LAWS),
+        Key("density", "number", "Particle density.", "density = 2500.0", unit="kg/m^3", bounds={"gt": 0}),
+        Key("youngs_modulus", "number", "Young's modulus E (hertz: sets the spring; hooke without stiffness: "
+            "k is the Hertz secant stiffness at 1 % overlap).", "youngs_modulus = 1.0e7", None, "Pa",
+            {"gt": 0}, default_text="required for hertz, and for hooke without stiffness"),
+        Key("poisson_ratio", "number", "Poisson's ratio nu (E* = E / (2 (1 - nu^2)) between two spheres).",
+            "poisson_ratio = 0.25", 0.3, "", {"gt": -1, "lt": 0.5}),
+        Key("restitution", "number", "Coefficient of restitution e of a normal impact (sets the dashpot).",
+            "restitution = 0.5", 0.5, "", {"gt": 0, "le": 1}),
+        Key("friction", "number", "Coulomb friction coefficient mu (0: frictionless, no spin).", "friction = 0.4",
+            0.0, "", {"ge": 0}),
+        Key("friction_damping", "number", "Viscous tangential law: the tangential damping as a fraction of "
+            "critical damping (a larger value sticks harder before the Coulomb cap).", "friction_damping = 0.2",
+            0.2, "", {"gt": 0}),
+        Key("stiffness", "number", "hooke only: the normal spring constant k_n.", "stiffness = 5.0e3", None,
+            "N/m", {"gt": 0}, default_text="derived from youngs_modulus"),
+        Key("tangential", "choice", "Tangential law when friction > 0: viscous (history-free regularised "
+            "Coulomb) or history (a tangential spring per contact: sticks, holds piles).",
+            'tangential = "history"', "viscous", choices=("viscous", "history")),
+        Key("contact_slots", "integer", "history: contacts remembered per particle; a particle with more "
+            "contacts stops the run.", "contact_slots = 16", 12, "", {"ge": 1, "le": 64}),
+        Key("tangential_stiffness_ratio", "number", "history with hooke: k_t / k_n.",
+            "tangential_stiffness_ratio = 0.4", 2.0 / 7.0, "", {"gt": 0, "le": 1}, default_text="2/7 = 0.2857"),
+        Key("rolling_friction", "number", "Constant-torque rolling resistance mu_r (torque mu_r R* |F_n| "
+            "against the relative spin; needs friction > 0).", "rolling_friction = 0.05", 0.0, "", {"ge": 0}),
+    ),
+    "particles": (
+        Key("kind", "choice", "How the block places its spheres: lattice (a cubic lattice in a box), random "
+            "(non-overlapping random centres in a box) or list (given centres).", 'kind = "lattice"',
+            choices=BLOCK_KINDS, kinds=BLOCK_KINDS),
+        Key("radius", "other", "Sphere radius (list: one number, or one per position).", "radius = 0.003",
+            unit="m", allowed="a number > 0 (list: or a list of numbers > 0, one per position)", kinds=BLOCK_KINDS),
+        Key("lower", "vector", "Lower corner of the box the block fills.", "lower = [0.0, 0.0, 0.0]", unit="m",
+            kinds=("lattice", "random")),
+        Key("upper", "vector", "Upper corner of that box, > lower on every axis.", "upper = [0.08, 0.03, 0.17]",
+            unit="m", kinds=("lattice", "random")),
+        Key("count", "other", "Number of spheres (lattice: or sites along x, y, z; a single number fills the "
+            "smallest cube of sites, x fastest).", "count = [12, 4, 25]", allowed="an integer >= 1 (lattice: "
+            "or a list of 3 integers >= 1)", kinds=("lattice", "random")),
+        Key("spacing", "number", "Lattice pitch between centres, >= 2 radius (1 + jitter).", "spacing = 0.0066",
+            None, "m", {"gt": 0}, default_text="2 radius (1 + jitter)", kinds=("lattice",)),
+        Key("jitter", "number", "Random displacement of each lattice centre, up to jitter x radius per axis.",
+            "jitter = 0.05", 0.0, "of a radius", {"ge": 0, "lt": 0.5}, kinds=("lattice",)),
+        Key("velocity", "vector", "Initial velocity of every sphere of the block.", "velocity = [0.0, 0.0, -1.0]",
+            (0.0, 0.0, 0.0), "m/s", kinds=("lattice", "random")),
+        Key("seed", "integer", "Random seed of the jitter or the random placement.", "seed = 2", 0, "", {"ge": 0},
+            kinds=("lattice", "random")),
+        Key("positions", "other", "Sphere centres.", "positions = [[-0.01, 0.0, 0.0], [0.01, 0.0, 0.0]]",
+            unit="m", allowed="a list of [x, y, z], at least one, not overlapping", kinds=("list",)),
+        Key("velocities", "other", "Initial velocity of each sphere.",
+            "velocities = [[0.5, 0.0, 0.0], [-0.5, 0.0, 0.0]]", None, "m/s",
+            allowed="a list of [vx, vy, vz], one per position", default_text="at rest", kinds=("list",)),
+    ),
+    "devices": (
+        Key("count", "integer", "Slabs (simulated devices) along x; each needs >= 2 voxel columns.",
+            "count = 2", 1, "", {"ge": 1}),
+        Key("kind", "choice", "Where the slabs run: auto (CUDA when Warp finds a CUDA device, else the CPU), "
+            "cpu, or cuda (slabs on cuda:0..n-1 round robin).", 'kind = "cpu"', "auto", choices=DEVICE_KINDS),
+        Key("selection", "choice", "How a slab picks what its neighbours need: grid (the two voxel columns at "
+            "the split plane) or prefix (flag, prefix sum, compact).", 'selection = "prefix"', "grid",
+            choices=SELECTIONS),
+        Key("split_axis", "choice", "Axis of the slab decomposition.", 'split_axis = "x"', "x", choices=SPLIT_AXES),
+        Key("rebalance_every", "integer", "Steps between moves of the split planes that even out the owned "
+            "counts (0: never).", "rebalance_every = 500", 0, "", {"ge": 0}),
+        Key("strict_courant", "boolean", "Stop the run when a particle moves a voxel or more in a step "
+            "(false: the exchange falls back to prefix selection on such steps).", "strict_courant = true", False),
+        Key("courant_guard", "boolean", "On steps where a particle moves a voxel or more, send every particle "
+            "within reach of a neighbour (keeps no particle lost).", "courant_guard = false", True),
+    ),
+    "output": (
+        Key("dir", "string", "Run folder (relative to the working directory); --out wins.",
+            'dir = "runs/my_run"', None, default_text="runs/<scene file name>", allowed="a non-empty path"),
+        Key("checkpoint_every", "integer", "Frames between checkpoints (0: at the end only).",
+            "checkpoint_every = 10", 0, "", {"ge": 0}),
+        Key("overwrite", "boolean", "Replace an existing run in the run folder instead of refusing.",
+            "overwrite = true", False),
+    ),
+}
+
+_SECTION_TEXT = {
+    "simulation": "Time stepping and output cadence.",
+    "domain": "The box and its walls.",
+    "domain.planes": "Each entry of domain.planes (`planes = [{...}, ...]` inside [domain]).",
+    "material": "One material for every particle and wall.",
+    "particles": "One or more blocks (`[[particles]]`); each places spheres in one way (`kind`). Blocks must "
+                 "not overlap. The kinds column says which kinds use a key; any other key is refused.",
+    "devices": "How the domain is split and where the slabs run.",
+    "output": "The run folder (see README: what a run writes).",
+}
+
+
+def _keys_of(section: str, kind: str | None = None) -> tuple[str, ...]:
+    return tuple(k.name for k in SCHEMA[section] if kind is None or kind in k.kinds)
+
+
+def reference() -> str:
+    """docs/scene-reference.md: every section and key, from SCHEMA (what the validator uses)."""
+    out = ["# Scene file reference", "",
+           "Generated from `dem_warp.scene.SCHEMA` (the table the validator reads); `dem-warp keys` prints it.",
+           "A scene is a TOML file; [domain], [material] and at least one [[particles]] block are required.",
+           "Any value can be changed from the command line with `--set section.key=value` (TOML syntax, e.g.",
+           "`--set particles[0].count=[4,4,4]`); overrides are applied in order, then `--devices`, `--steps`",
+           "and `--selection`, and the result is validated once.", ""]
+    for section, keys in SCHEMA.items():
+        title = "[[particles]]" if section == "particles" else f"[{section}]"
+        out += [f"## {title}", "", _SECTION_TEXT[section], ""]
+        cols = ["key", "meaning", "unit", "default", "allowed", "example"] + (["kinds"] if section == "particles" else [])
+        out += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+        for k in keys:
+            row = [f"`{k.name}`", k.meaning, k.unit or "-", k.default_shown(), k.allowed_text(), f"`{k.example}`"]
+            row += [", ".join(k.kinds)] if section == "particles" else []
+            out.append("| " + " | ".join(x.replace("|", "\\|") for x in row) + " |")
+        out.append("")
+    return "\n".join(out)
 
 
 # --------------------------------------------------------------------------- the scene
@@ -195,7 +385,7 @@ class Scene:
 
     @classmethod
     def from_dict(cls, mapping: Mapping, source: str = "<dict>") -> Scene:
-        root = _Table(source, "", mapping, _SECTIONS, what="section")
+        root = _Table(source, "", mapping, None, what="section")
         for name in ("domain", "material", "particles"):
             if name not in root.data:
                 raise SceneError(source, name, _MISSING, f"missing; the [{name}] section is required")
@@ -424,13 +614,17 @@ def _choice(src, key, value, options) -> str:
 
 
 class _Table:
-    """One table of the input: rejects unknown keys (with a difflib suggestion) on entry, then
-    reads typed values, applying defaults for absent keys."""
+    """One table of the input and its schema section: rejects unknown keys (with a difflib
+    suggestion) on entry, then reads each key as its schema entry says, applying the default
+    for an absent key."""
 
-    def __init__(self, src, key, data, known, what="key"):
+    def __init__(self, src, key, data, section, kind=None, what="key"):
+        known = _SECTIONS if section is None else _keys_of(section, kind)
         if not isinstance(data, Mapping):
-            raise SceneError(src, key, data, "must be a table")
+            hint = f"[{section}]" if section in _SECTIONS else "{...}"
+            raise SceneError(src, key, data, f"must be a table ({hint} with keys {', '.join(known)})")
         self.src, self.key, self.data = src, key, data
+        self.schema = {} if section is None else {k.name: k for k in SCHEMA[section]}
         for name in data:
             if name not in known:
                 hint = difflib.get_close_matches(str(name), known, n=1)
@@ -440,63 +634,60 @@ class _Table:
     def path(self, name) -> str:
         return f"{self.key}.{name}" if self.key else str(name)
 
-    def _read(self, name, default, allowed, reader, *args, **kwargs):
-        if name in self.data:
-            return reader(self.src, self.path(name), self.data[name], *args, **kwargs)
-        if default is _MISSING:
-            raise SceneError(self.src, self.path(name), _MISSING, f"missing; required: {allowed}")
-        return default
-
-    def number(self, name, default=_MISSING, **bounds):
-        return self._read(name, default, "a number" + _bounds_text(**bounds), _number, **bounds)
-
-    def integer(self, name, default=_MISSING, **bounds):
-        return self._read(name, default, "an integer" + _bounds_text(**bounds), _integer, **bounds)
-
-    def vector(self, name, default=_MISSING):
-        return self._read(name, default, "a list of 3 numbers", _vector)
-
-    def choice(self, name, options, default=_MISSING):
-        return self._read(name, default, f"one of {', '.join(map(repr, options))}", _choice, options)
-
-    def boolean(self, name, default):
-        value = self.data.get(name, default)
-        if not isinstance(value, (bool, np.bool_)):
-            raise SceneError(self.src, self.path(name), value, "must be true or false")
-        return bool(value)
-
-    def string(self, name, default):
-        value = self.data.get(name, default)
-        if value is not None and not isinstance(value, str):
-            raise SceneError(self.src, self.path(name), value, "must be a string")
-        return value
+    def read(self, name, default=_MISSING):
+        """The value of `name` as its schema entry describes it; `default` replaces the entry's
+        default where it depends on other keys."""
+        k = self.schema[name]
+        default = k.default if default is _MISSING else default
+        if name not in self.data:
+            if default is _MISSING:
+                raise SceneError(self.src, self.path(name), _MISSING, f"missing; required: {k.allowed_text()}")
+            return default
+        value, key = self.data[name], self.path(name)
+        if k.type == "number":
+            return _number(self.src, key, value, **k.bounds)
+        if k.type == "integer":
+            return _integer(self.src, key, value, **k.bounds)
+        if k.type == "vector":
+            return _vector(self.src, key, value)
+        if k.type == "choice":
+            return _choice(self.src, key, value, k.choices)
+        if k.type == "boolean":
+            if not isinstance(value, (bool, np.bool_)):
+                raise SceneError(self.src, key, value, "must be true or false")
+            return bool(value)
+        if k.type == "string":
+            if not isinstance(value, str):
+                raise SceneError(self.src, key, value, "must be a string")
+            return value
+        raise TypeError(f"{key}: schema type {k.type!r} has no plain reader")
 
 
 # --------------------------------------------------------------------------- sections
 
 
 def _simulation(src, data) -> SimulationSpec:
-    t = _Table(src, "simulation", data, _keys(SimulationSpec))
+    t = _Table(src, "simulation", data, "simulation")
     if "steps" in data and "duration" in data:
         raise SceneError(src, "simulation.duration", data["duration"],
                          "give simulation.steps or simulation.duration, not both")
-    duration = t.number("duration", None, gt=0)
+    duration = t.read("duration")
     return SimulationSpec(
-        dt=t.number("dt", None, gt=0),
-        dt_fraction=t.number("dt_fraction", 0.1, gt=0),
-        steps=t.integer("steps", 1000 if duration is None else None, ge=0),
+        dt=t.read("dt"),
+        dt_fraction=t.read("dt_fraction"),
+        steps=t.read("steps", None if duration is not None else _MISSING),
         duration=duration,
-        gravity=t.vector("gravity", (0.0, 0.0, 0.0)),
-        output_every=t.integer("output_every", 100, ge=1),
-        force_dt=t.boolean("force_dt", False),
-        max_overlap=t.number("max_overlap", 0.25, gt=0, le=1),
-        integrator=t.choice("integrator", INTEGRATORS, "symplectic_euler"),
+        gravity=t.read("gravity"),
+        output_every=t.read("output_every"),
+        force_dt=t.read("force_dt"),
+        max_overlap=t.read("max_overlap"),
+        integrator=t.read("integrator"),
     )
 
 
 def _box(src, t: _Table):
     """lower/upper of a table, upper > lower on every axis."""
-    lower, upper = t.vector("lower"), t.vector("upper")
+    lower, upper = t.read("lower"), t.read("upper")
     if any(u <= l for l, u in zip(lower, upper)):
         raise SceneError(src, t.path("upper"), t.data["upper"],
                          f"must be > {t.path('lower')} = {_show(lower)} on every axis")
@@ -504,7 +695,7 @@ def _box(src, t: _Table):
 
 
 def _domain(src, data) -> DomainSpec:
-    t = _Table(src, "domain", data, _keys(DomainSpec))
+    t = _Table(src, "domain", data, "domain")
     lower, upper = _box(src, t)
     walls = tuple(_choice(src, f"domain.walls[{i}]", w, WALLS)
                   for i, w in enumerate(_array(src, "domain.walls", data.get("walls", ()))))
@@ -516,26 +707,23 @@ def _domain(src, data) -> DomainSpec:
 
 
 def _plane(src, key, data) -> Plane:
-    t = _Table(src, key, data, _keys(Plane))
-    point, normal = t.vector("point"), t.vector("normal")
+    t = _Table(src, key, data, "domain.planes")
+    point, normal = t.read("point"), t.read("normal")
     norm = math.sqrt(sum(n * n for n in normal))
     if norm == 0.0:
         raise SceneError(src, f"{key}.normal", data["normal"], "must be a non-zero vector")
     if abs(norm - 1.0) > 1e-12:  # already unit: keep it bit for bit, so round trips are exact
         normal = tuple(n / norm for n in normal)
-    lower, upper = t.vector("lower", None), t.vector("upper", None)
+    lower, upper = t.read("lower"), t.read("upper")
     if lower is not None and upper is not None and any(u < l for l, u in zip(lower, upper)):
         raise SceneError(src, f"{key}.upper", data["upper"], f"must be >= {key}.lower = {_show(lower)} on every axis")
     return Plane(point=point, normal=normal, lower=lower, upper=upper)
 
 
-TANGENTIAL_LAWS = ("viscous", "history")
-
-
 def _material(src, data) -> Material:
-    t = _Table(src, "material", data, _keys(Material))
-    model = t.choice("model", NORMAL_LAWS)
-    stiffness = t.number("stiffness", None, gt=0)
+    t = _Table(src, "material", data, "material")
+    model = t.read("model")
+    stiffness = t.read("stiffness")
     if model == "hertz" and stiffness is not None:
         raise SceneError(src, "material.stiffness", data["stiffness"],
                          "only allowed for model 'hooke' (hertz derives its stiffness from youngs_modulus)")
@@ -544,49 +732,49 @@ def _material(src, data) -> Material:
                          "missing; required (a number > 0) for hertz, and for hooke without material.stiffness")
     return Material(
         model=model,
-        density=t.number("density", gt=0),
-        youngs_modulus=t.number("youngs_modulus", None, gt=0),
-        poisson_ratio=t.number("poisson_ratio", 0.3, gt=-1, lt=0.5),
-        restitution=t.number("restitution", 0.5, gt=0, le=1),
-        friction=t.number("friction", 0.0, ge=0),
-        friction_damping=t.number("friction_damping", 0.2, gt=0),
+        density=t.read("density"),
+        youngs_modulus=t.read("youngs_modulus"),
+        poisson_ratio=t.read("poisson_ratio"),
+        restitution=t.read("restitution"),
+        friction=t.read("friction"),
+        friction_damping=t.read("friction_damping"),
         stiffness=stiffness,
-        tangential=t.choice("tangential", TANGENTIAL_LAWS, "viscous"),
-        contact_slots=t.integer("contact_slots", 12, ge=1, le=64),
-        tangential_stiffness_ratio=t.number("tangential_stiffness_ratio", 2.0 / 7.0, gt=0, le=1),
-        rolling_friction=t.number("rolling_friction", 0.0, ge=0),
+        tangential=t.read("tangential"),
+        contact_slots=t.read("contact_slots"),
+        tangential_stiffness_ratio=t.read("tangential_stiffness_ratio"),
+        rolling_friction=t.read("rolling_friction"),
     )
 
 
 def _block(src, key, data) -> ParticleBlock:
     if not isinstance(data, Mapping):
-        raise SceneError(src, key, data, "must be a table")
+        raise SceneError(src, key, data, "must be a table ([[particles]] with a kind and its keys)")
     if "kind" not in data:
         raise SceneError(src, f"{key}.kind", _MISSING, f"missing; required: one of {', '.join(map(repr, BLOCK_KINDS))}")
     kind = _choice(src, f"{key}.kind", data["kind"], BLOCK_KINDS)
-    known = _BLOCK_KEYS[kind]
+    known = _keys_of("particles", kind)
     for name in data:
-        if name in _keys(ParticleBlock) and name not in known:
+        if name in _keys_of("particles") and name not in known:
             raise SceneError(src, f"{key}.{name}", data[name],
                              f"not used by kind {kind!r}; its keys are {', '.join(known)}")
-    t = _Table(src, key, data, known)
+    t = _Table(src, key, data, "particles", kind)
     if kind == "list":
         return _list_block(src, key, t)
-    radius = t.number("radius", gt=0)
+    radius = _number(src, f"{key}.radius", data["radius"], gt=0) if "radius" in data else t.read("radius")
     lower, upper = _box(src, t)
     raw = data.get("count", _MISSING)
     if kind == "random" or _is_real(raw):
-        count = t.integer("count", ge=1)
+        count = _integer(src, f"{key}.count", raw, ge=1) if raw is not _MISSING else t.read("count")
     else:
         if raw is _MISSING or isinstance(raw, str) or not isinstance(raw, Sequence) or len(raw) != 3:
             raise SceneError(src, f"{key}.count", raw, "must be an integer >= 1 or a list of 3 integers >= 1")
         count = tuple(_integer(src, f"{key}.count[{a}]", n, ge=1) for a, n in enumerate(raw))
     block = ParticleBlock(kind=kind, radius=radius, lower=lower, upper=upper, count=count,
-                          velocity=t.vector("velocity", (0.0, 0.0, 0.0)), seed=t.integer("seed", 0, ge=0))
+                          velocity=t.read("velocity"), seed=t.read("seed"))
     if kind == "random":
         return block
-    jitter = t.number("jitter", 0.0, ge=0, lt=0.5)
-    spacing = t.number("spacing", None, gt=0)
+    jitter = t.read("jitter")
+    spacing = t.read("spacing")
     closest = 2.0 * radius * (1.0 + jitter)
     if spacing is not None and spacing < closest * (1.0 - _TOL):
         raise SceneError(src, f"{key}.spacing", data["spacing"],
@@ -602,8 +790,10 @@ def _list_block(src, key, t: _Table) -> ParticleBlock:
         raise SceneError(src, f"{key}.positions", raw, "must hold at least one [x, y, z]")
     positions = tuple(_vector(src, f"{key}.positions[{j}]", p) for j, p in enumerate(raw))
     radius = t.data.get("radius", _MISSING)
-    if _is_real(radius) or radius is _MISSING:
-        radius = t.number("radius", gt=0)
+    if radius is _MISSING:
+        raise SceneError(src, f"{key}.radius", _MISSING, f"missing; required: {t.schema['radius'].allowed_text()}")
+    if _is_real(radius):
+        radius = _number(src, f"{key}.radius", radius, gt=0)
     else:
         if isinstance(radius, str) or not isinstance(radius, Sequence) or len(radius) != len(positions):
             raise SceneError(src, f"{key}.radius", radius,
@@ -620,25 +810,16 @@ def _list_block(src, key, t: _Table) -> ParticleBlock:
 
 
 def _devices(src, data) -> DeviceSpec:
-    t = _Table(src, "devices", data, _keys(DeviceSpec))
-    return DeviceSpec(
-        count=t.integer("count", 1, ge=1),
-        kind=t.choice("kind", DEVICE_KINDS, "cpu"),
-        selection=t.choice("selection", SELECTIONS, "grid"),
-        split_axis=t.choice("split_axis", SPLIT_AXES, "x"),
-        rebalance_every=t.integer("rebalance_every", 0, ge=0),
-        strict_courant=t.boolean("strict_courant", False),
-        courant_guard=t.boolean("courant_guard", True),
-    )
+    t = _Table(src, "devices", data, "devices")
+    return DeviceSpec(**{name: t.read(name) for name in _keys_of("devices")})
 
 
 def _output(src, data) -> OutputSpec:
-    t = _Table(src, "output", data, _keys(OutputSpec))
-    directory = t.string("dir", None)
+    t = _Table(src, "output", data, "output")
+    directory = t.read("dir")
     if directory is not None and not directory.strip():
         raise SceneError(src, "output.dir", directory, "must be a non-empty path")
-    return OutputSpec(dir=directory, checkpoint_every=t.integer("checkpoint_every", 0, ge=0),
-                      overwrite=t.boolean("overwrite", False))
+    return OutputSpec(dir=directory, checkpoint_every=t.read("checkpoint_every"), overwrite=t.read("overwrite"))
 
 
 # --------------------------------------------------------------------------- particle placement
