@@ -9,6 +9,7 @@ out of `to_dict` / `to_toml`, so overriding an input re-derives them.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 import json
@@ -36,7 +37,9 @@ __all__ = [
     "Scene",
     "SceneError",
     "SimulationSpec",
+    "apply_overrides",
     "load_scene",
+    "reference",
 ]
 
 INTEGRATORS = ("symplectic_euler",)
@@ -57,12 +60,15 @@ _MISSING = object()  # a key that is absent and has no default
 
 
 class SceneError(ValueError):
-    """A scene that cannot run; the message names source, key path, value and what is allowed."""
+    """A scene that cannot run; the message names source, key path, value and what is allowed,
+    and where the value came from when not from the file (origin: "--set", "--devices 2")."""
 
-    def __init__(self, source: str, key: str, value, problem: str):
-        self.source, self.key, self.problem = source, key, problem
+    def __init__(self, source: str, key: str, value, problem: str, origin: str | None = None):
+        self.source, self.key, self.problem, self.origin = source, key, problem, origin
         self.value = None if value is _MISSING else value
+        self._raw = value
         where = key if value is _MISSING else f"{key} = {_show(value)}"
+        where += f" (from {origin})" if origin else ""
         super().__init__(f"{source}: {where}: {problem}" if key else f"{source}: {problem}")
 
 
@@ -162,6 +168,7 @@ class OutputSpec:
 
 
 _SECTIONS = ("simulation", "domain", "material", "particles", "devices", "output")
+_OPTIONAL_SECTIONS = ("simulation", "devices", "output")
 
 
 @dataclass(frozen=True)
@@ -384,7 +391,15 @@ class Scene:
     # ---- construction
 
     @classmethod
-    def from_dict(cls, mapping: Mapping, source: str = "<dict>") -> Scene:
+    def from_dict(cls, mapping: Mapping, source: str = "<dict>", overrides: Sequence = ()) -> Scene:
+        """Validate `mapping` with `overrides` applied first (see `apply_overrides`), so an
+        override can repair a value that alone would fail; an error on an overridden key says so."""
+        if overrides:
+            mapping = apply_overrides(source, mapping, overrides)
+            try:
+                return cls.from_dict(mapping, source)
+            except SceneError as e:
+                raise _with_origin(e, overrides) from None
         root = _Table(source, "", mapping, None, what="section")
         for name in ("domain", "material", "particles"):
             if name not in root.data:
@@ -403,8 +418,12 @@ class Scene:
         )
 
     @classmethod
-    def from_toml(cls, path: str | Path) -> Scene:
+    def from_toml(cls, path: str | Path, overrides: Sequence = ()) -> Scene:
         source = str(path)
+        if Path(path).is_dir():
+            raise SceneError(source, "", _MISSING, "is a folder, not a scene file"
+                             + (f"; did you mean {Path(path) / 'scene.toml'}?" if (Path(path) / "scene.toml").is_file()
+                                else "; give a .toml scene file"))
         try:
             with open(path, "rb") as f:
                 data = tomllib.load(f)
@@ -412,30 +431,11 @@ class Scene:
             raise SceneError(source, "", _MISSING, f"cannot read scene file: {e.strerror}") from None
         except tomllib.TOMLDecodeError as e:
             raise SceneError(source, "", _MISSING, f"invalid TOML: {e}") from None
-        return cls.from_dict(data, source)
+        return cls.from_dict(data, source, overrides)
 
-    def with_overrides(self, overrides: Sequence[str]) -> Scene:
-        """A copy with "key.path=value" edits applied (value read as TOML, else a bare string).
-
-        Setting simulation.steps drops simulation.duration and vice versa, so a command line can
-        switch between them.
-        """
-        data = self.to_dict()
-        for text in overrides:
-            path, sep, raw = text.partition("=")
-            path = path.strip()
-            if not sep or not _OVERRIDE_PATH.fullmatch(path):
-                raise SceneError(self.source, path, raw if sep else _MISSING,
-                                 f"bad override {text!r}: expected key.path=value")
-            _assign(self.source, data, path, _parse_value(raw.strip()), text)
-            if path in ("simulation.steps", "simulation.duration"):
-                other = "duration" if path.endswith("steps") else "steps"
-                data["simulation"].pop(other, None)
-        try:
-            return Scene.from_dict(data, self.source)
-        except SceneError as e:
-            value = _MISSING if e.value is None else e.value  # None is no TOML value: it was absent
-            raise SceneError(e.source, e.key, value, f"{e.problem} (after overrides {list(overrides)})") from None
+    def with_overrides(self, overrides: Sequence) -> Scene:
+        """A copy with "key.path=value" edits applied (see `apply_overrides`)."""
+        return Scene.from_dict(self.to_dict(), self.source, overrides)
 
     # ---- export
 
@@ -551,8 +551,51 @@ class Scene:
                              f"(2 * radius_max) and each device needs >= 2, so at most {columns // 2} device(s)")
 
 
-def load_scene(path: str | Path) -> Scene:
-    return Scene.from_toml(path)
+def load_scene(path: str | Path, overrides: Sequence = ()) -> Scene:
+    """A scene file with "key.path=value" overrides applied before it is validated."""
+    return Scene.from_toml(path, overrides)
+
+
+def apply_overrides(source: str, mapping: Mapping, overrides: Sequence) -> dict:
+    """A copy of a raw scene mapping with overrides applied in order (a later one wins).
+
+    Each override is "key.path=value" (the value read as TOML, else a bare string) or a pair
+    (that text, its origin for messages, e.g. "--devices 2"); a bare string comes from "--set".
+    Setting simulation.steps drops simulation.duration and vice versa, so a command line can
+    switch between them; an absent optional section ([simulation], [devices], [output]) is created.
+    """
+    data = copy.deepcopy(dict(mapping))
+    for item in overrides:
+        text, _origin = _override(item)
+        path, sep, raw = text.partition("=")
+        path = path.strip()
+        if not sep or not _OVERRIDE_PATH.fullmatch(path):
+            raise SceneError(source, path, raw if sep else _MISSING, f"bad override {text!r}: expected key.path=value")
+        _assign(source, data, path, _parse_value(raw.strip()), text)
+        if path in ("simulation.steps", "simulation.duration"):
+            other = "duration" if path.endswith("steps") else "steps"
+            data["simulation"].pop(other, None)
+    return data
+
+
+def _override(item) -> tuple[str, str]:
+    """(text, origin) of an override given as text or as a pair."""
+    return (item, "--set") if isinstance(item, str) else (str(item[0]), str(item[1]))
+
+
+def _with_origin(e: SceneError, overrides: Sequence) -> SceneError:
+    """The error again, saying which override set the value it names (the last one that wrote
+    that key or a table holding it), or which overrides were applied when none did."""
+    texts = [_override(o) for o in overrides]
+    origin = None
+    for text, source in texts:
+        path = text.partition("=")[0].strip()
+        if e.key and (e.key == path or e.key.startswith((path + ".", path + "[")) or path.startswith(e.key + ".")):
+            origin = source
+    if origin is not None:
+        return SceneError(e.source, e.key, e._raw, e.problem, origin)
+    applied = ", ".join(f"--set {t}" if src == "--set" else src for t, src in texts)
+    return SceneError(e.source, e.key, e._raw, f"{e.problem} (with {applied})", e.origin)
 
 
 # --------------------------------------------------------------------------- value readers
@@ -988,6 +1031,8 @@ def _assign(src, data, path, value, text):
     for n, (name, index) in enumerate(tokens):
         last = n == len(tokens) - 1
         if name is not None:
+            if node is data and not last and name not in node and name in _OPTIONAL_SECTIONS:
+                node[name] = {}
             if not isinstance(node, dict) or (not last and name not in node):
                 raise SceneError(src, path, value,
                                  f"bad override {text!r}: {where or 'the scene'} has no table {name!r}")

@@ -200,8 +200,8 @@ def test_overrides():
         ("particles[3].count=2", ["particles[3].count = 2", "particles[3].count=2", "particles has 1 entries"]),
         ("nosuch.key=1", ["nosuch.key = 1", "has no table 'nosuch'"]),
         ("material..x", ["material..x", "expected key.path=value"]),
-        ("material.restitutoin=0.3", ["material.restitutoin = 0.3", "did you mean 'restitution'?", "after overrides"]),
-        ("material.restitution=2", ["material.restitution = 2", "(0, 1]", "after overrides"]),
+        ("material.restitutoin=0.3", ["material.restitutoin = 0.3 (from --set)", "did you mean 'restitution'?"]),
+        ("material.restitution=2", ["material.restitution = 2 (from --set)", "(0, 1]"]),
     ],
 )
 def test_bad_overrides(override, parts):
@@ -448,3 +448,146 @@ def test_output_section():
     assert_message(error(scene_dict(output={"overwrite": "yes"})), "output.overwrite", "must be true or false")
     assert_message(error(scene_dict(output={"dir": " "})), "output.dir", "non-empty path")
     assert_message(error(scene_dict(output={"checkpoint_every": -1})), "output.checkpoint_every", ">= 0")
+
+
+# --------------------------------------------------------------------------- issue 15: overrides, reference, messages
+
+
+def test_an_override_rescues_a_file_that_fails_alone(tmp_path):
+    """The dt error's own advice given as --set works: overrides apply to the raw file, then the
+    scene is validated once."""
+    limit = critical_time_step(Scene.from_dict(scene_dict()).material, 0.01)
+    path = tmp_path / "fast.toml"
+    path.write_text(Scene.from_dict(scene_dict()).to_toml().replace("[simulation]\n", f"[simulation]\ndt = {2 * limit!r}\n"))
+    with pytest.raises(SceneError, match="exceeds the stability limit"):
+        load_scene(path)
+    assert load_scene(path, ["simulation.force_dt=true"]).dt == 2 * limit
+    # an optional section the file lacks is created by the override
+    assert Scene.from_dict(scene_dict(), overrides=["devices.count=2"]).devices.count == 2
+
+
+def test_override_order_later_wins_and_steps_duration_switch():
+    d = scene_dict(simulation={"duration": 0.5})
+    s = Scene.from_dict(d, overrides=["material.friction=0.1", "material.friction=0.2", "simulation.steps=7"])
+    assert s.material.friction == 0.2 and s.simulation.steps == 7 and s.simulation.duration is None
+    s = Scene.from_dict(d, overrides=["simulation.steps=7", "simulation.duration=0.01"])
+    assert s.simulation.steps is None and s.simulation.duration == 0.01
+    assert d["simulation"] == {"duration": 0.5}  # the caller's mapping is untouched
+
+
+def test_override_errors_name_their_origin():
+    e = error_with(["material.friction=0.1", ("devices.count=26", "--devices 26")])
+    assert_message(e, "devices.count = 26 (from --devices 26)", "at most 25")
+    e = error_with(["material.restitution=0.3", "material.restitution=7"])
+    assert_message(e, "material.restitution = 7 (from --set)", "(0, 1]")
+    # a file value that fails: no "(from ...)" on it, and the overrides applied are listed
+    e = error_with(["material.friction=0.1"], scene_dict(material={**BASE["material"], "density": -1}))
+    assert "density = -1:" in str(e) and str(e).endswith("(with --set material.friction=0.1)")
+    # an override that writes a whole table owns the errors inside it
+    e = error_with(["particles[0].count=[4,4,-1]"])
+    assert_message(e, "particles[0].count[2] = -1 (from --set)")
+
+
+def error_with(overrides, d=None) -> SceneError:
+    with pytest.raises(SceneError) as info:
+        Scene.from_dict(d or scene_dict(), source="s.toml", overrides=overrides)
+    return info.value
+
+
+def test_a_section_that_is_a_value_says_what_goes_in_the_table():
+    assert_message(error(scene_dict(devices=0)), "devices = 0: must be a table ([devices] with keys count, kind, "
+                   "selection, split_axis, rebalance_every, strict_courant, courant_guard)")
+    assert_message(error(scene_dict(material=3)), "material = 3: must be a table ([material] with keys model, density")
+
+
+def test_a_folder_as_the_scene_file(tmp_path):
+    with pytest.raises(SceneError) as info:
+        load_scene(tmp_path)
+    assert str(info.value) == f"{tmp_path}: is a folder, not a scene file; give a .toml scene file"
+    (tmp_path / "scene.toml").write_text("")
+    with pytest.raises(SceneError, match=r"did you mean .*scene\.toml\?"):
+        load_scene(tmp_path)
+
+
+def test_devices_kind_auto_is_the_default():
+    from dem_warp.scene import DeviceSpec
+
+    assert Scene.from_dict(scene_dict()).devices.kind == "auto" == DeviceSpec().kind
+    assert_message(error(scene_dict(devices={"kind": "gpu"})), "devices.kind = \"gpu\"", "'auto', 'cpu', 'cuda'")
+
+
+# --------------------------------------------------------------------------- the key reference
+
+from dem_warp import scene as scene_mod  # noqa: E402
+
+SPECS = {"simulation": scene_mod.SimulationSpec, "domain": scene_mod.DomainSpec, "domain.planes": Plane,
+         "material": scene_mod.Material, "particles": scene_mod.ParticleBlock, "devices": scene_mod.DeviceSpec,
+         "output": scene_mod.OutputSpec}
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+
+
+def test_every_key_is_in_the_schema_with_the_dataclass_default():
+    """Each section's dataclass fields are exactly its schema keys (the readers refuse any other
+    key, so a new key must get a schema entry, and with it a line in the reference), and the
+    Python API's defaults (the dataclass defaults) are the documented ones."""
+    assert set(SPECS) == set(scene_mod.SCHEMA)
+    for section, cls in SPECS.items():
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        assert set(fields) == set(scene_mod._keys_of(section)), section
+        for k in scene_mod.SCHEMA[section]:
+            assert k.meaning and k.example, (section, k.name)
+            f = fields[k.name]
+            # a ParticleBlock holds None for the keys its kind does not use, whatever their default
+            if section != "particles" and f.default is not dataclasses.MISSING and k.default is not scene_mod._MISSING:
+                assert f.default == k.default, (section, k.name, f.default, k.default)
+
+
+def test_the_reference_file_is_the_generated_one():
+    text = (ROOT / "docs" / "scene-reference.md").read_text()
+    assert text == scene_mod.reference() + "\n", "regenerate it: dem-warp keys > docs/scene-reference.md"
+    for section, keys in scene_mod.SCHEMA.items():
+        for k in keys:
+            assert f"| `{k.name}` |" in text
+
+
+EXAMPLE_BLOCKS = {
+    "lattice": {"kind": "lattice", "radius": 0.003, "lower": [0, 0, 0], "upper": [0.08, 0.03, 0.17],
+                "count": [12, 4, 25], "spacing": 0.0066, "jitter": 0.05},
+    "random": {"kind": "random", "radius": 0.003, "lower": [0, 0, 0], "upper": [0.08, 0.03, 0.17], "count": 50},
+    "list": {"kind": "list", "radius": 0.005, "positions": [[-0.01, 0, 0], [0.01, 0, 0]]},
+}
+
+
+def example_scene(section, k):
+    """A small valid scene with the key's documented example value put in."""
+    value = __import__("tomllib").loads(k.example)[k.name]
+    kind = k.kinds[0] if section == "particles" else "lattice"
+    d = {"domain": {"lower": [-0.05, -0.05, -0.05], "upper": [0.45, 0.1, 0.25]},
+         "material": {"model": "hooke", "density": 2500.0, "youngs_modulus": 1e6},
+         "particles": [copy.deepcopy(EXAMPLE_BLOCKS[kind])]}
+    if section == "domain.planes":
+        d["domain"]["planes"] = [{"point": [0, 0, 0], "normal": [0, 0, 1], k.name: value}]
+    elif section == "particles":
+        d["particles"][0][k.name] = value
+    else:
+        d.setdefault(section, {})[k.name] = value
+    return d
+
+
+@pytest.mark.parametrize("section, name", [(s, k.name) for s, ks in scene_mod.SCHEMA.items() for k in ks])
+def test_each_documented_example_is_accepted_and_each_bound_enforced(section, name):
+    k = {x.name: x for x in scene_mod.SCHEMA[section]}[name]
+    d = example_scene(section, k)
+    Scene.from_dict(d)
+    if k.type not in ("number", "integer") or not k.bounds:
+        return
+    for bound, limit in k.bounds.items():  # a value just outside each documented bound is refused
+        step = 1 if k.type == "integer" else 0.0
+        outside = {"gt": limit, "ge": limit - (step or 1e-9 * max(1.0, abs(limit))), "lt": limit, "le": limit + (step or 1e-3)}
+        bad = type(limit)(outside[bound]) if k.type == "integer" else float(outside[bound])
+        target = d["domain"]["planes"][0] if section == "domain.planes" else (
+            d["particles"][0] if section == "particles" else d[section])
+        target[k.name] = bad
+        with pytest.raises(SceneError) as info:
+            Scene.from_dict(d)
+        assert k.name in info.value.key and k.allowed_text() in str(info.value), str(info.value)
