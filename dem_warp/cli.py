@@ -3,7 +3,7 @@
     dem-warp run SCENE [--devices N|LIST] [--selection grid|prefix] [--steps N] [--out DIR]
                        [--set key.path=value ...] [--restart FILE] [--quiet] [--overwrite]
     dem-warp info FILE
-    dem-warp render RUN [--frame K] [-o PNG]
+    dem-warp render RUN [--frame K] [--slice AXIS=LO:HI] [--frames START:STOP[:STEP]] [--fps N] [-o FILE]
 
 Exit status: 0 done, 2 bad input (scene, options, files), 3 unstable run, 130 / 143 stopped by
 SIGINT / SIGTERM (after a checkpoint). Every error is one line on stderr, never a traceback.
@@ -60,7 +60,13 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("render", help="write a PNG of one frame (needs matplotlib)")
     d.add_argument("run", metavar="RUN", help="run folder or traj.h5")
     d.add_argument("--frame", type=int, default=-1, metavar="K", help="frame index (default -1: the last)")
-    d.add_argument("-o", "--output", metavar="PNG", help="output file (default RUN/frame_KKKKK.png)")
+    d.add_argument("-o", "--output", metavar="FILE",
+                   help="output file (default RUN/frame_KKKKK.png, or RUN/traj.gif with --frames)")
+    d.add_argument("--slice", dest="cut", metavar="AXIS=LO:HI",
+                   help="only the spheres reaching into LO <= AXIS <= HI, seen face-on (e.g. y=0.01:0.012)")
+    d.add_argument("--frames", nargs="?", const=":", metavar="START:STOP[:STEP]",
+                   help="an animation of these frames (all without a value): .gif, or .mp4 with ffmpeg")
+    d.add_argument("--fps", type=float, default=10.0, metavar="N", help="animation frames per second (default 10)")
     return p
 
 
@@ -116,7 +122,7 @@ def _dispatch(args, argv) -> int:
         if args.command == "render":
             from .report import render
 
-            print(render(args.run, args.frame, args.output))
+            print(render(args.run, args.frame, args.output, cut=args.cut, frames=args.frames, fps=args.fps))
             return 0
     except (SceneError, UsageError, CheckpointError, FileNotFoundError, ValueError) as e:
         return _fail(str(e))

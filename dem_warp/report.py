@@ -56,6 +56,11 @@ def _resolve_traj(path: str | Path) -> Path:
     return p
 
 
+def _text(value) -> str:
+    """An HDF5 string attribute (fixed-length ones read back as bytes) as str."""
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
 def info(path: str | Path) -> str:
     """A summary of a traj.h5 (or a run folder) or a checkpoint.h5."""
     import h5py
@@ -82,7 +87,7 @@ def info(path: str | Path) -> str:
         n_frames, n = pos["value"].shape[0], pos["value"].shape[1]
         creator = f["h5md/creator"].attrs
         lines = [f"{p}: H5MD {'.'.join(str(v) for v in f['h5md'].attrs['version'])}, "
-                 f"written by {creator['name']} {creator['version']}",
+                 f"written by {_text(creator['name'])} {_text(creator['version'])}",
                  f"  {n_frames} frame(s), {n} particles, elements {', '.join(k for k in part if k != 'box')}"]
         if n_frames:
             lines.append(f"  steps {steps[0]} .. {steps[-1]}, time {times[0]:.6g} .. {times[-1]:.6g} s")
@@ -96,7 +101,7 @@ def info(path: str | Path) -> str:
             rows = []
             for name in f["observables"]:
                 val = f["observables"][name]["value"][()]
-                unit = f["observables"][name].attrs.get("unit", "")
+                unit = _text(f["observables"][name]["value"].attrs.get("unit", ""))
                 if val.ndim == 1:
                     rows.append([name, f"{val.min():.4g}", f"{val.max():.4g}", f"{val[0]:.4g}", f"{val[-1]:.4g}", unit])
                 else:
@@ -106,9 +111,131 @@ def info(path: str | Path) -> str:
         return "\n".join(lines)
 
 
-def render(path: str | Path, frame: int = -1, out: str | Path | None = None) -> Path:
-    """A PNG of one frame: a 3D scatter of the particles coloured by speed."""
-    p = _resolve_traj(path)  # a wrong path is reported before a missing extra
+AXES = "xyz"
+VIEW_ALONG = {0: (0.0, 0.0), 1: (0.0, -90.0), 2: (90.0, -90.0)}  # (elev, azim) looking down x, y, z
+TICK_SPACING_PX = 70  # room per tick label along an axis: "0.125" plus a gap, at 100 dpi
+
+
+def parse_slice(text: str) -> tuple[int, float, float]:
+    """'y=0.01:0.012' -> (1, 0.01, 0.012): keep the spheres that reach into lo <= y <= hi."""
+    what = f"--slice {text!r}: expected AXIS=LO:HI with AXIS x, y or z and numbers LO < HI (e.g. y=0.01:0.012)"
+    axis, _, bounds = text.partition("=")
+    lo, _, hi = bounds.partition(":")
+    try:
+        k, lo, hi = AXES.index(axis.strip().lower()), float(lo), float(hi)
+    except ValueError:
+        raise ValueError(what) from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi) or len(axis.strip()) != 1:
+        raise ValueError(what)
+    return k, lo, hi
+
+
+def parse_frames(text: str, n_frames: int) -> list[int]:
+    """'START:STOP[:STEP]' (Python slice syntax over frame indices; ':' for all) -> indices."""
+    what = f"--frames {text!r}: expected START:STOP[:STEP] of frame indices (e.g. 0:40:2, or : for every frame)"
+    parts = text.split(":")
+    if not 2 <= len(parts) <= 3:
+        raise ValueError(what)
+    try:
+        start, stop, *step = (int(x) if x.strip() else None for x in parts)
+    except ValueError:
+        raise ValueError(what) from None
+    if step and step[0] is not None and step[0] <= 0:
+        raise ValueError(what)
+    picked = list(range(n_frames))[slice(start, stop, step[0] if step else None)]
+    if not picked:
+        raise ValueError(f"--frames {text!r}: selects no frame of the {n_frames} in the file")
+    return picked
+
+
+def _in_slice(x, r, cut):
+    """Spheres that reach into the slab lo <= x[axis] <= hi."""
+    if cut is None:
+        return np.ones(len(r), bool)
+    k, lo, hi = cut
+    c = x[:, k]
+    return np.abs(c - np.clip(c, lo, hi)) < r
+
+
+def _pixels_per_metre(fig, ax, centre, extent: float) -> np.ndarray:
+    """(2, 3) display pixels per metre along x, y, z at `centre` (orthographic: a linear map)."""
+    from mpl_toolkits.mplot3d import proj3d
+
+    fig.canvas.draw()
+    pts = np.array([centre] + [centre + extent * 1e-3 * e for e in np.eye(3)])
+    u, v, _ = proj3d.proj_transform(pts[:, 0], pts[:, 1], pts[:, 2], ax.get_proj())
+    px = ax.transData.transform(np.column_stack([u, v]))
+    return (px[1:] - px[0]).T / (extent * 1e-3)
+
+
+def _ticks(ax, lower, upper, jac, hidden: int | None):
+    """As many ticks as fit each axis's drawn length, so labels do not collide on thin boxes."""
+    from matplotlib.ticker import FixedLocator, MaxNLocator
+
+    for k, axis in enumerate((ax.xaxis, ax.yaxis, ax.zaxis)):
+        length = float(np.linalg.norm(jac[:, k])) * (upper[k] - lower[k])
+        if k == hidden:
+            axis.set_major_locator(FixedLocator([]))
+        elif length < 2 * TICK_SPACING_PX:  # room for one label: the middle of the axis
+            axis.set_major_locator(FixedLocator([float(np.round(0.5 * (lower[k] + upper[k]), 6))]))
+        else:
+            axis.set_major_locator(MaxNLocator(nbins=int(length // TICK_SPACING_PX), min_n_ticks=2))
+
+
+class _Canvas:
+    """One figure for frames of a run: fixed axes, view, colour range and sphere scale."""
+
+    def __init__(self, plt, lower, upper, cut, vmax: float):
+        self.plt, self.lower, self.upper, self.cut = plt, lower, upper, cut
+        self.fig = plt.figure(figsize=(7, 6), dpi=100)
+        ax = self.ax = self.fig.add_subplot(projection="3d", proj_type="ortho")
+        ax.set_xlim(lower[0], upper[0])
+        ax.set_ylim(lower[1], upper[1])
+        ax.set_zlim(lower[2], upper[2])
+        ax.set_box_aspect(tuple(upper - lower))  # one metre is as long along every axis
+        if cut is not None:
+            ax.view_init(*VIEW_ALONG[cut[0]])
+        for k, name in enumerate(AXES):
+            label = "" if cut is not None and k == cut[0] else f"{name} [m]"
+            getattr(ax, f"set_{name}label")(label)
+        self.norm = plt.Normalize(0.0, max(vmax, 1e-12))
+        self.fig.colorbar(plt.cm.ScalarMappable(self.norm, "viridis"), ax=ax, shrink=0.7, label="speed [m/s]")
+        jac = _pixels_per_metre(self.fig, ax, 0.5 * (lower + upper), float(np.max(upper - lower)))
+        _ticks(ax, lower, upper, jac, cut[0] if cut is not None else None)
+        # an orthographic view of an equal-aspect box maps lengths across the view by one factor
+        self.scale = float(np.sqrt(np.trace(jac @ jac.T) / 2.0))
+        self.points = None
+
+    def marker_area(self, r) -> np.ndarray:
+        """scatter sizes [points^2]: a sphere of radius r is a disc of diameter 2 r on screen."""
+        diameter_pt = 2.0 * np.asarray(r, np.float64) * self.scale * 72.0 / self.fig.dpi
+        return diameter_pt**2
+
+    def draw(self, data: dict, title: str):
+        if self.points is not None:
+            self.points.remove()
+        x = np.asarray(data["position"], np.float64)
+        r = np.asarray(data["radius"], np.float64)
+        keep = _in_slice(x, r, self.cut)
+        speed = np.linalg.norm(data["velocity"], axis=1)[keep]
+        x, r = x[keep], r[keep]
+        self.points = self.ax.scatter(x[:, 0], x[:, 1], x[:, 2], c=speed, s=self.marker_area(r), cmap="viridis",
+                                      norm=self.norm, linewidths=0, depthshade=self.cut is None)
+        self.ax.set_title(title, fontsize=10)
+
+
+def _title(run: str, data: dict, cut) -> str:
+    where = "" if cut is None else f", {AXES[cut[0]]} in [{cut[1]:.4g}, {cut[2]:.4g}] m"
+    return f"{run}: frame {data['frame']}, step {data['step']}, t = {data['time']:.4g} s{where}"
+
+
+def render(path: str | Path, frame: int = -1, out: str | Path | None = None, cut: str | None = None,
+           frames: str | None = None, fps: float = 10.0) -> Path:
+    """A PNG of one frame, or with `frames` ('START:STOP[:STEP]') an animation (.gif, or .mp4
+    where ffmpeg is installed): a 3D view of the spheres at their true size, coloured by speed.
+    `cut` ('y=LO:HI') keeps the spheres reaching into that slab and looks at it face-on."""
+    p = _resolve_traj(path)  # a wrong path or option is reported before a missing extra
+    section = parse_slice(cut) if cut is not None else None
     try:
         import matplotlib
 
@@ -121,28 +248,55 @@ def render(path: str | Path, frame: int = -1, out: str | Path | None = None) -> 
 
     from .io import read_frame
 
-    data = read_frame(p, frame)
     with h5py.File(p, "r") as f:
-        lower = f["parameters/domain_lower"][()] if "parameters/domain_lower" in f else data["position"].min(axis=0)
-        upper = f["parameters/domain_upper"][()] if "parameters/domain_upper" in f else data["position"].max(axis=0)
-    x, r = data["position"], data["radius"]
-    speed = np.linalg.norm(data["velocity"], axis=1)
-    fig = plt.figure(figsize=(7, 6), dpi=120)
-    ax = fig.add_subplot(projection="3d")
-    extent = float(np.max(upper - lower))
-    # marker area in points^2 roughly matching the sphere's size on a ~5 inch axis
-    size = (r / extent * 5 * 72 * 0.7) ** 2
-    sc = ax.scatter(x[:, 0], x[:, 1], x[:, 2], c=speed, s=size, cmap="viridis", depthshade=True)
-    ax.set_xlim(lower[0], upper[0])
-    ax.set_ylim(lower[1], upper[1])
-    ax.set_zlim(lower[2], upper[2])
-    ax.set_box_aspect(tuple(upper - lower))
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_zlabel("z [m]")
-    fig.colorbar(sc, ax=ax, shrink=0.7, label="speed [m/s]")
-    ax.set_title(f"{p.parent.name}: frame {data['frame']}, step {data['step']}, t = {data['time']:.4g} s")
-    out = Path(out) if out is not None else p.parent / f"frame_{data['frame']:05d}.png"
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+        n_frames = f["particles/all/position/step"].shape[0]
+        picked = parse_frames(frames, n_frames) if frames is not None else None
+        lower = f["parameters/domain_lower"][()] if "parameters/domain_lower" in f else None
+        upper = f["parameters/domain_upper"][()] if "parameters/domain_upper" in f else None
+        speeds = f["observables/max_speed/value"][()] if "observables/max_speed" in f else None
+    if picked is None:
+        data = read_frame(p, frame)
+        shown = [data]
+    else:
+        data, shown = None, None
+    if lower is None:  # a trajectory written by another program: the particles' bounds
+        x = read_frame(p, frame if picked is None else picked[0])["position"]
+        lower, upper = x.min(axis=0), x.max(axis=0)
+    lower, upper = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
+    if picked is None:
+        vmax = float(np.linalg.norm(data["velocity"], axis=1).max()) if len(data["radius"]) else 0.0
+    elif speeds is not None:
+        vmax = float(speeds[picked].max())
+    else:
+        vmax = max(float(np.linalg.norm(read_frame(p, k)["velocity"], axis=1).max()) for k in picked)
+    canvas = _Canvas(plt, lower, upper, section, vmax)
+    run = p.parent.name
+    try:
+        if picked is None:
+            out = Path(out) if out is not None else p.parent / f"frame_{data['frame']:05d}.png"
+            canvas.draw(data, _title(run, data, section))
+            canvas.fig.savefig(out)
+            return out
+        out = Path(out) if out is not None else p.parent / "traj.gif"
+        writer = _animation_writer(out, fps)
+        with writer.saving(canvas.fig, str(out), canvas.fig.dpi):
+            for k in picked:
+                data = read_frame(p, k)
+                canvas.draw(data, _title(run, data, section))
+                writer.grab_frame()
+        return out
+    finally:
+        plt.close(canvas.fig)
+
+
+def _animation_writer(out: Path, fps: float):
+    from matplotlib import animation
+
+    suffix = out.suffix.lower()
+    if suffix == ".gif":
+        return animation.PillowWriter(fps=fps)
+    if suffix == ".mp4":
+        if not animation.writers.is_available("ffmpeg"):
+            raise RuntimeError(f"{out}: writing MP4 needs ffmpeg on the PATH; write a .gif instead")
+        return animation.FFMpegWriter(fps=fps)
+    raise ValueError(f"{out}: an animation is written as .gif (or .mp4 with ffmpeg), not {suffix or 'no suffix'}")

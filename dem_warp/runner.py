@@ -36,7 +36,7 @@ from . import mpi, report
 from .monitor import StabilityError
 from .scene import Scene, load_scene
 
-RUN_FILES = ("traj.h5", "traj.xdmf", "checkpoint.h5", "scene.toml", "summary.json", "log.txt")
+RUN_FILES = ("traj.h5", "traj.xdmf", "traj.pvsm", "checkpoint.h5", "scene.toml", "summary.json", "log.txt")
 EXIT_OK, EXIT_INPUT, EXIT_UNSTABLE = 0, 2, 3
 
 
@@ -354,7 +354,8 @@ def execute(opts: RunOptions) -> int:
         log.open(run_dir / "log.txt", append)
         (run_dir / "scene.toml").write_text(scene.to_toml())
         writer = dio.TrajectoryWriter(run_dir / "traj.h5", scene, sim.n_devices, sim.model.rotation,
-                                      versions["dem_warp"], append_after_step=start_step if append else None)
+                                      versions["dem_warp"], append_after_step=start_step if append else None,
+                                      walls=sim.model.walls)
     else:
         log.quiet = True
     command = opts.command or ["dem-warp", "run", str(opts.scene)]
@@ -380,8 +381,9 @@ def execute(opts: RunOptions) -> int:
     def frame():
         nonlocal frames_this_run
         gathered = sim.gather()  # collective under MPI
+        peaks = sim.take_peaks()  # the monitor's maxima since the previous frame
         if root:
-            writer.write_frame(sim.step_count, sim.time, gathered, owned(gathered))
+            writer.write_frame(sim.step_count, sim.time, gathered, owned(gathered), peaks)
             dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
         frames_this_run += 1
 

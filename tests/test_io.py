@@ -107,13 +107,13 @@ def test_h5md_layout_append_and_xdmf(tmp_path):
     w = TrajectoryWriter(path, SCENE, n_devices=2, rotation=True, version="9.9")
     frames = [fake_frame(rng, n, s) for s in range(4)]
     for k in range(3):
-        w.write_frame(10 * k, 0.5 * k, frames[k], [n - k, k])
+        w.write_frame(10 * k, 0.5 * k, frames[k], [n - k, k], {"max_overlap_ratio": 0.01 * k})
         write_xdmf(tmp_path / "traj.xdmf", w.file)
     w.close()
     with h5py.File(path, "r") as f:
         assert list(f["h5md"].attrs["version"]) == [1, 1]
-        assert f["h5md/creator"].attrs["name"] == "dem_warp" and f["h5md/creator"].attrs["version"] == "9.9"
-        assert "name" in f["h5md/author"].attrs
+        assert f["h5md/creator"].attrs["name"] == b"dem_warp" and f["h5md/creator"].attrs["version"] == b"9.9"
+        assert list(f["observables/peak_overlap_ratio/value"][()]) == [0.0, 0.01, 0.02]  # as handed in
         box = f["particles/all/box"]
         assert box.attrs["dimension"] == 3 and [b.decode() if isinstance(b, bytes) else b
                                                 for b in box.attrs["boundary"]] == ["none"] * 3
@@ -134,7 +134,7 @@ def test_h5md_layout_append_and_xdmf(tmp_path):
     # reopen to append after step 10: the frame at step 20 (written after that checkpoint) goes
     w = TrajectoryWriter(path, SCENE, n_devices=2, rotation=True, version="9.9", append_after_step=10)
     assert w.n_frames == 2 and w.last_step == 10
-    w.write_frame(20, 1.0, frames[3], [n, 0])
+    w.write_frame(20, 1.0, frames[3], [n, 0], {"max_overlap_ratio": 0.5})
     write_xdmf(tmp_path / "traj.xdmf", w.file)
     w.close()
     got = read_frame(path, -1)

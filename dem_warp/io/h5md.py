@@ -1,21 +1,26 @@
-"""The trajectory file traj.h5 in the H5MD 1.1 layout.
+"""The trajectory file traj.h5 in the H5MD 1.1 layout, with the units module (1.0, "SI").
 
-    /h5md                      version = [1, 1]; author/ (name); creator/ (name, version)
-    /particles/all/box         dimension = 3, boundary = ["none"] * 3; edges = upper - lower
-    /particles/all/<element>   position, velocity, id, radius[, angular_velocity]:
-                               step (F,), time (F,), value (F, N, 3) or (F, N); rows sorted by id
-    /observables/<name>        kinetic_energy, contact_count, max_overlap, max_overlap_ratio
-                               (F,), owned (F, K): step, time, value
+    /h5md                      version = [1, 1]; author/ (name); creator/ (name, version);
+                               modules/units (version = [1, 0], system = "SI")
+    /particles/all/box         dimension = 3, boundary = ["none"] * 3; edges = upper - lower [m]
+    /particles/all/<element>   position [m] (float64), velocity [m s-1], id, radius [m]
+                               [, angular_velocity [rad s-1]]: step (F,), time (F,) [s],
+                               value (F, N, 3) or (F, N); rows sorted by id
+    /observables/<name>        OBSERVABLES below (F,), owned (F, K): step, time, value
     /parameters                dem_warp's own: scene TOML, domain lower / upper
 
 Every element of a group shares one step and one time dataset (HDF5 hard links, which H5MD
-allows). Datasets are chunked with maxshape None along frames and the file is flushed after
-every frame, so an interrupted run leaves a readable file with every frame written so far.
+allows). String attributes are fixed-length and scalar (boundary: rank 1, size 3) as the spec
+asks; a `unit` sits on each dimensional `value` and `time` dataset. The author is
+$DEM_WARP_AUTHOR, else the scene's output.author if it has one, else "unknown" (H5MD asks for
+the real name, which a login name is not).
+Datasets are chunked with maxshape None along frames and the file is flushed after every frame,
+so an interrupted run leaves a readable file with every frame written so far.
 """
 
 from __future__ import annotations
 
-import getpass
+import os
 from pathlib import Path
 
 import h5py
@@ -23,39 +28,72 @@ import numpy as np
 
 from . import observables
 
-PARTICLE_ELEMENTS = {  # gathered name -> (dtype, trailing shape: 3 for vectors, () for scalars)
-    "position": (np.float32, (3,)),
-    "velocity": (np.float32, (3,)),
-    "id": (np.int32, ()),
-    "radius": (np.float32, ()),
-    "angular_velocity": (np.float32, (3,)),
+AUTHOR_ENV = "DEM_WARP_AUTHOR"
+PARTICLE_ELEMENTS = {  # gathered name -> (dtype, trailing shape: 3 for vectors, () for scalars, unit)
+    "position": (np.float64, (3,), "m"),  # absolute: float32 steps are too coarse far from 0
+    "velocity": (np.float32, (3,), "m s-1"),
+    "id": (np.int32, (), None),
+    "radius": (np.float32, (), "m"),
+    "angular_velocity": (np.float32, (3,), "rad s-1"),
 }
-OBSERVABLE_TYPES = {"kinetic_energy": np.float64, "contact_count": np.int64,
-                    "max_overlap": np.float64, "max_overlap_ratio": np.float64}
+OBSERVABLES = {  # name -> (dtype, unit or None for dimensionless counts and ratios, description)
+    "kinetic_energy": (np.float64, "J", "translational + rotational kinetic energy at the frame"),
+    "max_speed": (np.float64, "m s-1", "largest particle speed at the frame"),
+    "contact_count": (np.int64, None, "contacts at the frame: particle pairs and particle-wall"),
+    "max_overlap": (np.float64, "m", "largest overlap at the frame, pairs and walls"),
+    "max_overlap_ratio": (np.float64, None, "largest overlap / smaller radius at the frame, pairs and walls"),
+    "peak_overlap_ratio": (np.float64, None, "largest overlap / smaller radius over every step since the "
+                                             "previous frame (the engine's monitor), pairs and walls"),
+}
 STRINGS = h5py.string_dtype()
 
 
-def _time_dependent(group: h5py.Group, name: str, dtype, trailing: tuple, step, time) -> h5py.Group:
+def fixed_string(text: str) -> np.ndarray:
+    """A scalar fixed-length string (ASCII, or UTF-8 when it has to be) for an attribute."""
+    data = text.encode("utf-8")
+    charset = "ascii" if data.isascii() else "utf-8"
+    return np.array(data, dtype=h5py.string_dtype(charset, max(1, len(data))))
+
+
+def _set_string(obj, name: str, text: str):
+    obj.attrs.create(name, fixed_string(text))
+
+
+def author_name(scene=None) -> str:
+    """$DEM_WARP_AUTHOR, else the scene's output.author where its schema has one, else "unknown"."""
+    output = getattr(scene, "output", None)
+    return (os.environ.get(AUTHOR_ENV, "").strip() or str(getattr(output, "author", "") or "").strip()
+            or "unknown")
+
+
+def _time_dependent(group: h5py.Group, name: str, dtype, trailing: tuple, step, time, unit) -> h5py.Group:
     g = group.create_group(name)
     if step is None:
         step = g.create_dataset("step", (0,), dtype=np.int64, maxshape=(None,), chunks=(256,))
         time = g.create_dataset("time", (0,), dtype=np.float64, maxshape=(None,), chunks=(256,))
+        _set_string(time, "unit", "s")
     else:
         g["step"], g["time"] = step, time  # hard links to the group's shared datasets
     per_frame = int(np.prod(trailing)) if trailing else 1
     rows = 1 if per_frame >= 64 else 64  # a frame per chunk, or 64 frames of small values
-    g.create_dataset("value", (0, *trailing), dtype=dtype, maxshape=(None, *trailing), chunks=(rows, *trailing))
+    value = g.create_dataset("value", (0, *trailing), dtype=dtype, maxshape=(None, *trailing),
+                             chunks=(rows, *trailing))
+    if unit is not None:
+        _set_string(value, "unit", unit)
     return g
 
 
 class TrajectoryWriter:
-    """Create (or reopen to append to) traj.h5 and write one frame at a time."""
+    """Create (or reopen to append to) traj.h5 and write one frame at a time.
+
+    `walls` (Model.walls, absolute) are counted in the contact observables."""
 
     def __init__(self, path: str | Path, scene, n_devices: int, rotation: bool, version: str,
-                 append_after_step: int | None = None):
+                 append_after_step: int | None = None, walls=()):
         self.path = Path(path)
         self.density = float(scene.material.density)
         self.n_devices = n_devices
+        self.walls = walls
         self.elements = [e for e in PARTICLE_ELEMENTS if e != "angular_velocity" or rotation]
         if append_after_step is not None:
             self.file = h5py.File(self.path, "a")
@@ -70,37 +108,33 @@ class TrajectoryWriter:
         f = self.file
         h5 = f.create_group("h5md")
         h5.attrs["version"] = np.array([1, 1], np.int32)
-        author = h5.create_group("author")
-        try:
-            author.attrs["name"] = getpass.getuser()
-        except Exception:  # no user name in some containers
-            author.attrs["name"] = "unknown"
+        _set_string(h5.create_group("author"), "name", author_name(scene))
         creator = h5.create_group("creator")
-        creator.attrs["name"] = "dem_warp"
-        creator.attrs["version"] = version
+        _set_string(creator, "name", "dem_warp")
+        _set_string(creator, "version", version)
+        units = h5.create_group("modules/units")
+        units.attrs["version"] = np.array([1, 0], np.int32)
+        _set_string(units, "system", "SI")
         n = scene.n_particles
         part = f.create_group("particles/all")
         box = part.create_group("box")
         box.attrs["dimension"] = np.int32(3)
-        box.attrs.create("boundary", ["none"] * 3, dtype=STRINGS)
+        box.attrs.create("boundary", np.array([b"none"] * 3, dtype=h5py.string_dtype("ascii", 4)))
         lo, hi = np.array(scene.domain.lower), np.array(scene.domain.upper)
-        box.create_dataset("edges", data=hi - lo)
+        _set_string(box.create_dataset("edges", data=hi - lo), "unit", "m")
         step = time = None
         for name in self.elements:
-            dtype, trailing = PARTICLE_ELEMENTS[name]
-            g = _time_dependent(part, name, dtype, (n, *trailing), step, time)
+            dtype, trailing, unit = PARTICLE_ELEMENTS[name]
+            g = _time_dependent(part, name, dtype, (n, *trailing), step, time, unit)
             step, time = g["step"], g["time"]
         obs = f.create_group("observables")
         step = time = None
-        for name, dtype in OBSERVABLE_TYPES.items():
-            g = _time_dependent(obs, name, dtype, (), step, time)
+        for name, (dtype, unit, description) in OBSERVABLES.items():
+            g = _time_dependent(obs, name, dtype, (), step, time, unit)
+            _set_string(g, "description", description)
             step, time = g["step"], g["time"]
-        g = _time_dependent(obs, "owned", np.int64, (self.n_devices,), step, time)
-        g.attrs["description"] = "owned particles per device"
-        obs["max_overlap"].attrs["unit"] = "m"
-        obs["max_overlap"].attrs["description"] = "largest particle-particle overlap (walls not included)"
-        obs["contact_count"].attrs["description"] = "particle-particle contacts (walls not included)"
-        obs["kinetic_energy"].attrs["unit"] = "J"
+        g = _time_dependent(obs, "owned", np.int64, (self.n_devices,), step, time, None)
+        _set_string(g, "description", "owned particles per device")
         params = f.create_group("parameters")
         params.attrs["program"] = "dem_warp"
         params.attrs.create("scene_toml", scene.to_toml(), dtype=STRINGS)
@@ -112,8 +146,10 @@ class TrajectoryWriter:
         f = self.file
         part = f["particles/all"]
         have = [e for e in PARTICLE_ELEMENTS if e in part]
-        if have != self.elements or f["observables/owned/value"].shape[1] != self.n_devices:
-            raise ValueError(f"{self.path}: its layout (elements {have}, "
+        observed = sorted(f["observables"])
+        if (have != self.elements or f["observables/owned/value"].shape[1] != self.n_devices
+                or observed != sorted([*OBSERVABLES, "owned"])):
+            raise ValueError(f"{self.path}: its layout (elements {have}, observables {observed}, "
                              f"{f['observables/owned/value'].shape[1]} devices) does not match this run")
         steps = part["position/step"][()]
         keep = int(np.searchsorted(steps, after_step, side="right"))
@@ -139,12 +175,14 @@ class TrajectoryWriter:
         return int(steps[-1]) if steps.shape[0] else None
 
     # ---- frames
-    def write_frame(self, step: int, time: float, frame: dict, owned) -> dict:
-        """Append one gathered frame; returns its observables."""
+    def write_frame(self, step: int, time: float, frame: dict, owned, peaks: dict) -> dict:
+        """Append one gathered frame; `peaks` is Simulation.take_peaks() (the maxima since the
+        previous frame). Returns the frame's observables."""
         f = self.file
         k = self.n_frames
         part, obs = f["particles/all"], f["observables"]
-        values = observables.frame_observables(frame, self.density)
+        values = observables.frame_observables(frame, self.density, self.walls)
+        values["peak_overlap_ratio"] = float(peaks["max_overlap_ratio"])
         values["owned"] = np.asarray(owned, np.int64)
         shared = [part[self.elements[0]], obs["kinetic_energy"]]
         for g in shared:

@@ -1,9 +1,13 @@
 """Per-frame observables computed on the host with NumPy from a gathered frame.
 
 kinetic_energy is translational + rotational (solid spheres: m = rho 4/3 pi r^3, I = 2/5 m r^2).
-contact_count and max_overlap count particle-particle contacts only (wall contacts are not
-included): pairs with |x_i - x_j| < r_i + r_j, found with a vectorised cell hash whose cell is
-the largest diameter, so every contact lies in one of the 27 cells around a particle.
+contact_count, max_overlap and max_overlap_ratio count particle pairs with
+|x_i - x_j| < r_i + r_j (found with a vectorised cell hash whose cell is the largest diameter, so
+every contact lies in one of the 27 cells around a particle) and particle-wall contacts with the
+geometry of contact.py's wall branch: the centre in front of the plane closer than r
+(0 < h < r), then the nearest point q of the bounded plane with 0 < |x - q| < r. All are
+samples at the frame; the engine's monitor gives the maximum between frames
+(Simulation.take_peaks).
 """
 
 from __future__ import annotations
@@ -63,20 +67,43 @@ def contact_pairs(position: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray,
     return i[hit], j[hit], overlap[hit]
 
 
-def contacts(position: np.ndarray, radius: np.ndarray) -> tuple[int, float, float]:
-    """(contact_count, max_overlap [m], max_overlap / min(r_i, r_j)) over particle pairs; 0 without contacts."""
-    i, j, overlap = contact_pairs(position, radius)
-    if len(overlap) == 0:
-        return 0, 0.0, 0.0
+def wall_contacts(position: np.ndarray, radius: np.ndarray, walls=()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(particle, wall, overlap) of every particle-wall contact; overlap = r - |x - q| > 0.
+
+    walls: model.Wall-like objects (absolute point, unit normal, bounds lo, hi), e.g. Model.walls."""
+    walls = tuple(walls or ())
+    if not walls:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    x = np.asarray(position, np.float64)[:, None, :]  # (N, 1, 3) against (W, 3)
+    r = np.asarray(radius, np.float64)[:, None]
+    point, normal, lo, hi = (np.array([getattr(w, k) for w in walls], np.float64) for k in ("point", "normal", "lo", "hi"))
+    h = np.einsum("nwk,wk->nw", x - point, normal)
+    q = np.minimum(np.maximum(x - normal * h[..., None], lo), hi)  # nearest point of the bounded plane
+    dist = np.linalg.norm(x - q, axis=-1)
+    hit = (h > 0.0) & (h < r) & (dist > 0.0) & (dist < r)
+    i, w = np.nonzero(hit)
+    return i, w, (r - dist)[i, w]
+
+
+def contacts(position: np.ndarray, radius: np.ndarray, walls=()) -> tuple[int, float, float]:
+    """(contact_count, max_overlap [m], max overlap / smaller radius) over particle pairs and
+    particle-wall contacts (a wall's radius is taken as infinite); 0 without contacts."""
     r = np.asarray(radius, np.float64)
-    ratio = overlap / np.minimum(r[i], r[j])
-    return int(len(overlap)), float(overlap.max()), float(ratio.max())
+    i, j, overlap = contact_pairs(position, radius)
+    k, _, wall_overlap = wall_contacts(position, radius, walls)
+    overlaps = np.concatenate([overlap, wall_overlap])
+    if len(overlaps) == 0:
+        return 0, 0.0, 0.0
+    ratios = np.concatenate([overlap / np.minimum(r[i], r[j]), wall_overlap / r[k]])
+    return int(len(overlaps)), float(overlaps.max()), float(ratios.max())
 
 
-def frame_observables(frame: dict, density: float) -> dict:
-    count, overlap, ratio = contacts(frame["position"], frame["radius"])
+def frame_observables(frame: dict, density: float, walls=()) -> dict:
+    count, overlap, ratio = contacts(frame["position"], frame["radius"], walls)
+    v = np.asarray(frame["velocity"], np.float64)
     return {
         "kinetic_energy": kinetic_energy(frame, density),
+        "max_speed": float(np.sqrt(np.einsum("ij,ij->i", v, v).max())) if len(v) else 0.0,
         "contact_count": count,
         "max_overlap": overlap,
         "max_overlap_ratio": ratio,

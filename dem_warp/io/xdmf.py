@@ -3,7 +3,8 @@
 One Grid per frame: Polyvertex topology, XYZ geometry and the velocity / radius / id attributes
 (plus angular_velocity when present), each a HyperSlab DataItem selecting that frame's rows
 of the /particles/all/<element>/value dataset. The file is rewritten (to a temporary name,
-then renamed) after every frame, so it always describes exactly the frames traj.h5 holds.
+then renamed) after every frame, so it always describes exactly the frames traj.h5 holds; so is
+the ParaView state beside it (traj.pvsm, paraview.py) that shows them.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
 import h5py
+
+from .paraview import write_state
 
 NUMBER_TYPES = {"f": "Float", "i": "Int", "u": "UInt"}
 
@@ -37,7 +40,8 @@ def _hyperslab(h5name: str, dataset: h5py.Dataset, frame: int, indent: str) -> s
 
 
 def write_xdmf(xdmf_path: str | Path, h5: h5py.File, h5name: str = "traj.h5"):
-    """Describe every frame of the open traj.h5 `h5` (its current shapes) in xdmf_path."""
+    """Describe every frame of the open traj.h5 `h5` (its current shapes) in xdmf_path, and
+    write the ParaView state over it (xdmf_path with the suffix .pvsm)."""
     part = h5["particles/all"]
     position = part["position/value"]
     times = part["position/time"][()]
@@ -64,3 +68,4 @@ def write_xdmf(xdmf_path: str | Path, h5: h5py.File, h5name: str = "traj.h5"):
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text("".join(out))
     os.replace(tmp, path)
+    write_state(path.with_suffix(".pvsm"), path, h5)
