@@ -19,6 +19,7 @@ import numpy as np
 import warp as wp
 
 from . import grid as grid_mod
+from .census import CENSUS_SIZE, owned_census
 from .contact import contact_kernel
 from .exchange import PrefixSelector
 from .integrate import MONITOR_SIZE, integrate_kernel
@@ -38,29 +39,30 @@ class Device:
         self.device = wp.get_device(warp_device)
         self.stream = wp.Stream(self.device) if self.device.is_cuda else None
         n = len(particles["id"])
-        cap = _capacity_for(n)
-        self.state = State(cap, model.rotation, self.device, model.slots)
-        self.spare = State(cap, model.rotation, self.device, model.slots)
-        self.keys = wp.zeros(2 * cap, dtype=wp.int64, device=self.device)
-        self.order = wp.zeros(2 * cap, dtype=wp.int32, device=self.device)
-        self.bounds = wp.array(np.array([0, n, n, 0, 0], np.int32), device=self.device)
-        self.queries = wp.zeros(5, dtype=wp.int64, device=self.device)
-        self.monitor = wp.zeros(MONITOR_SIZE, dtype=wp.float32, device=self.device)
-        if self.stream is not None:  # page-locked mirrors: the per-step read-back is two async copies and one sync
-            self.pinned_bounds = wp.zeros(5, dtype=wp.int32, device="cpu", pinned=True)
-            self.pinned_monitor = wp.zeros(MONITOR_SIZE, dtype=wp.float32, device="cpu", pinned=True)
-        self.migrated = wp.zeros(1, dtype=wp.int32, device=self.device)
-        walls = model.wall_arrays()
-        self.walls = [wp.array(walls[c], dtype=wp.vec3, device=self.device) for c in ("point", "normal", "lo", "hi")]
-        self.grid_args = model.grid.kernel_args()
-        self.prefix = PrefixSelector(model.rotation, model.slots, self.device)
         self.n = n
         self.host_bounds = np.array([0, n, n, 0, 0])
+        self.host_census = np.zeros(CENSUS_SIZE, np.uint64)
         self.times = defaultdict(float)
         self.counts = defaultdict(int)
         self.cell_start = None
-        self.set_slab(slab, window)
-        with self.scoped():
+        self.prefix = PrefixSelector(model.rotation, model.slots, self.device)
+        self.grid_args = model.grid.kernel_args()
+        with self.scoped():  # every allocation and fill on this device's own stream
+            cap = _capacity_for(n)
+            self.state = State(cap, model.rotation, self.device, model.slots)
+            self._allocate_scratch(cap)
+            self.bounds = wp.array(np.array([0, n, n, 0, 0], np.int32), device=self.device)
+            self.queries = wp.zeros(5, dtype=wp.int64, device=self.device)
+            self.monitor = wp.zeros(MONITOR_SIZE, dtype=wp.float32, device=self.device)
+            self.census = wp.zeros(CENSUS_SIZE, dtype=wp.uint64, device=self.device)
+            if self.stream is not None:  # page-locked mirrors: the read-back is async copies and one sync
+                self.pinned_bounds = wp.zeros(5, dtype=wp.int32, device="cpu", pinned=True)
+                self.pinned_monitor = wp.zeros(MONITOR_SIZE, dtype=wp.float32, device="cpu", pinned=True)
+                self.pinned_census = wp.zeros(CENSUS_SIZE, dtype=wp.uint64, device="cpu", pinned=True)
+            self.migrated = wp.zeros(1, dtype=wp.int32, device=self.device)
+            walls = model.wall_arrays()
+            self.walls = [wp.array(walls[c], dtype=wp.vec3, device=self.device) for c in ("point", "normal", "lo", "hi")]
+            self.set_slab(slab, window)
             self.state.load(particles)
 
     # ---- bookkeeping -------------------------------------------------------------------
@@ -72,13 +74,12 @@ class Device:
         self.slab, self.window = slab, window
         g = self.model.grid
         cells = g.window_cells(window) + 1 if g.dense else 1
-        if self.cell_start is None or self.cell_start.shape[0] != cells:
-            self.cell_start = wp.zeros(cells, dtype=wp.int32, device=self.device)
-            self.cell_count = wp.zeros(cells, dtype=wp.int32, device=self.device)
-        g = self.model.grid
         lo, hi = slab
         q = [g.column_key(lo), g.column_key(hi), g.dead_key, g.column_key(min(lo + 2, hi)), g.column_key(max(hi - 2, lo))]
         with self.scoped():
+            if self.cell_start is None or self.cell_start.shape[0] != cells:
+                self.cell_start = wp.zeros(cells, dtype=wp.int32, device=self.device)
+                self.cell_count = wp.zeros(cells, dtype=wp.int32, device=self.device)
             self.queries.assign(np.array(q, np.int64))
 
     def ensure_capacity(self, n: int):
@@ -86,11 +87,16 @@ class Device:
         if n <= self.state.capacity:
             return
         cap = _capacity_for(n)
-        self.state.grow(cap, keep=int(self.host_bounds[LIVE]))
+        with self.scoped():  # ordered before the arrivals' copies and the next grid build
+            self.state.grow(cap, keep=int(self.host_bounds[LIVE]))
+            self._allocate_scratch(cap)
+        self.counts["grows"] += 1
+
+    def _allocate_scratch(self, cap: int):
+        """The sort's double buffer and key arrays for `cap` entries (radix sort needs 2x)."""
         self.spare = State(cap, self.model.rotation, self.device, self.model.slots)
         self.keys = wp.zeros(2 * cap, dtype=wp.int64, device=self.device)
         self.order = wp.zeros(2 * cap, dtype=wp.int32, device=self.device)
-        self.counts["grows"] += 1
 
     def _timed(self, phase: str, t0: float):
         self.times[phase] += time.perf_counter() - t0
@@ -150,10 +156,16 @@ class Device:
         )
         self._timed("integrate", t0)
 
-    def compute(self):
+    def take_census(self):
+        """(count, id checksum) of the owned run into `census` (census.py), read with the monitor."""
+        wp.launch(owned_census, dim=self.n, inputs=[self.state.id, self.bounds], outputs=[self.census])
+
+    def compute(self, census: bool = True):
         """Grid, forces and integration: everything before the exchange."""
         with self.scoped():
             self.build_grid()
+            if census:
+                self.take_census()
             self.compute_forces()
             self.integrate()
 
@@ -161,17 +173,21 @@ class Device:
         """Bounds to the host (one sync); returns the monitor values of this step."""
         if self.stream is None:  # CPU arrays are host memory already
             self.host_bounds = self.bounds.numpy().astype(np.int64)
+            self.host_census = self.census.numpy().copy()
             return self.monitor.numpy().copy()
         wp.copy(self.pinned_bounds, self.bounds, stream=self.stream)
         wp.copy(self.pinned_monitor, self.monitor, stream=self.stream)
+        wp.copy(self.pinned_census, self.census, stream=self.stream)
         wp.synchronize_stream(self.stream)
         self.host_bounds = self.pinned_bounds.numpy().astype(np.int64)
+        self.host_census = self.pinned_census.numpy().copy()
         return self.pinned_monitor.numpy().copy()
 
     def reset_monitor(self):
         """Start a new monitoring interval (a non-finite count has already stopped the run)."""
         with self.scoped():
             self.monitor.zero_()
+            self.census.zero_()
 
     def select(self, method: str, has_left: bool, has_right: bool) -> dict:
         """Send sets {"left": (state, begin, count), "right": ...} for the existing neighbours."""
@@ -202,7 +218,7 @@ class Device:
         t0 = time.perf_counter()
         live = int(self.host_bounds[LIVE])
         incoming = sum(r[2] for r in runs)
-        self.ensure_capacity(live + incoming)
+        self.ensure_capacity(live + incoming)  # on this device's stream, before the copies
         offset = live
         with self.scoped():
             for src, begin, count in runs:
@@ -230,8 +246,8 @@ class Device:
         """Owned particles per column of the slab, from the grid's column starts."""
         g = self.model.grid
         lo, hi = self.slab
-        q = wp.array(np.array([g.column_key(k) for k in range(lo, hi + 1)], np.int64), device=self.device)
-        out = wp.zeros(hi - lo + 1, dtype=wp.int32, device=self.device)
         with self.scoped():
+            q = wp.array(np.array([g.column_key(k) for k in range(lo, hi + 1)], np.int64), device=self.device)
+            out = wp.zeros(hi - lo + 1, dtype=wp.int32, device=self.device)
             wp.launch(grid_mod.search_keys, dim=hi - lo + 1, inputs=[self.keys, self.n, q], outputs=[out])
             return np.diff(out.numpy().astype(np.int64))

@@ -10,7 +10,11 @@ neighbour needs every particle now in column <= lo. Two ways to find them:
   run, read off the grid's column bounds: no flag, no scan, no packing. It sends a superset;
   the receiver's keep window drops the rest in its next sort.
 - "prefix" (the baseline): flag each owned particle by its new position, inclusive prefix sum,
-  scatter the flagged ones into a compact send buffer. Exact, and correct at any Courant number.
+  scatter the flagged ones into a compact send buffer. Exact for the direct neighbours.
+
+Both rely on no particle moving a voxel in one step. On a step where one did (Courant number
+>= 1), the simulation sends every slab's owned run to every slab within reach instead
+(simulation.py), so neither selection is used and nothing depends on it.
 
 A send is (state, begin, count): the receiver copies it with transport.copy_run.
 """
@@ -63,8 +67,8 @@ class PrefixSelector:
         self.buffers = {}
 
     def _ensure(self, n: int, owned: int):
-        if n > self.capacity:
-            self.capacity = max(n, 2 * self.capacity)
+        if n > self.capacity or not self.buffers:  # an empty slab still gets (empty) buffers
+            self.capacity = max(n, 2 * self.capacity, 16)
             for side in ("left", "right"):
                 self.buffers[side] = (
                     wp.zeros(self.capacity, dtype=wp.int32, device=self.device),
@@ -89,9 +93,11 @@ class PrefixSelector:
         )
         sends = {}
         for side, flags, slots in (("left", fl, sl), ("right", fr, sr)):
-            wp.utils.array_scan(flags[:n], slots[:n], inclusive=True)
             out = self.buffers[side + "_state"]
-            move(state, out, n, "scatter", index=slots, flags=flags)
-            count = int(slots[n - 1 : n].numpy()[0]) if n else 0
+            count = 0
+            if n:
+                wp.utils.array_scan(flags[:n], slots[:n], inclusive=True)
+                move(state, out, n, "scatter", index=slots, flags=flags)
+                count = int(slots[n - 1 : n].numpy()[0])
             sends[side] = (out, 0, count)
         return sends

@@ -3,6 +3,13 @@
 It fixes the feature set the kernels are compiled for (contact law, friction and spin, walls),
 the contact parameters, the global voxel grid and the time step. Nothing here knows how many
 devices run it.
+
+Positions live on the devices in float32 relative to `origin`, the domain centre (float64, on
+the host): the precision of a position then depends on the domain's size, not on where it
+sits, so a scene 1 km from the origin steps exactly like the same scene at the origin. The
+grid and the wall arrays handed to kernels are in this local frame; `walls`, the scene and
+everything a user reads are absolute. `check_precision` refuses a domain too large for float32
+to resolve its particles.
 """
 
 from __future__ import annotations
@@ -32,6 +39,46 @@ class Wall:
     hi: tuple = (UNBOUNDED,) * 3
 
 
+#: float32 must resolve this fraction of the smallest radius anywhere in the domain ...
+RADIUS_RESOLUTION = 1e-4
+#: ... and this fraction of the distance the fastest expected particle moves in one step (x + v dt
+#: rounds to the float32 grid: a speed is quantised by up to half a spacing per step, at most
+#: 12.5 % at the domain's faces here, and proportionally less nearer its centre)
+STEP_RESOLUTION = 0.25
+
+
+class PrecisionError(ValueError):
+    """A domain too large for float32 positions to resolve its particles' size or motion."""
+
+
+def float32_spacing(magnitude: float) -> float:
+    """Distance between adjacent float32 values at |x| = magnitude."""
+    return float(np.spacing(np.float32(max(magnitude, 1e-30))))
+
+
+def check_precision(lower, upper, radius_min: float, dt: float, speed: float) -> None:
+    """Refuse a domain whose float32 local coordinates cannot resolve r or v dt.
+
+    Local coordinates reach half the domain's largest extent; there the float32 spacing must be
+    at most RADIUS_RESOLUTION r_min (an overlap of 1e-4 r is the scale of a stiff contact) and
+    at most STEP_RESOLUTION v dt for the fastest expected speed (the initial speeds and the
+    free-fall speed across the domain): below half a spacing per step a particle does not move.
+    """
+    half = 0.5 * max(float(hi) - float(lo) for lo, hi in zip(lower, upper))
+    spacing = float32_spacing(half)
+    limits = [(RADIUS_RESOLUTION * radius_min, f"{RADIUS_RESOLUTION:g} of the smallest radius {radius_min:g} m")]
+    if speed > 0.0:
+        limits.append((STEP_RESOLUTION * speed * dt,
+                       f"{STEP_RESOLUTION:g} of the step v dt = {speed:.3g} m/s x {dt:.3g} s"))
+    for limit, what in limits:
+        if spacing > limit:
+            raise PrecisionError(
+                f"the domain spans {2 * half:.4g} m, so float32 positions (kept relative to its centre) are "
+                f"{spacing:.3g} m apart at its faces, coarser than {what} ({limit:.3g} m): shrink the domain "
+                "(split the scene), or use larger particles or a larger dt"
+            )
+
+
 @dataclass(frozen=True)
 class Model:
     n_particles: int
@@ -41,6 +88,7 @@ class Model:
     contact: ContactParameters
     walls: tuple
     max_overlap: float
+    origin: tuple = (0.0, 0.0, 0.0)  # float64 domain centre: device positions are relative to it
 
     @property
     def law(self) -> str:
@@ -71,6 +119,7 @@ class Model:
         """`n_particles` (one more than the largest id) overrides the scene's for given states."""
         n_particles = scene.n_particles if n_particles is None else n_particles
         lower, upper = scene.domain.lower, scene.domain.upper
+        origin = tuple(0.5 * (float(lo) + float(hi)) for lo, hi in zip(lower, upper))
         walls = []
         for face in scene.domain.walls:
             axis, sign = BOX_FACES[face]
@@ -91,15 +140,32 @@ class Model:
             n_particles=n_particles,
             dt=float(scene.dt),
             gravity=tuple(float(g) for g in scene.simulation.gravity),
-            grid=GridSpec.build(lower, upper, scene.voxel_size, n_particles),
+            grid=GridSpec.build([lo - o for lo, o in zip(lower, origin)], [hi - o for hi, o in zip(upper, origin)],
+                                scene.voxel_size, n_particles),
             contact=ContactParameters.from_material(scene.material, radius_min),
             walls=tuple(walls),
             max_overlap=float(scene.simulation.max_overlap),
+            origin=origin,
         )
 
+    def to_local(self, x) -> np.ndarray:
+        """Absolute positions (float64 or float32) -> the devices' float32 local frame."""
+        return (np.asarray(x, np.float64) - np.asarray(self.origin)).astype(np.float32)
+
+    def to_absolute(self, x) -> np.ndarray:
+        """Device-frame float32 positions -> absolute float64 positions."""
+        return np.asarray(x, np.float32).astype(np.float64) + np.asarray(self.origin)
+
+    def columns_of(self, x) -> np.ndarray:
+        """Voxel column of absolute positions, with exactly the kernels' float32 arithmetic."""
+        return self.grid.columns_of(self.to_local(x))
+
     def wall_arrays(self) -> dict:
-        """Wall planes as float32 arrays (point, normal, lo, hi), shape (n_walls, 3) each."""
+        """Wall planes as float32 arrays in the local frame (point, normal, lo, hi), (n_walls, 3) each."""
         cols = ("point", "normal", "lo", "hi")
         if not self.walls:
             return {c: np.zeros((0, 3), np.float32) for c in cols}
-        return {c: np.array([getattr(w, c) for w in self.walls], np.float32) for c in cols}
+        out = {c: np.array([getattr(w, c) for w in self.walls], np.float64) for c in cols}
+        for c in ("point", "lo", "hi"):
+            out[c] -= np.asarray(self.origin)
+        return {c: v.astype(np.float32) for c, v in out.items()}

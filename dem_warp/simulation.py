@@ -6,6 +6,13 @@ device selects what its neighbours need (grid columns or prefix sum), the transp
 the send sets, and each device appends its arrivals to the tail of its arrays; its next grid
 build merges them. One device is the same loop with no neighbours. Under MPI each rank runs
 this loop for its own slabs; only the transport knows.
+
+Nothing is lost, whatever the speeds: on a step where a particle moved a voxel or more
+(Courant number C >= 1, known from the monitor before anything is sent) both selections are
+bypassed and every slab sends its whole owned run to every slab within ceil(C) + 1 columns,
+as rebalancing does; the receivers' keep windows sort out the rest. The census (census.py)
+then proves it: owned counts and an id checksum over all devices must equal the scene's at
+every monitor read, or the run stops.
 """
 
 from __future__ import annotations
@@ -16,16 +23,41 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import warp as wp
 
-from . import monitor
+import math
+
+from . import census, monitor
 from .device import Device
 from .domain import Decomposition
 from .exchange import SELECTIONS
-from .integrate import COURANT
-from .model import Model
+from .integrate import COURANT, OVERLAP
+from .model import Model, check_precision
 from .state import EMPTY_SLOT, GATHERED
 from .transport import LocalTransport, copy_run
 
 CUDA_MONITOR_EVERY = 10  # a monitor read is a host sync; on one GPU check every few steps
+
+
+class ParticleLossError(monitor.StabilityError):
+    """The devices together no longer own exactly the scene's particles."""
+
+
+def reach_columns(courant: float) -> int:
+    """Columns an owned particle may have crossed this step: 1 below Courant 1, else ceil(C) + 1
+    (one more than the exact bound, for float32 rounding of the position and of C)."""
+    return 1 if courant < 1.0 else int(math.ceil(courant)) + 1
+
+
+def pairs_within_reach(old, new, reach: int) -> list:
+    """(j, i) for every slab j of `old` whose owned columns, widened by `reach`, meet slab i's
+    keep window in `new`: where j's particles can be now, for owned and ghost copies."""
+    pairs = []
+    for i in range(new.n_devices):
+        lo, hi = new.keep_window(i)
+        for j in range(old.n_devices):
+            olo, ohi = old.slab(j)
+            if j != i and olo - reach <= hi and ohi - 1 + reach >= lo:
+                pairs.append((j, i))
+    return pairs
 
 
 def resolve_devices(devices, kind: str, count: int) -> list:
@@ -81,6 +113,7 @@ class Simulation:
         self.courant_guard = getattr(spec, "courant_guard", True) if courant_guard is None else courant_guard
         self.step_count = step
         self.counters = {"fallbacks": 0, "rebalances": 0, "courant_violations": 0, "max_courant": 0.0}
+        self._peak_overlap = 0.0
         self.wall_time = 0.0
         self._steps_run = 0
 
@@ -90,6 +123,11 @@ class Simulation:
                 f"initial state has radius {float(np.max(particles['radius'])):g} above the scene's largest "
                 f"radius {scene.radius_max:g}, which sets the voxel size"
             )
+        particles = self._to_local(particles)
+        check_precision(scene.domain.lower, scene.domain.upper, float(np.min(particles["radius"])), self.model.dt,
+                        self._expected_speed(particles["v"]))
+        self._ids = np.sort(np.asarray(particles["id"]))
+        self._census = census.checksum(self._ids)
         g = self.model.grid
         cols = g.columns_of(particles["x"])
         if splits is None:
@@ -109,6 +147,26 @@ class Simulation:
         self._pool = None
         if len(self.devices) > 1 and all(d.device.is_cpu for d in self.devices):
             self._pool = ThreadPoolExecutor(len(self.devices), thread_name_prefix="dem-device")
+
+    def _to_local(self, particles: dict) -> dict:
+        """Positions into the devices' frame; an "origin" entry marks them as local already
+        (checkpoints store them so: a restart is bitwise whatever the positions)."""
+        out = dict(particles)
+        origin = out.pop("origin", None)
+        if origin is None:
+            out["x"] = self.model.to_local(out["x"])
+        elif not np.array_equal(np.asarray(origin, np.float64), np.asarray(self.model.origin)):
+            out["x"] = self.model.to_local(np.asarray(out["x"], np.float32).astype(np.float64) + origin)
+        else:
+            out["x"] = np.asarray(out["x"], np.float32)
+        return out
+
+    def _expected_speed(self, v) -> float:
+        """The fastest speed to expect: the initial speeds, or free fall across the domain."""
+        d = self.scene.domain
+        height = max(float(hi) - float(lo) for lo, hi in zip(d.lower, d.upper))
+        fall = math.sqrt(2.0 * float(np.linalg.norm(self.model.gravity)) * height)
+        return max(fall, float(np.max(np.linalg.norm(v, axis=1))) if len(v) else 0.0)
 
     def _initial_particles(self) -> dict:
         p = self.scene.build_particles()
@@ -148,16 +206,30 @@ class Simulation:
             if n and self.n_slabs == 1 and self.step_count % CUDA_MONITOR_EVERY:
                 d = self.devices[0]
                 if d.device.is_cuda:  # the loop checks a GPU run every few steps: check the last one
-                    self._judge([d.read_back()])
+                    self._judge([d.read_back()], False)
         finally:
             self.wall_time += time.perf_counter() - t0
 
-    def gather(self) -> dict:
+    def gather(self, local: bool = False) -> dict:
         """All owned particles (of every rank) as host arrays sorted by id: id, position,
-        velocity, radius[, angular_velocity][, contact_partner, contact_displacement]."""
+        velocity, radius[, angular_velocity][, contact_partner, contact_displacement].
+
+        position is absolute float64; with local=True it is the devices' float32 frame and
+        "origin" is added (what a checkpoint stores: Simulation(initial=...) restarts bitwise)."""
         merged = self._collect([self._owned_now(d) for d in self.devices])
         order = np.argsort(merged["id"], kind="stable")
-        return {GATHERED[k]: v[order] for k, v in merged.items()}
+        out = {GATHERED[k]: v[order] for k, v in merged.items()}
+        if local:
+            out["origin"] = np.asarray(self.model.origin, np.float64)
+        else:
+            out["position"] = self.model.to_absolute(out["position"])
+        return out
+
+    def take_peaks(self) -> dict:
+        """{"max_overlap_ratio"}: the largest overlap / smaller radius (pairs and walls) seen by
+        the monitor since the previous call, over every device and rank; resets."""
+        peak, self._peak_overlap = self._peak_overlap, 0.0
+        return {"max_overlap_ratio": float(peak)}
 
     @property
     def stats(self) -> dict:
@@ -176,7 +248,8 @@ class Simulation:
             "steps": self.step_count, "time": self.time, "dt": self.dt, "wall_time": self.wall_time,
             "particle_steps_per_s": self.model.n_particles * self._steps_run / self.wall_time if self.wall_time else 0.0,
             "selection": self.selection,
-            "split_planes": self.decomposition.planes(self.model.grid.lower[0], self.model.grid.voxel).tolist(),
+            "split_planes": (self.decomposition.planes(self.model.grid.lower[0], self.model.grid.voxel)
+                             + self.model.origin[0]).tolist(),
             "devices": per_device, **self.counters,
         }
 
@@ -192,47 +265,46 @@ class Simulation:
             return [fn(x) for x in items]
         return list(self._pool.map(fn, items))
 
+    def _census_due(self) -> bool:
+        """Whether this step's monitor read includes the census (every read on the CPU; on GPUs
+        every CUDA_MONITOR_EVERY steps: a loss persists, so it is caught at the next one)."""
+        return self.devices[0].device.is_cpu or self.step_count % CUDA_MONITOR_EVERY == 0
+
     def _advance(self):
         self.step_count += 1
         self._steps_run += 1
+        take = self.n_slabs > 1 and self._census_due()
         if self.n_slabs == 1:
             d = self.devices[0]
-            d.compute()
+            d.compute(take)
             if d.device.is_cpu or self.step_count % CUDA_MONITOR_EVERY == 0:
-                self._judge([d.read_back()])
+                self._judge([d.read_back()], take)
             return
         k = self.n_slabs
-        rebalance = bool(self.rebalance_every) and self.step_count % self.rebalance_every == 0
-
-        def local(d):
-            """Compute, then pick this device's sends: a device whose own particles moved a
-            voxel this step falls back to prefix selection (the guard is local: its sends hold
-            only its own particles)."""
-            if self._pool is not None:
-                d.compute()
-            values = d.read_back()
-            if rebalance:
-                return values, None
-            method = self.selection
-            if self.courant_guard and values[COURANT] >= 1.0:
-                method = "prefix"
-            return values, d.select(method, d.index > 0, d.index < k - 1)
-
         if self._pool is None:  # GPUs: enqueue every device's work before the first sync
             for d in self.devices:
-                d.compute()
-        results = self._map(local)
-        courant = self._judge([values for values, _ in results])
-        if courant >= 1.0 and self.courant_guard and self.selection == "grid":
-            self.counters["fallbacks"] += 1
+                d.compute(take)
+
+        def local(d):
+            if self._pool is not None:
+                d.compute(take)
+            return d.read_back()
+
+        courant = self._judge(self._map(local), take)
+        rebalance = bool(self.rebalance_every) and self.step_count % self.rebalance_every == 0
         if rebalance:
             self._rebalance(courant)
             return
+        if courant >= 1.0 and self.courant_guard:  # a particle may be past a neighbour: send within reach
+            self.counters["fallbacks"] += 1
+            self._deliver_owned(self.decomposition, reach_columns(courant))
+            return
+        sends = self._map(lambda d: d.select(self.selection, d.index > 0, d.index < k - 1))
         outgoing = {}
-        for d, (_, sends) in zip(self.devices, results):
+        for d, side_runs in zip(self.devices, sends):
             for side, dst in (("left", d.index - 1), ("right", d.index + 1)):
-                if side in sends:
-                    outgoing[(d.index, dst)] = sends[side]
+                if side in side_runs:
+                    outgoing[(d.index, dst)] = side_runs[side]
         expected = [(src, d.index) for d in self.devices for src in (d.index - 1, d.index + 1) if 0 <= src < k]
         self._deliver(outgoing, expected)
 
@@ -241,17 +313,47 @@ class Simulation:
         incoming = self.transport.exchange(outgoing, expected, self._by_index)
         self._map(lambda d: d.receive([run for (src, dst), run in sorted(incoming.items()) if dst == d.index], copy_run))
 
-    def _judge(self, values: list) -> float:
-        """Apply the monitor to this step's values (all ranks); returns the Courant number."""
+    def _deliver_owned(self, new, reach: int):
+        """Send each slab's whole owned run to every slab of `new` it can reach (rebalancing, and
+        steps with Courant >= 1); the keep windows of the next grid build drop the rest."""
+        pairs = pairs_within_reach(self.decomposition, new, reach)
+        outgoing = {(j, i): self._by_index[j].owned_run() for j, i in pairs if j in self._by_index}
+        for d in self.devices:
+            if new is not self.decomposition:
+                d.set_slab(new.slab(d.index), new.keep_window(d.index))
+        self._deliver(outgoing, [(j, i) for j, i in pairs if i in self._by_index])
+
+    def _judge(self, values: list, take_census: bool = False) -> float:
+        """Apply the monitor (and the census) to this step's values, all ranks; returns the
+        Courant number."""
         merged = self.transport.allreduce_max(np.max(np.stack(values), axis=0))
         courant = float(merged[COURANT])
         self.counters["max_courant"] = max(self.counters["max_courant"], courant)
+        self._peak_overlap = max(self._peak_overlap, float(merged[OVERLAP]))
         if courant >= 1.0:
             self.counters["courant_violations"] += 1
         monitor.check(merged, self.step_count, self.model, self._integrated, 1.0 if self.strict_courant else None)
+        if take_census:
+            self._check_census(courant)
         for d in self.devices:
             d.reset_monitor()
         return courant
+
+    def _check_census(self, courant: float):
+        """Owned counts and id checksum of all devices against the scene's (census.py)."""
+        parts = [p for rank in self.transport.allgather([d.host_census for d in self.devices]) for p in rank]
+        if census.combine(parts) == self._census:
+            return
+        owned = self._collect([self._owned_now(d) for d in self.devices])["id"]
+        ids, counts = np.unique(owned, return_counts=True)
+        lost = np.setdiff1d(self._ids, ids)[:5].tolist()
+        doubled = ids[counts > 1][:5].tolist()
+        raise ParticleLossError(
+            f"step {self.step_count}: the devices own {len(owned)} particles, the scene has {len(self._ids)} "
+            f"(missing ids {lost}, owned twice {doubled}); largest Courant number {self.counters['max_courant']:.3g} "
+            f"voxels per step with selection {self.selection!r}, courant_guard {self.courant_guard}. Keep "
+            "devices.courant_guard = true (sends within reach on fast steps) or lower dt."
+        )
 
     def _rebalance(self, courant: float):
         """Move the split planes to even out owned counts, then migrate accordingly."""
@@ -260,19 +362,7 @@ class Simulation:
         for part in self.transport.allgather(local):
             counts.update(part)
         new = Decomposition.balanced(np.concatenate([counts[i] for i in range(self.n_slabs)]), self.n_slabs)
-        old = self.decomposition
-        reach = 1 if courant < 1.0 else old.n_columns  # how far an owned particle may have moved
-        pairs = []
-        for i in range(self.n_slabs):
-            lo, hi = new.keep_window(i)
-            for j in range(self.n_slabs):
-                olo, ohi = old.slab(j)
-                if j != i and olo - reach <= hi and ohi - 1 + reach >= lo:
-                    pairs.append((j, i))
-        outgoing = {(j, i): self._by_index[j].owned_run() for j, i in pairs if j in self._by_index}
-        for d in self.devices:
-            d.set_slab(new.slab(d.index), new.keep_window(d.index))
-        self._deliver(outgoing, [(j, i) for j, i in pairs if i in self._by_index])
+        self._deliver_owned(new, reach_columns(courant))
         self.decomposition = new
         self.counters["rebalances"] += 1
 

@@ -25,7 +25,7 @@ def test_ghosts_are_exactly_the_particles_within_g_of_the_slab(selection):
     d, lower = sim.model.grid.voxel, sim.model.grid.lower[0]
     for steps in (1, 40, 200):
         sim.step(steps)
-        snap = sim.gather()
+        snap = sim.gather(local=True)  # the devices' frame, as the grid's lower and held() are
         x = snap["position"][:, 0].astype(np.float64)
         for dev in sim.devices:
             lo, hi = (lower + d * k for k in dev.slab)
@@ -101,13 +101,13 @@ def test_courant_guard_falls_back_to_prefix_and_matches_one_device():
     assert np.array_equal(a["id"], b["id"]) and np.array_equal(a["position"], b["position"])
 
 
-def test_grid_selection_without_the_guard_loses_the_fast_particle():
+def test_grid_selection_without_the_guard_stops_on_the_lost_particle():
     # The method's assumption fails: the particle jumps from column m-3 (not sent) past the
-    # plane, so the left device drops it and the right device never receives it.
+    # plane, so the left device drops it and the right device never receives it. The census
+    # (count + id checksum over the devices) catches the loss at the next monitor read.
     unguarded = fast_particle(2, False)
-    unguarded.step(3)
-    s = unguarded.gather()
-    assert 0 not in s["id"]
+    with pytest.raises(dw.StabilityError, match=r"step 2: the devices own 35 particles, the scene has 36 \(missing ids \[0\]"):
+        unguarded.step(3)
     assert unguarded.stats["fallbacks"] == 0
 
 

@@ -63,10 +63,11 @@ def configurations():
     yield "clustered", *thin(x, np.full(len(x), R)), (-0.25, 0.25)
     # entirely at negative coordinates, far from the origin (wp.HashGrid lost neighbours there)
     yield "negative", *thin(rng.uniform(-3.1, -2.9, (600, 3)), np.full(600, R)), (-3.2, -2.8)
-    # sparse pairs and triples in a huge domain: memory must not scale with its volume
-    seeds = rng.uniform(-400, 400, (30, 3))
+    # sparse pairs and triples in a huge domain (5e8 voxels, the largest float32 resolves for
+    # this radius: model.check_precision): memory must not scale with its volume
+    seeds = rng.uniform(-7, 7, (30, 3))
     x = np.concatenate([seeds, seeds + [1.5 * R, 0, 0], seeds + [0, -1.7 * R, 0.3 * R]])
-    yield "sparse-huge", x, np.full(len(x), R), (-500, 500)
+    yield "sparse-huge", x, np.full(len(x), R), (-8, 8)
 
 
 @pytest.mark.parametrize("name,x,r,box", list(configurations()), ids=lambda v: v if isinstance(v, str) else "")
@@ -82,14 +83,14 @@ def test_contact_forces_match_brute_force(name, x, r, box):
 
 
 def test_huge_domain_allocates_per_particle_not_per_voxel():
-    # 90 particles in a domain of 5e4^3 voxels: every device array is sized by the particle count.
-    sc = scene([{"kind": "list", "radius": R, "positions": [[0, 0, 0]]}], HOOKE, lower=(-500,) * 3, upper=(500,) * 3, dt=1e-6)
+    # 90 particles in a domain of 800^3 voxels: every device array is sized by the particle count.
+    sc = scene([{"kind": "list", "radius": R, "positions": [[0, 0, 0]]}], HOOKE, lower=(-8,) * 3, upper=(8,) * 3, dt=1e-6)
     initial = {"x": np.zeros((90, 3), np.float32), "v": np.zeros((90, 3), np.float32),
                "id": np.arange(90, dtype=np.int32), "radius": np.full(90, R, np.float32)}
-    initial["x"][:, 0] = np.linspace(-400, 400, 90)
+    initial["x"][:, 0] = np.linspace(-7.5, 7.5, 90)
     sim = dw.Simulation(sc, initial=initial)
     d = sim.devices[0]
-    assert sim.model.grid.dims[0] == 50000
+    assert sim.model.grid.dims[0] == 800
     sizes = [a.size for a in (d.state.x, d.spare.x, d.keys, d.order)]
     assert max(sizes) < 1000
 

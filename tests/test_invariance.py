@@ -17,7 +17,7 @@ CHUNK = 50
 
 def run(sim):
     """Advance STEPS; returns the final gather and (leftward, rightward) slab crossings seen."""
-    cols = sim.model.grid.columns_of
+    cols = sim.model.columns_of
     owner = lambda s: np.searchsorted(np.array(sim.decomposition.splits), cols(s["position"]), side="right")
     prev, left, right = owner(sim.gather()), 0, 0
     for _ in range(STEPS // CHUNK):

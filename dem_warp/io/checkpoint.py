@@ -3,7 +3,9 @@
 The engine sorts by (cell, id) every step, so the owned particles (sorted by id), the step
 count and the split planes are the whole state. Saved: x, v, id, radius[, omega] exactly as
 gathered (with the tangential contact history when the model keeps one), step, time, dt,
-splits, the resolved scene TOML and the run folder it belongs to.
+splits, the resolved scene TOML and the run folder it belongs to. Positions are stored as the
+devices hold them, float32 relative to the `origin` attribute (the domain centre), so that
+restarting reproduces them bit for bit wherever the domain lies.
 Written to a temporary name and renamed, so an interrupt never leaves half a checkpoint.
 """
 
@@ -35,6 +37,8 @@ def write_checkpoint(path: str | Path, frame: dict, step: int, time: float, dt: 
         f.attrs["time"] = np.float64(time)
         f.attrs["dt"] = np.float64(dt)
         f.attrs["splits"] = np.asarray(splits, np.int64)
+        if "origin" in frame:  # positions in the devices' frame (Simulation.gather(local=True))
+            f.attrs["origin"] = np.asarray(frame["origin"], np.float64)
         f.attrs.create("scene_toml", scene_toml, dtype=h5py.string_dtype())
         f.attrs.create("run_dir", str(Path(run_dir).resolve()), dtype=h5py.string_dtype())
         for key, name in GATHERED.items():
@@ -44,7 +48,7 @@ def write_checkpoint(path: str | Path, frame: dict, step: int, time: float, dt: 
 
 
 def read_checkpoint(path: str | Path) -> dict:
-    """{"initial": {x, v, id, radius[, omega]}, step, time, dt, splits, scene_toml, run_dir}."""
+    """{"initial": {x (local), origin, v, id, radius[, omega]...}, step, time, dt, splits, scene_toml, run_dir}."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
@@ -53,6 +57,8 @@ def read_checkpoint(path: str | Path) -> dict:
             if f.attrs.get("format") != FORMAT:
                 raise CheckpointError(f"{path}: not a dem_warp checkpoint (no format attribute {FORMAT!r})")
             initial = {k: f[k][()] for k in GATHERED if k in f}
+            if "origin" in f.attrs:  # else the positions are absolute
+                initial["origin"] = np.asarray(f.attrs["origin"], np.float64)
             return {
                 "initial": initial,
                 "step": int(f.attrs["step"]),
