@@ -110,7 +110,7 @@ def window_misses(sim) -> int:
     from dem_warp.device import LIVE, OWNED_END, OWNED_START
 
     g = sim.gather()
-    cols = sim.model.grid.columns_of(g["position"])
+    cols = sim.model.columns_of(g["position"])
     missed = 0
     for d in sim.devices:
         d.read_back()
