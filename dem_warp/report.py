@@ -198,7 +198,7 @@ class _Canvas:
         for k, name in enumerate(AXES):
             label = "" if cut is not None and k == cut[0] else f"{name} [m]"
             getattr(ax, f"set_{name}label")(label)
-        self.norm = plt.Normalize(0.0, max(vmax, 1e-12))
+        self.norm = plt.Normalize(0.0, vmax if vmax > 0.0 else 1.0)  # all at rest: any range
         self.fig.colorbar(plt.cm.ScalarMappable(self.norm, "viridis"), ax=ax, shrink=0.7, label="speed [m/s]")
         jac = _pixels_per_metre(self.fig, ax, 0.5 * (lower + upper), float(np.max(upper - lower)))
         _ticks(ax, lower, upper, jac, cut[0] if cut is not None else None)

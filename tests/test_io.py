@@ -2,6 +2,7 @@
 
 import math
 import xml.etree.ElementTree as ET
+from collections import namedtuple
 
 import h5py
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 from dem_warp.io import (TrajectoryWriter, contact_pairs, contacts, kinetic_energy, read_checkpoint, read_frame,
                          write_checkpoint, write_xdmf)
 from dem_warp.io.checkpoint import CheckpointError
+from dem_warp.io.observables import frame_observables, wall_contacts
 from dem_warp.scene import Scene
 
 SCENE = Scene.from_dict({
@@ -55,6 +57,48 @@ def test_contacts_none_and_touching():
     x[1, 0] = 0.019
     count, ov, ratio = contacts(x, r)
     assert count == 1 and ov == pytest.approx(0.001, rel=1e-4) and ratio == pytest.approx(0.1, rel=1e-4)
+
+
+Wall = namedtuple("Wall", "point normal lo hi")  # duck-types model.Wall (absolute coordinates)
+FAR = (1e30,) * 3
+
+
+def test_wall_contacts_by_geometry():
+    """Particle-wall overlaps worked out by hand (r = 0.1): a floor, its back side, touching;
+    a bounded plate's rim (nearest point on its edge) and past its reach; a box corner that
+    touches two faces at once."""
+    floor = Wall((0, 0, 0), (0, 0, 1), tuple(-v for v in FAR), FAR)
+    side = Wall((0, 0, 0), (1, 0, 0), tuple(-v for v in FAR), FAR)  # the x- face of a box
+    plate = Wall((0, 0, 0.5), (0, 0, 1), (0, 0, 0.5), (1, 1, 0.5))  # a 1 m x 1 m plate at z = 0.5
+    cases = [  # position, walls, expected {wall index: overlap}
+        ((5, 5, 0.08), [floor], {0: 0.02}),                  # resting on the floor, 2 cm in
+        ((5, 5, -0.05), [floor], {}),                        # behind the plane: no contact
+        ((5, 5, 0.1), [floor], {}),                          # exactly touching: no contact
+        ((1.03, 0.5, 0.54), [plate], {0: 0.1 - math.hypot(0.03, 0.04)}),  # on the rim x = 1
+        ((1.2, 0.5, 0.55), [plate], {}),                     # in front of the plane, past the rim's reach
+        ((0.5, 0.5, 0.45), [plate], {}),                     # under the plate (behind it)
+        ((0.05, 5, 0.07), [side, floor], {0: 0.05, 1: 0.03}),  # in a corner: both faces
+    ]
+    for x, walls, expect in cases:
+        i, w, overlap = wall_contacts(np.array([x], np.float64), np.array([0.1]), walls)
+        assert dict(zip(w.tolist(), overlap.tolist())) == pytest.approx(expect, abs=1e-12), x  # float64 arithmetic
+        assert np.all(i == 0)
+
+
+def test_frame_observables_count_walls():
+    """contact_count, max_overlap and max_overlap_ratio include wall contacts: two spheres
+    resting on a floor and touching each other give 3 contacts; the largest ratio is the
+    small sphere's floor overlap over its own radius."""
+    floor = Wall((0, 0, 0), (0, 0, 1), tuple(-v for v in FAR), FAR)
+    frame = {"position": np.array([[0.0, 0, 0.095], [0.14, 0, 0.045]]),  # r 0.1 and 0.05
+             "radius": np.array([0.1, 0.05]), "velocity": np.array([[0.0, 0, 0], [0, 3, 4]])}
+    pair = 0.15 - math.hypot(0.14, 0.05)
+    got = frame_observables(frame, 1000.0, [floor])
+    assert got["contact_count"] == 3
+    assert got["max_overlap"] == pytest.approx(max(0.005, 0.005, pair), abs=1e-12)
+    assert got["max_overlap_ratio"] == pytest.approx(max(0.005 / 0.1, 0.005 / 0.05, pair / 0.05), abs=1e-12)
+    assert got["max_speed"] == pytest.approx(5.0, rel=1e-12)
+    assert frame_observables(frame, 1000.0)["contact_count"] == 1  # without the floor: the pair only
 
 
 def test_kinetic_energy_by_hand():
