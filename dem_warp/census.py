@@ -10,7 +10,8 @@ duplicate of another id all change the checksum (a collision needs a 2^-64 coinc
 from __future__ import annotations
 
 import numpy as np
-import warp as wp
+
+from ._warp import wp  # Warp with dem_warp's settings, before the first kernel is defined
 
 COUNT, CHECKSUM = 0, 1
 CENSUS_SIZE = 2

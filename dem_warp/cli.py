@@ -57,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="summarise a traj.h5, run folder or checkpoint.h5")
     i.add_argument("file", metavar="FILE")
 
+    sub.add_parser("keys", help="print the scene key reference (every section and key: meaning, unit, default, "
+                   "allowed values, example)")
+
     d = sub.add_parser("render", help="write a PNG of one frame (needs matplotlib)")
     d.add_argument("run", metavar="RUN", help="run folder or traj.h5")
     d.add_argument("--frame", type=int, default=-1, metavar="K", help="frame index (default -1: the last)")
@@ -76,7 +79,7 @@ def _fail(message: str, code: int = EXIT_INPUT) -> int:
 
 
 def _quiet_warp():
-    import warp as wp
+    from ._warp import wp
 
     wp.config.log_level = wp.LOG_ERROR  # no init banner or module-load lines in the run's output
 
@@ -101,19 +104,15 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _dispatch(args, argv) -> int:
-
-    from .io import CheckpointError
-    from .monitor import StabilityError
-    from .runner import RunOptions, UsageError, execute
+    """One command. `info` and `keys` import neither Warp nor the engine: only what they read."""
     from .scene import SceneError
 
     try:
-        if args.command == "run":
-            _quiet_warp()
-            opts = RunOptions(scene=args.scene, devices=args.devices, selection=args.selection, steps=args.steps,
-                              out=args.out, overrides=args.overrides, restart=args.restart, quiet=args.quiet,
-                              overwrite=args.overwrite, command=["dem-warp", *argv])
-            return execute(opts)
+        if args.command == "keys":
+            from .scene import reference
+
+            print(reference())
+            return 0
         if args.command == "info":
             from .report import info
 
@@ -124,15 +123,39 @@ def _dispatch(args, argv) -> int:
 
             print(render(args.run, args.frame, args.output, cut=args.cut, frames=args.frames, fps=args.fps))
             return 0
-    except (SceneError, UsageError, CheckpointError, FileNotFoundError, ValueError) as e:
+        if args.command == "run":
+            return _run(args, argv)
+    except (SceneError, FileNotFoundError, ValueError) as e:
         return _fail(str(e))
-    except StabilityError as e:
-        return _fail(str(e), EXIT_UNSTABLE)
     except RuntimeError as e:  # render without matplotlib
         return _fail(str(e))
     except OSError as e:  # unreadable or unwritable files
-        return _fail(f"{e}")
+        return _fail(_os_message(e))
     return _fail(f"unknown command {args.command!r}")
+
+
+def _run(args, argv) -> int:
+    _quiet_warp()
+    from .io import CheckpointError
+    from .monitor import StabilityError
+    from .runner import RunOptions, UsageError, execute
+
+    opts = RunOptions(scene=args.scene, devices=args.devices, selection=args.selection, steps=args.steps,
+                      out=args.out, overrides=args.overrides, restart=args.restart, quiet=args.quiet,
+                      overwrite=args.overwrite, command=["dem-warp", *argv])
+    try:
+        return execute(opts)
+    except (UsageError, CheckpointError) as e:
+        return _fail(str(e))
+    except StabilityError as e:
+        return _fail(str(e), EXIT_UNSTABLE)
+
+
+def _os_message(e: OSError) -> str:
+    """"PATH: what went wrong" rather than Python's "[Errno 2] ... : 'PATH'"."""
+    if e.filename is not None and e.strerror:
+        return f"{e.filename}: {e.strerror}"
+    return str(e)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import warp as wp
+
+from ._warp import wp  # Warp with dem_warp's settings, before the first kernel is defined
 
 
 DENSE_CELLS = 8  # a cell-start table when the domain has at most this many cells per particle

@@ -73,7 +73,7 @@ def info(path: str | Path) -> str:
     with f:
         if f.attrs.get("format") == "dem_warp-checkpoint-1":
             ids = f["id"]
-            splits = list(f.attrs["splits"])
+            splits = [int(c) for c in f.attrs["splits"]]  # plain numbers, not numpy reprs
             return (f"{p}: dem_warp checkpoint (dem_warp {f.attrs['version']})\n"
                     f"  step {int(f.attrs['step'])}, t = {float(f.attrs['time']):.6g} s, dt = {float(f.attrs['dt']):.4g} s\n"
                     f"  {ids.shape[0]} particles, arrays {', '.join(sorted(f.keys()))}\n"

@@ -190,9 +190,9 @@ class _Signals:
 # --------------------------------------------------------------------------- helpers
 
 
-def _scene_from_text(text: str, source: str) -> Scene:
+def _scene_from_text(text: str, source: str, overrides=()) -> Scene:
     try:
-        return Scene.from_dict(tomllib.loads(text), source)
+        return Scene.from_dict(tomllib.loads(text), source, overrides)
     except tomllib.TOMLDecodeError as e:
         raise UsageError(f"{source}: invalid scene TOML in the checkpoint ({e})") from None
 
@@ -234,18 +234,15 @@ def _versions() -> dict:
 
 
 def prepare(opts: RunOptions):
-    """Resolve scene, checkpoint and run folder; raises UsageError / SceneError on bad input."""
+    """Resolve scene, checkpoint and run folder; raises UsageError / SceneError on bad input.
+
+    The scene's overrides are, in order: every --set, then --devices, --steps and --selection
+    (so those options win over a --set of the same key); they are applied to the raw scene,
+    which is then validated once.
+    """
     ck = dio.read_checkpoint(opts.restart) if opts.restart else None
-    if opts.scene is not None:
-        if not Path(opts.scene).is_file():
-            raise UsageError(f"{opts.scene}: no such scene file")
-        scene = load_scene(opts.scene)
-    elif ck is not None:
-        scene = _scene_from_text(ck["scene_toml"], f"{opts.restart} (scene)")
-    else:
-        raise UsageError("run: give a SCENE file (or --restart CHECKPOINT)")
     count, names = parse_devices(opts.devices)
-    overrides = list(opts.overrides)
+    overrides = [(text, "--set") for text in opts.overrides]
     if ck is not None:
         k = len(ck["splits"]) - 1
         if count is not None and count != k:
@@ -253,19 +250,27 @@ def prepare(opts: RunOptions):
                              f"a restart continues on {k}")
         count = k
     if count is not None:
-        overrides.append(f"devices.count={count}")
-    if names is not None and names[0].startswith("cuda"):
-        overrides.append('devices.kind="cuda"')
-    elif names is not None:
-        overrides.append('devices.kind="cpu"')
+        overrides.append((f"devices.count={count}", f"--devices {opts.devices}" if opts.devices else "the checkpoint"))
+    if names is not None:
+        overrides.append((f'devices.kind="{"cuda" if names[0].startswith("cuda") else "cpu"}"', f"--devices {opts.devices}"))
     if opts.steps is not None:
         if opts.steps < 0:
             raise UsageError(f"--steps {opts.steps}: must be >= 0")
-        overrides.append(f"simulation.steps={opts.steps}")
+        overrides.append((f"simulation.steps={opts.steps}", f"--steps {opts.steps}"))
     if opts.selection is not None:
-        overrides.append(f'devices.selection="{opts.selection}"')
-    if overrides:
-        scene = scene.with_overrides(overrides)
+        overrides.append((f'devices.selection="{opts.selection}"', f"--selection {opts.selection}"))
+    if opts.scene is not None:
+        path = Path(opts.scene)
+        if path.is_dir() and (path / "checkpoint.h5").is_file():
+            raise UsageError(f"{opts.scene}: is a run folder, not a scene file; continue that run with "
+                             f"--restart {path / 'checkpoint.h5'}, or run its scene, {path / 'scene.toml'}")
+        if not path.exists():
+            raise UsageError(f"{opts.scene}: no such scene file")
+        scene = load_scene(opts.scene, overrides)
+    elif ck is not None:
+        scene = _scene_from_text(ck["scene_toml"], f"{opts.restart} (scene)", overrides)
+    else:
+        raise UsageError("run: give a SCENE file (or --restart CHECKPOINT)")
     if ck is not None:
         saved = _scene_from_text(ck["scene_toml"], f"{opts.restart} (scene)")
         a, b = _physics(saved), _physics(scene)
@@ -294,7 +299,68 @@ def prepare(opts: RunOptions):
         if present and not overwrite:
             raise UsageError(f"{run_dir}: already holds a run ({', '.join(present)}); pass --overwrite to replace "
                              "it, --out DIR for another folder, or --restart its checkpoint.h5 to continue it")
-    return scene, ck, names, run_dir, append
+    try:  # before Warp starts: an impossible folder is bad input, not a failure at the end
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"{run_dir}: cannot create the run folder ({e.strerror}); choose another "
+                         f"{'--out' if opts.out else 'output.dir or --out'}") from None
+    return scene, ck, names, run_dir, append, _previous_summary(ck)
+
+
+def _previous_summary(ck) -> dict | None:
+    """The summary.json of the run a checkpoint continues, when it ended at the checkpoint's step
+    (a run stopped past its last checkpoint cannot be split at it)."""
+    if ck is None:
+        return None
+    try:
+        previous = json.loads((Path(ck["run_dir"]) / "summary.json").read_text())
+        if previous["stats"]["steps"] == ck["step"]:
+            return previous
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return None
+
+
+def choose_devices(scene: Scene, names, option: str | None) -> tuple[list, str]:
+    """This process's device names and why they were chosen ("auto", "auto: no CUDA device",
+    'devices.kind = "cpu"', "--devices cpu,cpu"); starts Warp, saying nothing about CUDA unless
+    a CUDA device was asked for.
+
+    kind "auto" and "cuda" put devices.count slabs on cuda:0..n-1 round robin; "auto" falls back
+    to the CPU when Warp finds no CUDA device, "cuda" is then bad input.
+    """
+    from . import _warp
+
+    kind = scene.devices.kind
+    notes = _warp.init()
+    import warp as wp
+
+    n_gpu = wp.get_cuda_device_count()
+    cuda_wanted = kind == "cuda" if names is None else names[0].startswith("cuda")
+    if cuda_wanted and n_gpu == 0:
+        reason = f" ({notes[0].removeprefix('Warp CUDA warning: ').rstrip('.')})" if notes else ""
+        if names is not None:
+            raise UsageError(f"--devices {option}: Warp finds no CUDA device on this machine{reason}; "
+                             "use --devices cpu or a count")
+        raise UsageError(f'{scene.source}: devices.kind = "cuda": Warp finds no CUDA device on this machine{reason}; '
+                         'set devices.kind = "auto" or "cpu" (or pass --devices cpu)')
+    if cuda_wanted:
+        for line in notes:  # a driver that works but complained: worth seeing when CUDA is in use
+            print(line, file=sys.stderr, flush=True)
+    if names is not None:
+        return list(names), f"--devices {option}"
+    if kind == "cpu" or n_gpu == 0:
+        return ["cpu"] * scene.devices.count, ('devices.kind = "cpu"' if kind == "cpu" else "auto: no CUDA device")
+    return [f"cuda:{i % n_gpu}" for i in range(scene.devices.count)], ("auto" if kind == "auto" else 'devices.kind = "cuda"')
+
+
+def describe_devices(names: list) -> str:
+    """ "cpu", "2 slabs on cpu", "cuda:0 NVIDIA H100 80GB HBM3", "2 slabs on cuda:0 ..., cuda:1 ..." """
+    from . import _warp
+
+    unique = list(dict.fromkeys(names))
+    text = ", ".join(n if n == "cpu" else f"{n} {_warp.device_name(n)}" for n in unique)
+    return text if len(names) == 1 else f"{len(names)} slabs on {text}"
 
 
 def _rank_devices(names, scene, ck, size: int) -> list:
@@ -308,11 +374,11 @@ def _rank_devices(names, scene, ck, size: int) -> list:
         per_rank = len(names) if names is not None else scene.devices.count if scene.devices.count > 1 else 1
     if names is not None and len(names) == per_rank:
         return names
-    if scene.devices.kind == "cuda":
-        import warp as wp
+    import warp as wp
 
-        n_gpu = max(wp.get_cuda_device_count(), 1)
-        return [f"cuda:{(mpi.local_rank() * per_rank + k) % n_gpu}" for k in range(per_rank)]
+    n_gpu = wp.get_cuda_device_count()
+    if scene.devices.kind == "cuda" or (scene.devices.kind == "auto" and n_gpu > 0):
+        return [f"cuda:{(mpi.local_rank() * per_rank + k) % max(n_gpu, 1)}" for k in range(per_rank)]
     return ["cpu"] * per_rank
 
 
@@ -323,14 +389,16 @@ def execute(opts: RunOptions) -> int:
     decisions; rank 0 alone writes the run folder.
     """
     log = _Log(opts.quiet)
-    scene, ck, names, run_dir, append = prepare(opts)
+    scene, ck, given, run_dir, append, previous = prepare(opts)
+    names, why = choose_devices(scene, given, opts.devices)  # Warp starts here, after the input is known to be good
 
-    from .simulation import Simulation  # Warp starts here, after the input is known to be good
+    from . import _warp
+    from .simulation import Simulation
 
     transport = None
     if mpi.launched():
         size = int(next(os.environ[v] for v in mpi.SIZE_VARS if v in os.environ))
-        names = _rank_devices(names, scene, ck, size)
+        names = _rank_devices(given, scene, ck, size)
         transport = mpi.start(len(names))
         transport.comm.barrier()  # every rank has checked the run folder before rank 0 writes it
     root = transport is None or transport.rank == 0
@@ -343,6 +411,9 @@ def execute(opts: RunOptions) -> int:
         raise UsageError(str(e)) from None
 
     versions = _versions()
+    hardware = {"choice": why, "slabs": [str(d.device) for d in sim.devices],
+                "names": {str(d.device): _warp.device_name(str(d.device)) for d in sim.devices},
+                "cuda_driver": _warp.cuda_driver_version()}
     writer = None
     if root:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -360,10 +431,12 @@ def execute(opts: RunOptions) -> int:
         log.quiet = True
     command = opts.command or ["dem-warp", "run", str(opts.scene)]
     ranks = f", {transport.size} MPI ranks" if transport is not None else ""
-    head = (f"dem_warp {versions['dem_warp']} (warp {versions['warp']}): {scene.source} -> {run_dir}/\n"
+    devices_text = f"{describe_devices(hardware['slabs'])} ({why})"
+    head = (f"dem_warp {versions['dem_warp']} (warp {versions['warp']}) on {devices_text}{ranks}\n"
+            f"  {scene.source} -> {run_dir}/\n"
             f"  {scene.n_particles} particles, {scene.material.model} law, dt = {sim.dt:.4g} s, "
             f"steps {start_step} -> {scene.n_steps}, frame every {scene.simulation.output_every} steps, "
-            f"{sim.n_devices} device(s) {[str(d.device) for d in sim.devices]}{ranks}, selection {sim.selection}")
+            f"selection {sim.selection}")
     if ck is not None:
         head += f"\n  restarted from {opts.restart} at step {start_step}" + (" (appending)" if append else "")
     log.info(head)
@@ -374,7 +447,7 @@ def execute(opts: RunOptions) -> int:
 
     def owned(gathered):
         """Owned particles per slab: the slab each particle's column falls in."""
-        cols = sim.model.grid.columns_of(gathered["position"])
+        cols = sim.model.columns_of(gathered["position"])
         slab = np.searchsorted(np.asarray(sim.decomposition.splits[1:-1]), cols, side="right")
         return np.bincount(slab, minlength=sim.n_devices)
 
@@ -388,7 +461,7 @@ def execute(opts: RunOptions) -> int:
         frames_this_run += 1
 
     def checkpoint():
-        gathered = sim.gather()
+        gathered = sim.gather(local=True)  # the devices' float32 frame + origin: restart is bitwise
         if root:
             dio.write_checkpoint(run_dir / "checkpoint.h5", gathered, sim.step_count, sim.time, sim.dt,
                                  sim.decomposition.splits, scene.to_toml(), run_dir, versions["dem_warp"])
@@ -435,6 +508,7 @@ def execute(opts: RunOptions) -> int:
         if writer is not None:
             writer.close()
         stats = _all_stats(sim)
+        stats["steps_run"] = stats["steps"] - start_step
         sim.close()
     if not root:
         return code
@@ -451,14 +525,25 @@ def execute(opts: RunOptions) -> int:
         "run_dir": str(run_dir),
         "mpi_ranks": transport.size if transport is not None else None,
         "restarted_from": {"checkpoint": str(opts.restart), "step": start_step, "appended": append} if ck else None,
+        "devices": hardware,
         "n_particles": scene.n_particles,
         "n_steps": scene.n_steps,
         "frames": n_frames,
         "stats": stats,
+        "segments": [],
     }
+    segment = {"command": command, "date": summary["date"], "status": status, "steps": [start_step, stats["steps"]],
+               "wall_time": stats["wall_time"], "devices": hardware}
+    if ck is not None and previous is None:
+        segment["note"] = (f"the summary of the run before step {start_step} was not found or ended at another step: "
+                           "its stats are not included")
+    summary["segments"] = (previous.get("segments") or [_segment_of(previous)] if previous else []) + [segment]
+    if previous:
+        summary["stats"] = _combined(previous["stats"], stats, scene.n_particles)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
     if status == "completed" or not opts.quiet:
         log.info(report.run_summary(stats, scene.n_particles, n_frames, run_dir), always=False)
+        log.info(f"  devices: {devices_text}; CUDA driver {hardware['cuda_driver'] or 'none'}, warp {versions['warp']}")
     if message is not None:
         if status == "unstable":
             log.error(message)
@@ -466,6 +551,34 @@ def execute(opts: RunOptions) -> int:
             log.info(message, always=True)
     log.close()
     return code
+
+
+def _segment_of(summary: dict) -> dict:
+    """A summary.json that lists no segments, as one segment."""
+    stats, restarted = summary["stats"], summary.get("restarted_from") or {}
+    return {"command": summary.get("command"), "date": summary.get("date"), "status": summary.get("status"),
+            "steps": [restarted.get("step", 0), stats["steps"]], "wall_time": stats["wall_time"],
+            "devices": summary.get("devices")}
+
+
+def _combined(before: dict, now: dict, n_particles: int) -> dict:
+    """Stats of a whole run from those up to a restart and those of the segment after it: times,
+    counts and events add up, the state (step, owned, slabs, split planes) is the latest."""
+    out = dict(now)
+    for key in ("wall_time", "fallbacks", "rebalances", "courant_violations"):
+        out[key] = before.get(key, 0) + now[key]
+    out["max_courant"] = max(before.get("max_courant", 0.0), now["max_courant"])
+    out["steps_run"] = before.get("steps_run", before["steps"]) + now["steps_run"]
+    out["particle_steps_per_s"] = n_particles * out["steps_run"] / out["wall_time"] if out["wall_time"] else 0.0
+    devices = []
+    for old, new in zip(before["devices"], now["devices"]):
+        d = dict(new)
+        d["times"] = {p: old["times"].get(p, 0.0) + new["times"].get(p, 0.0) for p in {**old["times"], **new["times"]}}
+        for key in ("migrated", "received", "bytes_received", "grows"):
+            d[key] = old.get(key, 0) + new[key]
+        devices.append(d)
+    out["devices"] = devices
+    return out
 
 
 def _stop_requested(sim, received) -> bool:

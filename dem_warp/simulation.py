@@ -67,6 +67,8 @@ def resolve_devices(devices, kind: str, count: int) -> list:
     if isinstance(devices, int):
         if devices < 1:
             raise ValueError(f"devices = {devices}: need at least one device")
+        if kind == "auto":  # CUDA when Warp finds a CUDA device, else the CPU
+            kind = "cuda" if wp.get_cuda_device_count() else "cpu"
         if kind == "cuda":
             n_gpu = wp.get_cuda_device_count()
             if n_gpu == 0:

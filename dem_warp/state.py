@@ -12,7 +12,8 @@ from __future__ import annotations
 import functools
 
 import numpy as np
-import warp as wp
+
+from ._warp import wp  # Warp with dem_warp's settings, before the first kernel is defined
 
 EMPTY_SLOT = -1  # partner id of an unused slot; walls are -2 - wall index
 

@@ -13,6 +13,7 @@ def scene(particles, material, lower=(-1, -1, -1), upper=(1, 1, 1), walls=(), gr
         "domain": {"lower": list(lower), "upper": list(upper), "walls": list(walls)},
         "material": material,
         "particles": particles,
+        "devices": {"kind": "cpu"},  # results are compared: stay on the CPU where a GPU exists ("auto")
     })
 
 
@@ -53,5 +54,5 @@ def dam_break(devices=1, selection="grid", rebalance_every=0, radius=0.004, widt
         "material": {"model": "hooke", "density": 2500.0, "stiffness": 500.0, "restitution": 0.5, "friction": 0.3,
                      "tangential": tangential},
         "particles": blocks,
-        "devices": {"count": devices, "selection": selection, "rebalance_every": rebalance_every},
+        "devices": {"count": devices, "kind": "cpu", "selection": selection, "rebalance_every": rebalance_every},
     })

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from dem_warp import cli, load_scene
+from dem_warp import scene as dw_scene
 from test_io import check_xdmf
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,7 +75,10 @@ def test_shipped_scene_output(shipped_runs, name):
         x = part["position/value"][()]
         lo, hi = np.array(scene.domain.lower), np.array(scene.domain.upper)
         assert np.all(x >= lo - 1e-6) and np.all(x <= hi + 1e-6)
-        np.testing.assert_array_equal(x[0], np.asarray(scene.build_particles()["position"], np.float32))
+        # frame 0 is the scene's lattice as the devices hold it: float32 relative to the domain centre,
+        # so within one float32 rounding of the largest relative coordinate (half the box extent)
+        np.testing.assert_allclose(x[0], scene.build_particles()["position"], rtol=0,
+                                   atol=np.finfo(np.float32).eps * float(np.max(hi - lo)))
         obs = f["observables"]
         ke = obs["kinetic_energy/value"][()]
         owned = obs["owned/value"][()]
@@ -109,6 +113,7 @@ def test_info_and_render(shipped_runs, tmp_path):
     assert r.returncode == 0 and "4 frame(s), 1000 particles" in r.stdout and "kinetic_energy" in r.stdout
     r = dem("info", run_dir / "checkpoint.h5", cwd=tmp_path)
     assert r.returncode == 0 and "step 60" in r.stdout
+    assert "split columns [0, 12]" in r.stdout and "np." not in r.stdout  # plain numbers: settle has 12 columns
     pytest.importorskip("matplotlib")
     png = tmp_path / "f.png"
     assert cli.main(["render", str(run_dir), "--frame", "2", "-o", str(png)]) == 0
@@ -134,7 +139,7 @@ def test_restart_is_bitwise(tmp_path, tangential):
     tangential history the checkpoint must carry every particle's contact slots."""
     scene = SCENES / "dam_break.toml"
     common = ["--set", "simulation.output_every=50", "--set", "devices.rebalance_every=30",
-              "--set", f'material.tangential="{tangential}"', "--quiet"]
+              "--set", f'material.tangential="{tangential}"', "--set", 'devices.kind="cpu"', "--quiet"]
     r = dem("run", scene, "--steps", 200, "--out", tmp_path / "full", *common, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     r = dem("run", scene, "--steps", 100, "--out", tmp_path / "half", *common, cwd=tmp_path)
@@ -152,8 +157,15 @@ def test_restart_is_bitwise(tmp_path, tangential):
             assert list(got_steps) == steps
             for s, value in zip(got_steps, got):
                 np.testing.assert_array_equal(value, full_values[list(full_steps).index(s)], err_msg=f"{folder} {k} {s}")
-    summary = json.loads((tmp_path / "half" / "summary.json").read_text())
-    assert summary["restarted_from"]["appended"] and summary["stats"]["rebalances"] == 200 // 30 - 100 // 30
+    # summary.json covers the whole run (0 -> 100 -> 200): rebalances at steps 30, 60, 90 and 120,
+    # 150, 180, and two segments; the run into another folder also covers it from step 0
+    for folder in ("half", "other"):
+        summary = json.loads((tmp_path / folder / "summary.json").read_text())
+        assert summary["stats"]["rebalances"] == 200 // 30 and summary["stats"]["steps_run"] == 200
+        assert [seg["steps"] for seg in summary["segments"]] == [[0, 100], [100, 200]]
+        phases = summary["stats"]["devices"][0]["times"]
+        assert phases["force"] > 0 and summary["stats"]["wall_time"] >= sum(s["wall_time"] for s in summary["segments"]) - 1e-9
+    assert summary["restarted_from"]["step"] == 100
     check_xdmf(tmp_path / "half" / "traj.xdmf", tmp_path / "half" / "traj.h5", 5)
 
 
@@ -165,7 +177,8 @@ def test_interrupt_checkpoints_and_restarts(tmp_path, sig, code):
     out = tmp_path / "run"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", "dem_warp", "run", str(SCENES / "settle.toml"), "--out", str(out),
-                             "--set", "simulation.output_every=100", "--quiet"], cwd=tmp_path, env=env,
+                             "--set", "simulation.output_every=100", "--set", 'devices.kind="cpu"', "--quiet"],
+                            cwd=tmp_path, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
     while not (out / "traj.xdmf").exists():  # written right after the first frame
@@ -209,7 +222,7 @@ BAD = {
     "overlapping spheres": (["--set", "particles[0].positions=[[0,0,0],[0.001,0,0]]"], "overlaps"),
     "sphere outside domain": (["--set", "particles[0].positions=[[0.049,0,0],[0.01,0,0]]"], "leaves the domain"),
     "dt too large": (["--set", "simulation.dt=1.0"], "exceeds the stability limit"),
-    "too many devices": (["--devices", "64"], "device(s)"),
+    "too many devices": (["--devices", "64"], "devices.count = 64 (from --devices 64): the domain"),
     "bad devices": (["--devices", "gpu0"], "--devices"),
     "missing device": (["--devices", "cuda:7"], "cuda:7"),
     "bad selection": (["--selection", "nearest"], "invalid choice"),
@@ -235,11 +248,20 @@ def test_bad_input_is_one_line_exit_2(kind, tmp_path, capsys):
 def bad_scene_files(tmp_path):
     (tmp_path / "broken.toml").write_text("[domain\nlower = 1\n")
     (tmp_path / "nodomain.toml").write_text("[material]\nmodel = \"hooke\"\ndensity = 1.0\nstiffness = 1.0\n")
+    (tmp_path / "devices0.toml").write_text("devices = 0\n" + (SCENES / "two_sphere.toml").read_text())
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "runfolder").mkdir()
+    (tmp_path / "runfolder" / "checkpoint.h5").write_bytes(b"")
     return tmp_path
 
 
 @pytest.mark.parametrize("argv, expect", [
     (["run", "{d}/missing.toml"], "no such scene file"),
+    (["run", "{d}/folder"], "folder: is a folder, not a scene file; give a .toml scene file"),
+    (["run", "{d}/runfolder"], "runfolder: is a run folder, not a scene file; continue that run with --restart "),
+    (["run", "{d}/devices0.toml"], "devices = 0: must be a table ([devices] with keys count, kind, selection"),
+    (["run", str(SCENES / "two_sphere.toml"), "--out", "/proc/nope"],
+     "/proc/nope: cannot create the run folder (No such file or directory); choose another --out"),
     (["run", "{d}/broken.toml"], "invalid TOML"),
     (["run", "{d}/nodomain.toml"], "domain: missing"),
     (["run"], "give a SCENE"),
@@ -258,5 +280,34 @@ def test_subprocess_error_has_no_traceback(tmp_path):
     """The same through the console entry point, as a user sees it."""
     r = dem("run", SCENES / "two_sphere.toml", "--set", "material.restitution=0", cwd=tmp_path)
     assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert r.stderr.strip() == (f"dem-warp: error: {SCENES / 'two_sphere.toml'}: material.restitution = 0: must be a "
-                                "number in (0, 1] (after overrides ['material.restitution=0'])")
+    assert r.stderr.strip() == (f"dem-warp: error: {SCENES / 'two_sphere.toml'}: material.restitution = 0 (from --set): "
+                                "must be a number in (0, 1]")
+
+
+# --------------------------------------------------------------------------- overrides and keys
+
+
+def test_override_order_and_rescue(tmp_path):
+    """--set applies in order (the last wins), then --devices / --steps / --selection; a scene that
+    fails alone (dt above the limit) runs with the --set its error suggests."""
+    from dem_warp.runner import RunOptions, prepare
+
+    two = str(SCENES / "two_sphere.toml")
+    scene = prepare(RunOptions(scene=two, overrides=["simulation.steps=5", "simulation.steps=6"], out=str(tmp_path / "a")))[0]
+    assert scene.n_steps == 6
+    scene = prepare(RunOptions(scene=two, overrides=["simulation.steps=5", 'devices.selection="grid"'], steps=7,
+                               selection="prefix", out=str(tmp_path / "b")))[0]
+    assert scene.n_steps == 7 and scene.devices.selection == "prefix"
+    fast = tmp_path / "fast.toml"
+    fast.write_text((SCENES / "two_sphere.toml").read_text().replace("dt_fraction = 0.05", "dt_fraction = 2.0"))
+    with pytest.raises(dw_scene.SceneError, match="exceeds the stability limit"):
+        prepare(RunOptions(scene=str(fast), out=str(tmp_path / "c")))
+    scene = prepare(RunOptions(scene=str(fast), overrides=["simulation.force_dt=true"], out=str(tmp_path / "c")))[0]
+    assert scene.simulation.force_dt and scene.simulation.dt_fraction == 2.0
+
+
+def test_keys_prints_the_reference(capsys):
+    assert cli.main(["keys"]) == 0
+    out = capsys.readouterr().out
+    assert out == (ROOT / "docs" / "scene-reference.md").read_text()
+    assert "| `friction_damping` |" in out and "| `output.dir`" not in out and "## [output]" in out

@@ -1,0 +1,64 @@
+"""Warp, configured once for dem_warp, and started quietly.
+
+The modules whose kernels do not import another dem_warp kernel module first (grid, state,
+census) import warp from here, so the settings below are in place before any Warp module is
+created (Warp copies enable_backward into a module when its first kernel is defined).
+`import dem_warp` alone does not import Warp: `dem-warp info` and `dem-warp keys` never load it.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+
+import warp as wp
+
+wp.config.log_level = wp.LOG_WARNING  # no per-module compile/load lines
+wp.config.enable_backward = False
+
+#: What Warp's native library prints (to file descriptor 2, from C) about a missing or
+#: unusable CUDA driver while it starts.
+CUDA_NOTE = "Warp CUDA"
+
+
+def init() -> list[str]:
+    """Start Warp; return what its native library printed about CUDA while starting.
+
+    On a machine without a GPU, Warp's C code writes "Warp CUDA warning: Could not find or load
+    the NVIDIA CUDA driver" straight to file descriptor 2 on every start; no Warp setting or
+    environment variable turns it off. So the start runs with fd 2 sent to a file: the CUDA lines
+    are returned for the caller to report where a CUDA device was asked for, everything else is
+    echoed as it came. A second call returns [] (Warp starts once per process).
+    """
+    from warp._src import context
+
+    if context.runtime is not None:
+        return []
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        lines = captured.read().decode("utf-8", "replace").splitlines()
+    notes = [line for line in lines if line.startswith(CUDA_NOTE)]
+    for line in lines:
+        if not line.startswith(CUDA_NOTE):
+            print(line, file=sys.stderr, flush=True)
+    return notes
+
+
+def device_name(alias: str) -> str:
+    """Warp's name of a device ("NVIDIA H100 80GB HBM3"; the CPU's is its processor name)."""
+    return str(wp.get_device(alias).name)
+
+
+def cuda_driver_version() -> str | None:
+    """The CUDA driver version Warp found ("12.8"), or None without a driver."""
+    version = wp.get_cuda_driver_version()
+    return None if version is None else ".".join(map(str, version))
