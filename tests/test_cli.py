@@ -311,3 +311,37 @@ def test_keys_prints_the_reference(capsys):
     out = capsys.readouterr().out
     assert out == (ROOT / "docs" / "scene-reference.md").read_text()
     assert "| `friction_damping` |" in out and "| `output.dir`" not in out and "## [output]" in out
+
+
+# --------------------------------------------------------------------------- scale-up recipes
+
+
+def scale_up_recipes():
+    """Every `dem-warp run ...` line in the "Scale up" part of each scene's header comment."""
+    recipes = []
+    for path in sorted(SCENES.glob("*.toml")):
+        header = []
+        for line in path.read_text().splitlines():
+            if not line.startswith("#"):
+                break
+            header.append(line)
+        start = next(i for i, line in enumerate(header) if line.startswith("# Scale up"))
+        commands = [line.split("dem-warp run ", 1)[1] for line in header[start:] if "dem-warp run " in line]
+        assert commands, f"{path.name}: no dem-warp run line under Scale up"
+        recipes += [pytest.param(c, id=f"{path.stem}-{k}") for k, c in enumerate(commands)]
+    return recipes
+
+
+@pytest.mark.parametrize("command", scale_up_recipes())
+def test_scale_up_recipe_runs_as_written(command, tmp_path, capsys):
+    """Each recipe is validated as written and runs 3 steps (on the CPU, in this process: the
+    shipped scenes' kernels, no new variants)."""
+    import shlex
+
+    argv = shlex.split(command)
+    assert (ROOT / argv[0]).is_file(), argv[0]
+    code = cli.main(["run", str(ROOT / argv[0]), *argv[1:], "--steps", "3", "--set", "simulation.output_every=3",
+                     "--set", 'devices.kind="cpu"', "--out", str(tmp_path / "r"), "--quiet"])
+    assert code == 0, capsys.readouterr().err
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["stats"]["steps"] == 3 and summary["status"] == "completed"
