@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-MIN_SLAB_COLUMNS = 2  # the two-column send of the grid selection needs a slab this wide
+MIN_SLAB_COLUMNS = 2  # the neighbour-only sends of both selections need slabs this wide
 
 
 @dataclass(frozen=True)
@@ -26,6 +26,11 @@ class Decomposition:
     @property
     def n_columns(self) -> int:
         return self.splits[-1]
+
+    @property
+    def narrowest(self) -> int:
+        """Columns of the narrowest slab."""
+        return int(np.min(np.diff(self.splits)))
 
     def slab(self, i: int) -> tuple:
         return self.splits[i], self.splits[i + 1]

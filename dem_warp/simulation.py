@@ -10,7 +10,9 @@ this loop for its own slabs; only the transport knows.
 Nothing is lost, whatever the speeds: on a step where a particle moved a voxel or more
 (Courant number C >= 1, known from the monitor before anything is sent) both selections are
 bypassed and every slab sends its whole owned run to every slab within ceil(C) + 1 columns,
-as rebalancing does; the receivers' keep windows sort out the rest. The census (census.py)
+as rebalancing does; the receivers' keep windows sort out the rest. Slabs one column wide
+(only given explicitly: balancing makes them at least MIN_SLAB_COLUMNS wide) are served the
+same way on every step, since a particle entering one can be a ghost of the slab beyond it. The census (census.py)
 then proves it: owned counts and an id checksum over all devices must equal the scene's at
 every monitor read, or the run stops.
 """
@@ -24,10 +26,11 @@ import numpy as np
 import warp as wp
 
 import math
+import warnings
 
 from . import census, monitor
 from .device import Device
-from .domain import Decomposition
+from .domain import MIN_SLAB_COLUMNS, Decomposition
 from .exchange import SELECTIONS
 from .integrate import COURANT, OVERLAP
 from .model import Model, check_precision
@@ -116,6 +119,7 @@ class Simulation:
         self.step_count = step
         self.counters = {"fallbacks": 0, "rebalances": 0, "courant_violations": 0, "max_courant": 0.0}
         self._peak_overlap = 0.0
+        self._warned_unguarded = False
         self.wall_time = 0.0
         self._steps_run = 0
 
@@ -135,7 +139,12 @@ class Simulation:
         if splits is None:
             self.decomposition = Decomposition.balanced(np.bincount(cols, minlength=g.n_columns), self.n_slabs)
         else:
-            self.decomposition = Decomposition(tuple(splits))
+            splits = tuple(int(c) for c in splits)
+            if (len(splits) != self.n_slabs + 1 or splits[0] != 0 or splits[-1] != g.n_columns
+                    or any(b <= a for a, b in zip(splits, splits[1:]))):
+                raise ValueError(f"splits = {splits}: need {self.n_slabs + 1} increasing voxel columns from 0 to "
+                                 f"{g.n_columns} (one slab per device, each at least one column wide)")
+            self.decomposition = Decomposition(splits)
         self.devices = []
         for k, name in enumerate(names):
             i = first + k
@@ -174,7 +183,7 @@ class Simulation:
         p = self.scene.build_particles()
         n = len(p["radius"])
         out = {
-            "x": np.asarray(p["position"], np.float32),
+            "x": np.asarray(p["position"], np.float64),  # float32 only relative to the origin
             "v": np.asarray(p["velocity"], np.float32),
             "id": np.arange(n, dtype=np.int32),
             "radius": np.asarray(p["radius"], np.float32),
@@ -301,6 +310,15 @@ class Simulation:
             self.counters["fallbacks"] += 1
             self._deliver_owned(self.decomposition, reach_columns(courant))
             return
+        if self.decomposition.narrowest < MIN_SLAB_COLUMNS:  # a ghost can land two slabs away
+            self._deliver_owned(self.decomposition, reach_columns(courant if self.courant_guard else 0.0))
+            return
+        if courant >= 1.0 and not self._warned_unguarded:
+            self._warned_unguarded = True
+            warnings.warn(
+                f"step {self.step_count}: a particle moved {courant:.3g} voxels with devices.courant_guard off: "
+                f"{self.selection!r} selection may now miss ghosts (forces not exact); a lost particle stops the run",
+                RuntimeWarning, stacklevel=3)
         sends = self._map(lambda d: d.select(self.selection, d.index > 0, d.index < k - 1))
         outgoing = {}
         for d, side_runs in zip(self.devices, sends):
@@ -382,7 +400,7 @@ class Simulation:
             with d.scoped():
                 runs.append(state.read(begin, begin + count))
         merged = self._collect(runs)
-        return {"id": merged["id"], "position": merged["x"], "velocity": merged["v"]}
+        return {"id": merged["id"], "position": merged["x"], "velocity": merged["v"], "radius": merged["radius"]}
 
     def _owned_now(self, d: Device) -> dict:
         held = d.held()
