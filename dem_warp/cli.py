@@ -44,12 +44,14 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run SCENE and write traj.h5 (H5MD), traj.xdmf, checkpoint.h5, scene.toml, "
                        "summary.json and log.txt into the run folder (default runs/<scene name>, or output.dir).")
     r.add_argument("scene", nargs="?", metavar="SCENE", help="scene TOML file (optional with --restart)")
-    r.add_argument("--devices", metavar="N|LIST", help="device count (2) or Warp device names (cpu,cpu or cuda:0,cuda:1)")
+    r.add_argument("--devices", metavar="N|LIST", help="slab count (2, on the scene's devices.kind: auto picks CUDA "
+                   "when there is a GPU) or Warp device names (cpu, cpu,cpu, cuda:0,cuda:1)")
     r.add_argument("--selection", choices=("grid", "prefix"), help="ghost selection method")
     r.add_argument("--steps", type=_steps, metavar="N", help="total steps (sets simulation.steps)")
     r.add_argument("--out", metavar="DIR", help="run folder (default: output.dir or runs/<scene name>)")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE",
-                   help="override a scene value, e.g. --set material.friction=0.3 (repeatable)")
+                   help="override a scene value before it is validated, e.g. --set material.friction=0.3 "
+                   "(repeatable, applied in order; --devices, --steps and --selection apply after; keys: dem-warp keys)")
     r.add_argument("--restart", metavar="FILE", help="continue from a checkpoint.h5 (bit-for-bit)")
     r.add_argument("--quiet", action="store_true", help="no progress or summary on stdout")
     r.add_argument("--overwrite", action="store_true", help="replace an existing run in the run folder")
