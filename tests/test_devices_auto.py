@@ -80,3 +80,56 @@ def test_cuda_asked_for_without_cuda_is_bad_input(tmp_path, how):
     else:
         assert "--devices cuda:0" in lines[0] and "use --devices cpu" in lines[0]
     assert not (tmp_path / "r" / "traj.h5").exists()
+
+
+# --------------------------------------------------------------------------- the choice itself (no GPU needed)
+
+
+def scene_with(**devices):
+    from dem_warp import load_scene
+
+    return load_scene(TWO, [f"devices.{k}={v!r}".replace("'", '"') for k, v in devices.items()])
+
+
+@pytest.mark.parametrize("n_gpu, kind, count, names, why", [
+    (2, "auto", 3, ["cuda:0", "cuda:1", "cuda:0"], "auto"),  # round robin over the GPUs
+    (1, "auto", 2, ["cuda:0", "cuda:0"], "auto"),  # one GPU: every slab on it
+    (0, "auto", 2, ["cpu", "cpu"], "auto: no CUDA device"),
+    (2, "cpu", 2, ["cpu", "cpu"], 'devices.kind = "cpu"'),  # the CPU when asked for, GPUs or not
+    (2, "cuda", 1, ["cuda:0"], 'devices.kind = "cuda"'),
+])
+def test_choose_devices(monkeypatch, n_gpu, kind, count, names, why):
+    import warp as wp
+
+    from dem_warp import _warp, runner
+    from dem_warp.simulation import resolve_devices
+
+    monkeypatch.setattr(_warp, "init", lambda: [])
+    monkeypatch.setattr(wp, "get_cuda_device_count", lambda: n_gpu)
+    assert runner.choose_devices(scene_with(kind=kind, count=count), None, None) == (names, why)
+    assert resolve_devices(None, kind, count) == names  # the Python API's choice is the same
+
+
+def test_devices_option_wins_and_cuda_without_gpu_is_refused(monkeypatch):
+    import warp as wp
+
+    from dem_warp import _warp, runner
+
+    monkeypatch.setattr(_warp, "init", lambda: ["Warp CUDA warning: Could not find or load the NVIDIA CUDA driver."])
+    monkeypatch.setattr(wp, "get_cuda_device_count", lambda: 0)
+    assert runner.choose_devices(scene_with(kind="auto"), ["cpu", "cpu"], "cpu,cpu") == (["cpu", "cpu"], "--devices cpu,cpu")
+    with pytest.raises(runner.UsageError) as info:
+        runner.choose_devices(scene_with(kind="cuda"), None, None)
+    assert str(info.value) == (f'{TWO}: devices.kind = "cuda": Warp finds no CUDA device on this machine (Could not '
+                               'find or load the NVIDIA CUDA driver); set devices.kind = "auto" or "cpu" (or pass '
+                               '--devices cpu)')
+
+
+def test_forced_cpu_says_why(tmp_path, capsys):
+    from dem_warp import cli
+
+    for args, why in ((["--devices", "cpu"], "(--devices cpu)"), (["--set", 'devices.kind="cpu"'], '(devices.kind = "cpu")')):
+        out = tmp_path / why.strip("()").replace(" ", "_").replace('"', "")
+        assert cli.main(["run", str(TWO), "--steps", "5", "--out", str(out), *args]) == 0
+        first = capsys.readouterr().out.splitlines()[0]
+        assert first.endswith(f" on cpu {why}"), first
