@@ -264,8 +264,8 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
             "restitution = 0.5", 0.5, "", {"gt": 0, "le": 1}),
         Key("friction", "number", "Coulomb friction coefficient mu (0: frictionless, no spin).", "friction = 0.4",
             0.0, "", {"ge": 0}),
-        Key("friction_damping", "number", "Viscous tangential law: the tangential damping as a fraction of "
-            "critical damping (a larger value sticks harder before the Coulomb cap).", "friction_damping = 0.2",
+        Key("friction_damping", "number", "Viscous tangential law: the tangential damping zeta_t as a fraction "
+            "of critical damping, F_t = -min(2 zeta_t sqrt(k m*) |v_t|, mu |F_n|) (larger: slower creep).", "friction_damping = 0.2",
             0.2, "", {"gt": 0}),
         Key("stiffness", "number", "hooke only: the normal spring constant k_n.", "stiffness = 5.0e3", None,
             "N/m", {"gt": 0}, default_text="derived from youngs_modulus"),
@@ -324,7 +324,7 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
     ),
     "output": (
         Key("dir", "string", "Run folder (relative to the working directory); --out wins.",
-            'dir = "runs/my_run"', None, default_text="runs/<scene file name>", allowed="a non-empty path"),
+            'dir = "runs/my_run"', None, default_text="runs/ + the scene file's name (runs/settle)", allowed="a non-empty path"),
         Key("checkpoint_every", "integer", "Frames between checkpoints (0: at the end only).",
             "checkpoint_every = 10", 0, "", {"ge": 0}),
         Key("overwrite", "boolean", "Replace an existing run in the run folder instead of refusing.",
