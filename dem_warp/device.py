@@ -42,12 +42,13 @@ class Device:
         self.n = n
         self.host_bounds = np.array([0, n, n, 0, 0])
         self.host_census = np.zeros(CENSUS_SIZE, np.uint64)
+        self.host_send_counts = np.zeros(2, np.int64)
         self.times = defaultdict(float)
         self.counts = defaultdict(int)
         self.cell_start = None
-        self.prefix = PrefixSelector(model.rotation, model.slots, self.device)
         self.grid_args = model.grid.kernel_args()
         with self.scoped():  # every allocation and fill on this device's own stream
+            self.prefix = PrefixSelector(model.rotation, model.slots, self.device)
             cap = _capacity_for(n)
             self.state = State(cap, model.rotation, self.device, model.slots)
             self._allocate_scratch(cap)
@@ -59,7 +60,9 @@ class Device:
                 self.pinned_bounds = wp.zeros(5, dtype=wp.int32, device="cpu", pinned=True)
                 self.pinned_monitor = wp.zeros(MONITOR_SIZE, dtype=wp.float32, device="cpu", pinned=True)
                 self.pinned_census = wp.zeros(CENSUS_SIZE, dtype=wp.uint64, device="cpu", pinned=True)
+                self.pinned_counts = wp.zeros(2, dtype=wp.int32, device="cpu", pinned=True)
             self.migrated = wp.zeros(1, dtype=wp.int32, device=self.device)
+            self.box = [wp.vec3(*corner) for corner in model.local_box()]  # the integrate kernel's exit check
             walls = model.wall_arrays()
             self.walls = [wp.array(walls[c], dtype=wp.vec3, device=self.device) for c in ("point", "normal", "lo", "hi")]
             self.set_slab(slab, window)
@@ -150,8 +153,8 @@ class Device:
         wp.launch(
             integrate_kernel(m.rotation),
             dim=self.n,
-            inputs=[s.x, s.v, s.omega, s.f, s.torque, s.radius, self.bounds, wp.vec3(*m.gravity),
-                    m.dt, m.contact.density, m.dt / m.grid.voxel],
+            inputs=[s.x, s.v, s.omega, s.f, s.torque, s.radius, s.id, self.bounds, wp.vec3(*m.gravity),
+                    m.dt, m.contact.density, m.dt / m.grid.voxel, *self.box],
             outputs=[self.monitor],
         )
         self._timed("integrate", t0)
@@ -160,25 +163,33 @@ class Device:
         """(count, id checksum) of the owned run into `census` (census.py), read with the monitor."""
         wp.launch(owned_census, dim=self.n, inputs=[self.state.id, self.bounds], outputs=[self.census])
 
-    def compute(self, census: bool = True):
-        """Grid, forces and integration: everything before the exchange."""
+    def compute(self, census: bool = False, prefix: bool = False):
+        """Grid, forces and integration: everything before the exchange; with `prefix`, the
+        prefix-sum selection is enqueued too (its counts come back in read_back)."""
         with self.scoped():
             self.build_grid()
             if census:
                 self.take_census()
             self.compute_forces()
             self.integrate()
+            if prefix:
+                t0 = time.perf_counter()
+                self.prefix.enqueue(self.state, self.bounds, self.n, self.slab, self.grid_args)
+                self._timed("select", t0)
 
     def read_back(self) -> np.ndarray:
         """Bounds to the host (one sync); returns the monitor values of this step."""
         if self.stream is None:  # CPU arrays are host memory already
             self.host_bounds = self.bounds.numpy().astype(np.int64)
             self.host_census = self.census.numpy().copy()
+            self.host_send_counts = self.prefix.counts.numpy().astype(np.int64)
             return self.monitor.numpy().copy()
         wp.copy(self.pinned_bounds, self.bounds, stream=self.stream)
         wp.copy(self.pinned_monitor, self.monitor, stream=self.stream)
         wp.copy(self.pinned_census, self.census, stream=self.stream)
+        wp.copy(self.pinned_counts, self.prefix.counts, stream=self.stream)
         wp.synchronize_stream(self.stream)
+        self.host_send_counts = self.pinned_counts.numpy().astype(np.int64)
         self.host_bounds = self.pinned_bounds.numpy().astype(np.int64)
         self.host_census = self.pinned_census.numpy().copy()
         return self.pinned_monitor.numpy().copy()
@@ -190,7 +201,9 @@ class Device:
             self.census.zero_()
 
     def select(self, method: str, has_left: bool, has_right: bool) -> dict:
-        """Send sets {"left": (state, begin, count), "right": ...} for the existing neighbours."""
+        """Send sets {"left": (state, begin, count), "right": ...} for the existing neighbours.
+        grid: the two column runs read off this step's bounds; prefix: the compacted buffers
+        that compute(prefix=True) filled, with the counts read back."""
         t0 = time.perf_counter()
         b = self.host_bounds
         if method == "grid":
@@ -199,9 +212,7 @@ class Device:
                 "right": (self.state, int(b[RIGHT_SEND_START]), int(b[OWNED_END] - b[RIGHT_SEND_START])),
             }
         else:
-            with self.scoped():
-                owned = int(b[OWNED_END] - b[OWNED_START])
-                sends = self.prefix.select(self.state, self.bounds, self.n, owned, self.slab, self.grid_args)
+            sends = self.prefix.sends(self.host_send_counts)
         if not has_left:
             sends.pop("left")
         if not has_right:

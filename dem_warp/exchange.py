@@ -56,48 +56,51 @@ def flag_outgoing(
     to_right[i] = right
 
 
+@wp.kernel(enable_backward=False)
+def send_counts(left_slots: wp.array[wp.int32], right_slots: wp.array[wp.int32], n: int, counts: wp.array[wp.int32]):
+    """counts = the last entries of the two inclusive scans (what each side sends)."""
+    counts[0] = left_slots[n - 1]
+    counts[1] = right_slots[n - 1]
+
+
 class PrefixSelector:
-    """Scratch arrays of the prefix-sum baseline for one device (allocated on first use)."""
+    """The prefix-sum baseline for one device, at its best: flag, scan and compact are enqueued
+    right after integration with no sync of their own, and the two send counts come back with
+    the monitor's read-back (the sync every step has anyway), so selecting costs no extra sync."""
 
     def __init__(self, rotation: bool, slots: int, device):
         self.rotation = rotation
         self.slots = slots
         self.device = device
         self.capacity = 0
-        self.buffers = {}
+        self.counts = wp.zeros(2, dtype=wp.int32, device=device)
+        self.out = {}
 
-    def _ensure(self, n: int, owned: int):
-        if n > self.capacity or not self.buffers:  # an empty slab still gets (empty) buffers
-            self.capacity = max(n, 2 * self.capacity, 16)
-            for side in ("left", "right"):
-                self.buffers[side] = (
-                    wp.zeros(self.capacity, dtype=wp.int32, device=self.device),
-                    wp.zeros(self.capacity, dtype=wp.int32, device=self.device),
-                )
-        for side in ("left", "right"):
-            buf = self.buffers.get(side + "_state")
-            if buf is None or buf.capacity < owned:
-                self.buffers[side + "_state"] = State(max(owned, 16), self.rotation, self.device, self.slots)
+    def _ensure(self, n: int):
+        """Flags, scans and send buffers for n entries (a send holds at most the owned ones)."""
+        if n <= self.capacity and self.out:
+            return
+        self.capacity = max(n, 2 * self.capacity, 16)
+        self.flags = [wp.zeros(self.capacity, dtype=wp.int32, device=self.device) for _ in range(2)]
+        self.scans = [wp.zeros(self.capacity, dtype=wp.int32, device=self.device) for _ in range(2)]
+        self.out = {side: State(self.capacity, self.rotation, self.device, self.slots) for side in ("left", "right")}
 
-    def select(self, state: State, bounds, n: int, owned: int, slab, grid_args):
-        """Flag, scan and compact; returns {"left": (State, 0, count), "right": ...}."""
-        self._ensure(n, owned)
-        (fl, sl), (fr, sr) = self.buffers["left"], self.buffers["right"]
+    def enqueue(self, state: State, bounds, n: int, slab, grid_args):
+        """Flag the owned particles by their new column, scan, compact into the send buffers,
+        and write the two counts: all on the current stream, nothing read back."""
+        self._ensure(n)
+        if n == 0:  # an empty slab sends nothing
+            self.counts.zero_()
+            return
         lower, inv_voxel, dims = grid_args[:3]
-        wp.launch(
-            flag_outgoing,
-            dim=n,
-            inputs=[state.x, bounds, n, slab[0], slab[1], lower, inv_voxel, dims],
-            outputs=[fl, fr],
-            device=self.device,
-        )
-        sends = {}
-        for side, flags, slots in (("left", fl, sl), ("right", fr, sr)):
-            out = self.buffers[side + "_state"]
-            count = 0
-            if n:
-                wp.utils.array_scan(flags[:n], slots[:n], inclusive=True)
-                move(state, out, n, "scatter", index=slots, flags=flags)
-                count = int(slots[n - 1 : n].numpy()[0])
-            sends[side] = (out, 0, count)
-        return sends
+        wp.launch(flag_outgoing, dim=n, inputs=[state.x, bounds, n, slab[0], slab[1], lower, inv_voxel, dims],
+                  outputs=self.flags, device=self.device)
+        for flags, scan, side in zip(self.flags, self.scans, ("left", "right")):
+            wp.utils.array_scan(flags[:n], scan[:n], inclusive=True)
+            move(state, self.out[side], n, "scatter", index=scan, flags=flags)
+        wp.launch(send_counts, dim=1, inputs=[self.scans[0], self.scans[1], n], outputs=[self.counts],
+                  device=self.device)
+
+    def sends(self, counts) -> dict:
+        """{"left": (State, 0, count), "right": ...} from the counts read back with the monitor."""
+        return {"left": (self.out["left"], 0, int(counts[0])), "right": (self.out["right"], 0, int(counts[1]))}

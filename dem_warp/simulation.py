@@ -287,18 +287,19 @@ class Simulation:
         take = self.n_slabs > 1 and self._census_due()
         if self.n_slabs == 1:
             d = self.devices[0]
-            d.compute(take)
+            d.compute()
             if d.device.is_cpu or self.step_count % CUDA_MONITOR_EVERY == 0:
                 self._judge([d.read_back()], take)
             return
         k = self.n_slabs
+        prefix = self.selection == "prefix"
         if self._pool is None:  # GPUs: enqueue every device's work before the first sync
             for d in self.devices:
-                d.compute(take)
+                d.compute(take, prefix)
 
         def local(d):
             if self._pool is not None:
-                d.compute(take)
+                d.compute(take, prefix)
             return d.read_back()
 
         courant = self._judge(self._map(local), take)
