@@ -114,6 +114,8 @@ def info(path: str | Path) -> str:
 AXES = "xyz"
 VIEW_ALONG = {0: (0.0, 0.0), 1: (0.0, -90.0), 2: (90.0, -90.0)}  # (elev, azim) looking down x, y, z
 TICK_SPACING_PX = 70  # room per tick label along an axis: "0.125" plus a gap, at 100 dpi
+LABEL_GAP_PX = 4  # the least space kept between a tick label and any other text
+LABEL_PAD = 14  # axis labels this far out (points) leave the middle tick its room
 
 
 def parse_slice(text: str) -> tuple[int, float, float]:
@@ -168,18 +170,68 @@ def _pixels_per_metre(fig, ax, centre, extent: float) -> np.ndarray:
     return (px[1:] - px[0]).T / (extent * 1e-3)
 
 
-def _ticks(ax, lower, upper, jac, hidden: int | None):
-    """As many ticks as fit each axis's drawn length, so labels do not collide on thin boxes."""
-    from matplotlib.ticker import FixedLocator, MaxNLocator
+def drawn_texts(fig) -> list:
+    """(Text, its extent in pixels) for every text the figure draws, as laid out while drawing
+    (3D axes place tick labels only then; asking a tick label afterwards gives a 2D layout)."""
+    renderer = fig.canvas.get_renderer()
+    seen, draw_text = [], renderer.draw_text
 
-    for k, axis in enumerate((ax.xaxis, ax.yaxis, ax.zaxis)):
+    def record(gc, x, y, s, prop, angle, ismath=False, mtext=None):
+        if mtext is not None and s:
+            seen.append((mtext, mtext.get_window_extent(renderer)))
+        return draw_text(gc, x, y, s, prop, angle, ismath=ismath, mtext=mtext)
+
+    renderer.draw_text = record
+    try:
+        fig.canvas.draw()
+    finally:
+        del renderer.draw_text
+    return seen
+
+
+def _ticks(fig, ax, lower, upper, jac, hidden: int | None):
+    """As many ticks as fit each axis's drawn length; then, drawn once, a tick whose label would
+    come within LABEL_GAP_PX of any other text (axis labels, title, colour bar, labels kept) is
+    dropped, each axis's middle tick first: thin boxes and corners where axes meet stay legible.
+    An axis left without a tick says its range in its label instead."""
+    from matplotlib.ticker import FixedLocator, FuncFormatter, MaxNLocator
+
+    axes = (ax.xaxis, ax.yaxis, ax.zaxis)
+    for k, axis in enumerate(axes):
         length = float(np.linalg.norm(jac[:, k])) * (upper[k] - lower[k])
+        axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.6g}"))  # a label's text never changes
         if k == hidden:
             axis.set_major_locator(FixedLocator([]))
         elif length < 2 * TICK_SPACING_PX:  # room for one label: the middle of the axis
             axis.set_major_locator(FixedLocator([float(np.round(0.5 * (lower[k] + upper[k]), 6))]))
         else:
             axis.set_major_locator(MaxNLocator(nbins=int(length // TICK_SPACING_PX), min_n_ticks=2))
+    for _ in range(2):  # a second pass when an axis label had to take the range
+        texts = drawn_texts(fig)  # ticks take their locations while drawn: map labels after it
+        owner = {id(t.label1): (k, t.get_loc()) for k, axis in enumerate(axes) for t in axis.get_major_ticks()}
+        kept_boxes, candidates = [], []
+        for text, box in texts:
+            box = box.padded(LABEL_GAP_PX / 2)
+            if id(text) not in owner:
+                kept_boxes.append(box)
+                continue
+            k, loc = owner[id(text)]
+            if lower[k] - 1e-12 <= loc <= upper[k] + 1e-12:
+                rank = abs(loc - 0.5 * (lower[k] + upper[k])) / (upper[k] - lower[k])  # 0: the middle tick
+                candidates.append((rank, k, loc, box))
+        kept = {0: [], 1: [], 2: []}
+        for _, k, loc, box in sorted(candidates, key=lambda c: (c[0], c[1])):
+            if not any(box.overlaps(other) for other in kept_boxes):
+                kept_boxes.append(box)
+                kept[k].append(loc)
+        for k, axis in enumerate(axes):
+            axis.set_major_locator(FixedLocator(sorted(kept[k])))
+        bare = [k for k in range(3) if k != hidden and not kept[k] and "]:" not in axes[k].get_label_text()]
+        if not bare:
+            break
+        for k in bare:
+            axes[k].set_label_text(f"{AXES[k]} [m]: {lower[k]:.4g} to {upper[k]:.4g}")
+            axes[k].set_major_locator(FixedLocator([]))
 
 
 class _Canvas:
@@ -197,11 +249,12 @@ class _Canvas:
             ax.view_init(*VIEW_ALONG[cut[0]])
         for k, name in enumerate(AXES):
             label = "" if cut is not None and k == cut[0] else f"{name} [m]"
-            getattr(ax, f"set_{name}label")(label)
+            getattr(ax, f"set_{name}label")(label, labelpad=LABEL_PAD)
         self.norm = plt.Normalize(0.0, vmax if vmax > 0.0 else 1.0)  # all at rest: any range
-        self.fig.colorbar(plt.cm.ScalarMappable(self.norm, "viridis"), ax=ax, shrink=0.7, label="speed [m/s]")
+        self.fig.colorbar(plt.cm.ScalarMappable(self.norm, "viridis"), ax=ax, shrink=0.7, pad=0.16,
+                          label="speed [m/s]")
         jac = _pixels_per_metre(self.fig, ax, 0.5 * (lower + upper), float(np.max(upper - lower)))
-        _ticks(ax, lower, upper, jac, cut[0] if cut is not None else None)
+        _ticks(self.fig, ax, lower, upper, jac, cut[0] if cut is not None else None)
         # an orthographic view of an equal-aspect box maps lengths across the view by one factor
         self.scale = float(np.sqrt(np.trace(jac @ jac.T) / 2.0))
         self.points = None

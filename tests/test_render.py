@@ -130,25 +130,48 @@ def test_slice_and_frames_parse_errors():
             parse_frames(bad, 3)
 
 
-@pytest.mark.parametrize("upper", [(0.5, 0.02, 0.3), (0.02, 0.5, 0.3), (0.5, 0.4, 0.01), (0.3, 0.3, 0.3)])
-def test_tick_labels_do_not_collide(upper):
-    """On thin boxes (one edge 1/25 of the others) and a cube, no two tick labels of one axis
-    overlap on screen (their drawn extents, as the renderer lays them out)."""
+def texts_as_drawn(fig):
+    """(text, pixel extent) of every text the figure draws, taken inside the renderer's
+    draw_text: 3D axes lay tick labels out only while drawing."""
+    renderer = fig.canvas.get_renderer()
+    seen, draw_text = [], renderer.draw_text
+
+    def record(gc, x, y, s, prop, angle, ismath=False, mtext=None):
+        if mtext is not None and s:
+            seen.append((s, mtext.get_window_extent(renderer)))
+        return draw_text(gc, x, y, s, prop, angle, ismath=ismath, mtext=mtext)
+
+    renderer.draw_text = record
+    fig.canvas.draw()
+    del renderer.draw_text
+    return seen
+
+
+@pytest.mark.parametrize("upper, cut", [
+    ((0.4, 0.03, 0.2), None),  # dam_break's box
+    ((0.1, 0.022, 0.26), None),  # hopper's
+    ((0.5, 0.02, 0.3), None), ((0.02, 0.5, 0.3), None), ((0.5, 0.4, 0.01), None),  # 1/25 thin along x, y, z
+    ((0.3, 0.3, 0.3), None),
+    ((0.4, 0.03, 0.2), (1, 0.01, 0.02)),  # a slice, seen face-on
+])
+def test_tick_labels_do_not_collide(upper, cut):
+    """On thin boxes, a cube and a face-on slice, no two texts of the figure (tick labels, axis
+    labels, title, colour bar) overlap on screen, and every axis not seen end-on keeps a
+    labelled tick or says its range in its label."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    canvas = _Canvas(plt, np.zeros(3), np.array(upper), None, 1.0)
+    canvas = _Canvas(plt, np.zeros(3), np.array(upper), cut, 1.0)
     try:
-        canvas.fig.canvas.draw()
-        renderer = canvas.fig.canvas.get_renderer()
-        for axis in (canvas.ax.xaxis, canvas.ax.yaxis, canvas.ax.zaxis):
-            boxes = [t.get_window_extent(renderer) for t in axis.get_ticklabels() if t.get_visible() and t.get_text()]
-            assert boxes, "every axis keeps at least one labelled tick"
-            for i in range(len(boxes)):
-                for j in range(i + 1, len(boxes)):
-                    assert not boxes[i].overlaps(boxes[j]), (upper, [t.get_text() for t in axis.get_ticklabels()])
+        texts = texts_as_drawn(canvas.fig)
+        for i, (a, box_a) in enumerate(texts):
+            for b, box_b in texts[i + 1:]:
+                assert not box_a.overlaps(box_b), (upper, a, b)
+        for k, axis in enumerate((canvas.ax.xaxis, canvas.ax.yaxis, canvas.ax.zaxis)):
+            if cut is None or k != cut[0]:
+                assert len(axis.get_majorticklocs()) or " to " in axis.get_label_text(), (upper, k)
     finally:
         plt.close(canvas.fig)
 
