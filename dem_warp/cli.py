@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     r = sub.add_parser("run", help="run a scene file into a run folder",
-                       description="Run SCENE and write traj.h5 (H5MD), traj.xdmf, checkpoint.h5, scene.toml, "
+                       description="Run SCENE and write traj.h5 (H5MD), traj.xdmf, traj.pvsm, checkpoint.h5, scene.toml, "
                        "summary.json and log.txt into the run folder (default runs/<scene name>, or output.dir).")
     r.add_argument("scene", nargs="?", metavar="SCENE", help="scene TOML file (optional with --restart)")
     r.add_argument("--devices", metavar="N|LIST", help="slab count (2, on the scene's devices.kind: auto picks CUDA "

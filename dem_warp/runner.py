@@ -2,6 +2,7 @@
 
     run_dir/traj.h5         H5MD trajectory (frame 0, every simulation.output_every steps, the last step)
     run_dir/traj.xdmf       XDMF index over traj.h5 for ParaView
+    run_dir/traj.pvsm       ParaView state showing it (File > Load State)
     run_dir/checkpoint.h5   full state at the last checkpoint (every output.checkpoint_every frames, and the end)
     run_dir/scene.toml      the resolved scene (overrides applied)
     run_dir/summary.json    stats, command, versions, date, status
