@@ -96,10 +96,11 @@ class Device:
         self.counts["grows"] += 1
 
     def _allocate_scratch(self, cap: int):
-        """The sort's double buffer and key arrays for `cap` entries (radix sort needs 2x)."""
+        """The sort's double buffer, keys and permutations for `cap` entries (radix sort needs 2x)."""
         self.spare = State(cap, self.model.rotation, self.device, self.model.slots)
         self.keys = wp.zeros(2 * cap, dtype=wp.int64, device=self.device)
         self.order = wp.zeros(2 * cap, dtype=wp.int32, device=self.device)
+        self.by_id = wp.zeros(cap, dtype=wp.int32, device=self.device)
 
     def _timed(self, phase: str, t0: float):
         self.times[phase] += time.perf_counter() - t0
@@ -119,7 +120,9 @@ class Device:
             outputs=[self.keys, self.order, self.migrated],
         )
         wp.utils.radix_sort_pairs(self.keys, self.order, n, end_bit=g.key_bits + 1)
-        move(self.state, self.spare, n, "gather", index=self.order)
+        wp.launch(grid_mod.order_by_id, dim=n, inputs=[self.keys, self.order, self.state.id, n, wp.int64(g.dead_key)],
+                  outputs=[self.by_id])
+        move(self.state, self.spare, n, "gather", index=self.by_id)
         self.state, self.spare = self.spare, self.state
         wp.launch(grid_mod.search_keys, dim=5, inputs=[self.keys, n, self.queries], outputs=[self.bounds])
         if g.dense:

@@ -1,9 +1,10 @@
 """The neighbour grid: voxel side d, cells keyed with x outermost, particles sorted by (cell, id).
 
 Memory is O(particles): there is no dense cell array. A particle's sort key packs its cell
-(ix, iy, iz) and its global id into one int64, so a single stable radix sort yields the
-(cell, id) order whatever the input order was, and neighbour cells are found by binary search
-in the sorted keys. Because x is the most significant field, one voxel column (fixed ix) is one
+(ix, iy, iz) into one int64 (ix outermost); a stable radix sort over just the cell bits orders
+by cell, then `order_by_id` orders each cell's short run by global id, so the result is the
+(cell, id) order whatever the input order was (two to four fewer radix passes than sorting ids
+in the key). Neighbour cells are found by binary search in the sorted keys. Because x is the most significant field, one voxel column (fixed ix) is one
 contiguous run of the sorted arrays, and the three z-neighbours of a cell form one contiguous
 key range, so a particle reads 9 runs (27 voxels) with 9 searches.
 
@@ -32,19 +33,18 @@ class GridSpec:
     voxel: float  # d, the largest particle diameter
     dims: tuple  # voxels per axis covering the domain
     bits: tuple  # key bits per axis
-    id_bits: int
+    id_bits: int  # key bits below the cell fields: 0 (ids are ordered by order_by_id, not the key)
     n_particles: int
 
     @staticmethod
     def build(lower, upper, voxel: float, n_particles: int) -> "GridSpec":
         dims = tuple(max(1, math.ceil((hi - lo) / voxel)) for lo, hi in zip(lower, upper))
         bits = tuple(max(1, math.ceil(math.log2(n))) if n > 1 else 1 for n in dims)
-        id_bits = max(1, math.ceil(math.log2(max(n_particles, 2))))
-        if sum(bits) + id_bits > 62:
+        id_bits = 0
+        if sum(bits) > 62:
             raise ValueError(
-                f"the domain spans {dims} voxels of side {voxel:g} and holds {n_particles} particles: "
-                f"the (cell, id) sort key needs {sum(bits) + id_bits} bits, at most 62 are available; "
-                "shrink the domain or enlarge the particles"
+                f"the domain spans {dims} voxels of side {voxel:g}: the cell sort key needs {sum(bits)} bits, "
+                "at most 62 are available; shrink the domain or enlarge the particles"
             )
         return GridSpec(tuple(float(v) for v in lower), float(voxel), dims, bits, id_bits, n_particles)
 
@@ -162,7 +162,7 @@ def compute_cell_keys(
     order: wp.array[wp.int32],
     migrated: wp.array[wp.int32],
 ):
-    """Key = (cell, id); dead for last step's ghosts and for columns outside [keep_lo, keep_hi].
+    """Key = cell; dead for last step's ghosts and for columns outside [keep_lo, keep_hi].
 
     Arrivals (entries past last step's live ones) that land in the slab are counted as migrated.
     """
@@ -173,9 +173,41 @@ def compute_cell_keys(
     if stale or c[0] < keep_lo or c[0] > keep_hi:
         keys[i] = dead_key
     else:
-        keys[i] = cell_key(c[0], c[1], c[2], shift_x, shift_y, id_bits) | wp.int64(pid[i])
+        keys[i] = cell_key(c[0], c[1], c[2], shift_x, shift_y, id_bits)
         if i >= prev_bounds[2] and c[0] >= slab_lo and c[0] < slab_hi:
             wp.atomic_add(migrated, 0, 1)
+
+
+@wp.kernel(enable_backward=False)
+def order_by_id(
+    keys: wp.array[wp.int64],
+    order: wp.array[wp.int32],
+    pid: wp.array[wp.int32],
+    n: int,
+    dead_key: wp.int64,
+    out: wp.array[wp.int32],
+):
+    """out = `order` (sorted by cell) with each cell's run ordered by id: the sorted entry p
+    goes to its run's start plus the number of run members with a smaller id. Runs are a
+    cell's particles (about one in a dense bed); dead entries keep their place."""
+    p = wp.tid()
+    k = keys[p]
+    o = order[p]
+    if k == dead_key:
+        out[p] = o
+        return
+    a = p
+    while a > 0 and keys[a - 1] == k:
+        a -= 1
+    b = p + 1
+    while b < n and keys[b] == k:
+        b += 1
+    me = pid[o]
+    rank = a
+    for j in range(a, b):
+        if pid[order[j]] < me:
+            rank += 1
+    out[rank] = o
 
 
 @wp.kernel
