@@ -28,7 +28,10 @@ Rolling resistance (only when material.rolling_friction mu_r > 0): a constant to
 
 Walls are planes (box faces are planes too), optionally bounded to a box: the same laws with
 m* = m, R* = r and the rigid-wall E*, acting on particles whose centre is in front of the
-plane, along the line to the nearest point of the bounded plane (so edges act as rims).
+plane, along the line to the nearest point of the bounded plane (so edges act as rims). A centre
+that passed behind a plane during the last step (across its bounded part; see crossed_plane) is
+not let go: it gets the overlap r - h >= r along the plane normal, and the monitor's CROSSED slot
+stops the run naming it, so no particle ends up behind a wall unnoticed.
 The factory compiles only the features a model has: no friction code or spin arrays for
 frictionless models, no wall loop without walls, no slots without history.
 """
@@ -41,6 +44,20 @@ import warp as wp
 from .grid import cell_key, cell_of, gallop, lower_bound
 
 FOUR_THIRDS_PI = 4.18879020478639
+#: a path that meets a bounded wall plane this close to its bounds (fraction of r) crossed it:
+#: the crossing point is float32 arithmetic, and a miss this small is no gap a sphere passes
+CROSSING_TOLERANCE = 1e-3
+#: no particle may move more than this many of its radii in a step while it is within
+#: WALL_REACH_STEPS such steps of a wall contact (the monitor then stops the run). Below one
+#: radius a centre out of contact (h >= r) cannot get behind a plane in one step, so the only
+#: way behind is through a contact, which pushes it out or is caught by crossed_plane; a pass
+#: through the reach of a bounded plane's rim between two samples hides a rim overlap of at most
+#: r (1 - sqrt(1 - s^2 / 4)) = 0.13 r at s = 1; a larger first overlap is seen by the overlap
+#: check. Fast particles far from walls are the exchange's business (the Courant number).
+WALL_STEP_LIMIT = 1.0
+#: two steps: the last sample before a contact starts lies within one step of it, and a second
+#: one covers a speed that grew during that step (a collision)
+WALL_REACH_STEPS = 2.0
 
 
 @wp.func
@@ -153,6 +170,22 @@ def rolling_torque(w_rel: wp.vec3, fn: float, r_eff: float, mu_r: float):
     return t
 
 
+@wp.func
+def crossed_plane(x: wp.vec3, v: wp.vec3, dt: float, h: float, n: wp.vec3, lo: wp.vec3, hi: wp.vec3, tol: float):
+    """Whether a centre now behind a wall plane (h <= 0) crossed its bounded part during the last
+    step. Symplectic Euler moved it in a straight line from exactly x - v dt, where its height
+    was h - (v . n) dt; if that was in front, the path met the plane at x + v dt h / (h_prev - h),
+    which must lie within [lo, hi] (in the plane: the normal part of the miss is rounding)."""
+    h_prev = h - wp.dot(v, n) * dt
+    crossed = False
+    if h_prev > 0.0:
+        xc = x + v * (dt * h / (h_prev - h))
+        miss = xc - wp.min(wp.max(xc, lo), hi)
+        miss = miss - n * wp.dot(miss, n)
+        crossed = wp.length(miss) <= tol
+    return crossed
+
+
 @functools.cache
 def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False, dense: bool = False):
     """The contact_forces kernel for one feature set (cached: one module per variant).
@@ -160,6 +193,9 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     dense: the grid also has a cell-start table over the device's window (a count per cell and
     an exclusive scan), so a row of three cells is two table reads instead of a search.
     """
+    # monitor slots (integrate.py imports this module, so not at the top)
+    from .integrate import CROSSED, CROSSED_STEP, CROSSED_WALL, WALL_STEP, WALL_STEP_ID
+
     normal_law = hooke_normal if law == "hooke" else hertz_normal
     tangential_law = hooke_tangential if law == "hooke" else hertz_tangential
     history = friction and slots > 0
@@ -295,37 +331,54 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                     max_overlap = wp.max(max_overlap, delta / wp.min(ri, rj))
                             j += 1
         if wp.static(walls):
+            step_r = wp.length(vi) * dt / ri
+            reach = float(0.0)  # how far in front of a contact a step is checked: only when it is too long
+            if step_r > WALL_STEP_LIMIT:
+                reach = WALL_REACH_STEPS * step_r * ri
             for w in range(wall_point.shape[0]):
-                h = wp.dot(xi_pos - wall_point[w], wall_normal[w])
-                if h > 0.0 and h < ri:
+                plane_n = wall_normal[w]
+                h = wp.dot(xi_pos - wall_point[w], plane_n)
+                nw = plane_n
+                delta = float(0.0)
+                if h > 0.0 and h < ri + reach:
                     # nearest point of the (bounded) plane: its edges and corners act like rims
-                    q = wp.min(wp.max(xi_pos - wall_normal[w] * h, wall_lo[w]), wall_hi[w])
+                    q = wp.min(wp.max(xi_pos - plane_n * h, wall_lo[w]), wall_hi[w])
                     gap = xi_pos - q
                     dist = wp.length(gap)
                     if dist < ri and dist > 0.0:
                         nw = gap / dist
                         delta = ri - dist
-                        fk = normal_law(delta, wp.dot(vi, nw), mi, ri, modulus_wall, stiffness, zeta, ln_e, dt)
-                        fi = fi + nw * fk[0]
-                        if wp.static(friction):
-                            vrel = vi - wp.cross(wi * ri, nw)
-                            ft = wp.vec3()
-                            if wp.static(viscous):
-                                ft = coulomb_friction(vrel, nw, fk[0], fk[1], mi, mu, zeta_t)
-                            if wp.static(history):
-                                kg = tangential_law(delta, ri, mi, stiffness, kt_ratio, shear_wall, zeta)
-                                xi_old = wp.vec3()
-                                for k in range(slots):
-                                    if own[k] == -2 - w:
-                                        xi_old = hist_xi[base + k]
-                                ft = history_contact(xi_old, hist_id_next, hist_xi_next, base, slots,
-                                                     used, -2 - w, vrel, nw, fk[0], kg, mu, dt)
-                                used += 1
-                            fi = fi + ft
-                            ti = ti + wp.cross(nw * (-ri), ft)
-                            if wp.static(rolling):
-                                ti = ti + rolling_torque(wi, fk[0], ri, mu_r)
-                        max_overlap = wp.max(max_overlap, delta / ri)
+                    if reach > 0.0 and dist < ri + reach:  # too fast this close to a wall
+                        wp.atomic_max(monitor, WALL_STEP, step_r)
+                        wp.atomic_max(monitor, WALL_STEP_ID, float(pid[i]) + 1.0)
+                elif h <= 0.0:
+                    if crossed_plane(xi_pos, vi, dt, h, plane_n, wall_lo[w], wall_hi[w], CROSSING_TOLERANCE * ri):
+                        delta = ri - h  # >= r: pushed back out, and the monitor stops the run
+                        wp.atomic_max(monitor, CROSSED, float(pid[i]) + 1.0)
+                        wp.atomic_max(monitor, CROSSED_WALL, float(w) + 1.0)
+                        wp.atomic_max(monitor, CROSSED_STEP, wp.length(vi) * dt / ri)
+                if delta > 0.0:
+                    fk = normal_law(delta, wp.dot(vi, nw), mi, ri, modulus_wall, stiffness, zeta, ln_e, dt)
+                    fi = fi + nw * fk[0]
+                    if wp.static(friction):
+                        vrel = vi - wp.cross(wi * ri, nw)
+                        ft = wp.vec3()
+                        if wp.static(viscous):
+                            ft = coulomb_friction(vrel, nw, fk[0], fk[1], mi, mu, zeta_t)
+                        if wp.static(history):
+                            kg = tangential_law(delta, ri, mi, stiffness, kt_ratio, shear_wall, zeta)
+                            xi_old = wp.vec3()
+                            for k in range(slots):
+                                if own[k] == -2 - w:
+                                    xi_old = hist_xi[base + k]
+                            ft = history_contact(xi_old, hist_id_next, hist_xi_next, base, slots,
+                                                 used, -2 - w, vrel, nw, fk[0], kg, mu, dt)
+                            used += 1
+                        fi = fi + ft
+                        ti = ti + wp.cross(nw * (-ri), ft)
+                        if wp.static(rolling):
+                            ti = ti + rolling_torque(wi, fk[0], ri, mu_r)
+                    max_overlap = wp.max(max_overlap, delta / ri)
         f[i] = fi
         if wp.static(friction):
             torque[i] = ti

@@ -6,8 +6,10 @@ Verlet scheme with v read at half steps: second order in position, symplectic (b
 error, no drift), and it needs one force evaluation and no stored force between steps, so a
 migrating particle carries only (x, v, omega, id, r).
 
-The kernel also feeds the monitor: the Courant number max |v| dt / d that the exchange relies
-on, and a count of non-finite values, each reduced on the device.
+The kernel also feeds the monitor, each number reduced on the device: the Courant number
+max |v| dt / d that the exchange relies on, a count of non-finite values, and, per face of the
+domain box, an owned particle whose centre is now outside it (its id + 1; ids are exact in
+float32 up to 2^24). The contact kernel fills the overlap and wall slots.
 """
 
 from __future__ import annotations
@@ -18,9 +20,26 @@ import warp as wp
 
 from .contact import sphere_mass
 
-#: monitor slots, one float32 array per device
+#: monitor slots, one float32 array per device (every slot is combined by max, across devices
+#: and ranks too, except NONFINITE, a count; an id slot holds id + 1, 0 meaning none)
 COURANT, OVERLAP, NONFINITE, SLOTS_NEEDED = 0, 1, 2, 3
-MONITOR_SIZE = 4
+WALL_STEP, WALL_STEP_ID = 4, 5  # a particle moving too far per step next to a wall (contact.py):
+#   |v| dt / r, and its id + 1
+CROSSED, CROSSED_WALL, CROSSED_STEP = 6, 7, 8  # a centre that crossed a wall plane (contact.py):
+#   its id + 1, the wall's index + 1, and how far it moved in that step (|v| dt / r)
+EXIT = 9  # EXIT + f: an owned particle whose centre left the domain through face f (FACES[f])
+FACES = ("x-", "x+", "y-", "y+", "z-", "z+")
+MONITOR_SIZE = EXIT + len(FACES)
+
+
+@wp.func
+def note_exit(xi: wp.vec3, box_lo: wp.vec3, box_hi: wp.vec3, tag: float, monitor: wp.array[wp.float32]):
+    """Record `tag` (id + 1) in the EXIT slot of every face of the domain box that xi is past."""
+    for a in range(3):
+        if xi[a] < box_lo[a]:
+            wp.atomic_max(monitor, EXIT + 2 * a, tag)
+        if xi[a] > box_hi[a]:
+            wp.atomic_max(monitor, EXIT + 2 * a + 1, tag)
 
 
 @functools.cache
@@ -33,11 +52,14 @@ def integrate_kernel(rotation: bool):
         f: wp.array[wp.vec3],
         torque: wp.array[wp.vec3],
         radius: wp.array[wp.float32],
+        pid: wp.array[wp.int32],
         bounds: wp.array[wp.int32],
         gravity: wp.vec3,
         dt: float,
         density: float,
         dt_over_voxel: float,
+        box_lo: wp.vec3,
+        box_hi: wp.vec3,
         monitor: wp.array[wp.float32],
     ):
         i = wp.tid()
@@ -55,8 +77,9 @@ def integrate_kernel(rotation: bool):
             omega[i] = wi
             finite = finite and wp.isfinite(wi)
         courant = wp.length(vi) * dt_over_voxel
-        if courant > monitor[COURANT]:
+        if courant > monitor[COURANT]:  # read before the atomic: almost no particle needs one
             wp.atomic_max(monitor, COURANT, courant)
+        note_exit(xi, box_lo, box_hi, float(pid[i]) + 1.0, monitor)
         if not finite:
             wp.atomic_add(monitor, NONFINITE, 1.0)
 

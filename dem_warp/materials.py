@@ -47,11 +47,16 @@ def hooke_stiffness_from_modulus(youngs_modulus: float, poisson_ratio: float, ra
     return 4.0 / 3.0 * effective_modulus(youngs_modulus, poisson_ratio) * math.sqrt(r_eff * 0.01 * r_eff)
 
 
+def damped_limit_factor(zeta: float) -> float:
+    """Stability limit of symplectic Euler on an oscillator of damping ratio zeta, in units of
+    2 / w0: sqrt(1 + zeta^2) - zeta (1 undamped)."""
+    return math.sqrt(1.0 + zeta * zeta) - zeta
+
+
 def hooke_critical_dt(stiffness: float, effective_mass: float, restitution: float) -> float:
     """Stability limit of symplectic Euler on a damped linear oscillator: 2/w0 (sqrt(1+z^2) - z)."""
     w0 = math.sqrt(stiffness / effective_mass)
-    z = damping_ratio(restitution)
-    return 2.0 / w0 * (math.sqrt(1.0 + z * z) - z)
+    return 2.0 / w0 * damped_limit_factor(damping_ratio(restitution))
 
 
 def hooke_contact_time(stiffness: float, effective_mass: float, restitution: float) -> float:
@@ -114,14 +119,54 @@ class ContactParameters:
         )
 
 
+def tangential_dt_factor(material) -> float:
+    """How much the tangential spring (history) shortens the stable step: 1 without history.
+
+    A sticking contact's slip u (contact-point displacement, spin included) has the inertia
+    m* / 3.5: each sphere's translation and spin both move the contact point, and
+    1/m_i + 1/m_j + r_i^2/I_i + r_j^2/I_j = 3.5 / m* with I = 2/5 m r^2. So u oscillates at
+    w_t = sqrt(3.5 k_t / m*) with damping ratio zeta_t = 3.5 g_t / (2 m* w_t), and one step of the
+    slot update (xi += v_t dt, then the velocities) is the same symplectic-Euler map as the normal
+    mode's, stable below 2 / w_t (sqrt(1 + zeta_t^2) - zeta_t). Relative to the normal mode
+    (w_n, zeta_n) the limit shrinks by (w_n / w_t) f(zeta_t) / f(zeta_n), f = damped_limit_factor:
+    - hooke: k_t = ratio k, g_t = 2 zeta sqrt(k_t m*): w_t / w_n = sqrt(3.5 ratio),
+      zeta_n = zeta, zeta_t = sqrt(3.5) zeta.
+    - hertz: k_t = 8 G* sqrt(R* delta) against the normal tangent stiffness S_n = 2 E* sqrt(R* delta),
+      so k_t / S_n = 4 G*/E* = 2 (1 - nu) / (2 - nu) at every overlap (pairs and walls alike):
+      w_t / w_n = sqrt(7 (1 - nu) / (2 - nu)) (1.53 at nu = 0.5 to 1.87 at nu = 0); the dashpots
+      2 sqrt(5/6) zeta sqrt(S m*) give zeta_n = sqrt(5/6) zeta, zeta_t = sqrt(3.5 * 5/6) zeta.
+      The Rayleigh step, which this engine uses as the Hertz normal limit, is shortened by the
+      same factor: whatever overlap it is the normal limit for, the tangential mode at that
+      overlap is faster by w_t / w_n.
+    The factor is capped at 1 (a soft tangential spring never lengthens the normal limit).
+    """
+    if material.tangential != "history" or material.friction <= 0.0:
+        return 1.0
+    zeta = damping_ratio(material.restitution)
+    if material.model == "hooke":
+        frequency_ratio = math.sqrt(3.5 * material.tangential_stiffness_ratio)
+        zeta_n = zeta
+    else:
+        nu = material.poisson_ratio
+        frequency_ratio = math.sqrt(7.0 * (1.0 - nu) / (2.0 - nu))
+        zeta_n = math.sqrt(5.0 / 6.0) * zeta
+    zeta_t = math.sqrt(3.5) * zeta_n
+    factor = damped_limit_factor(zeta_t) / (frequency_ratio * damped_limit_factor(zeta_n))
+    return min(1.0, factor)
+
+
 def critical_time_step(material, radius_min: float) -> float:
     """The time step this engine treats as its stability limit (dt_fraction = 1).
 
     hooke: the symplectic-Euler limit of the stiffest pair (two of the smallest particles,
-    m* = m/2); hertz: the Rayleigh step of the smallest particle.
+    m* = m/2); hertz: the Rayleigh step of the smallest particle. With tangential history both
+    are multiplied by tangential_dt_factor (the tangential-rotational mode of a sticking
+    contact runs faster than the normal one: up to 1.87 x for hooke at ratio 1).
     """
     if material.model == "hooke":
         params = ContactParameters.from_material(material, radius_min)
         m_eff = 0.5 * sphere_mass(radius_min, material.density)
-        return hooke_critical_dt(params.stiffness, m_eff, material.restitution)
-    return rayleigh_dt(radius_min, material.density, material.youngs_modulus, material.poisson_ratio)
+        normal = hooke_critical_dt(params.stiffness, m_eff, material.restitution)
+    else:
+        normal = rayleigh_dt(radius_min, material.density, material.youngs_modulus, material.poisson_ratio)
+    return normal * tangential_dt_factor(material)

@@ -89,6 +89,8 @@ class Model:
     walls: tuple
     max_overlap: float
     origin: tuple = (0.0, 0.0, 0.0)  # float64 domain centre: device positions are relative to it
+    box: tuple = ((-UNBOUNDED,) * 3, (UNBOUNDED,) * 3)  # absolute domain (lower, upper): centres stay inside
+    faces: tuple = ()  # domain.walls: the box faces that are walls (the first len(faces) of `walls`)
 
     @property
     def law(self) -> str:
@@ -146,7 +148,13 @@ class Model:
             walls=tuple(walls),
             max_overlap=float(scene.simulation.max_overlap),
             origin=origin,
+            box=(tuple(float(v) for v in lower), tuple(float(v) for v in upper)),
+            faces=tuple(scene.domain.walls),
         )
+
+    def local_box(self) -> tuple:
+        """The domain box in the devices' float32 frame: (lower, upper) of the exit check."""
+        return tuple(self.to_local(np.asarray(corner, np.float64)[None])[0] for corner in self.box)
 
     def to_local(self, x) -> np.ndarray:
         """Absolute positions (float64 or float32) -> the devices' float32 local frame."""

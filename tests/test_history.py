@@ -163,7 +163,9 @@ def pile_angles(tangential):
     })
     sim = dw.Simulation(sc)
     angles = []
-    for steps in (6000, 6000):
+    # 6000 steps of the viscous law's dt (~0.52 s) each: history has a shorter critical step
+    steps = round(6000 * sc.with_overrides(["material.tangential=viscous"]).dt / sim.dt)
+    for _ in range(2):
         sim.step(steps)
         s = sim.gather()
         x, z = s["position"][:, 0], s["position"][:, 2]
@@ -173,9 +175,69 @@ def pile_angles(tangential):
 
 
 def test_poured_pile_stands_with_history_and_slumps_without():
-    # Measured: history 23.58 -> 23.50 deg; viscous 22.09 -> 19.80 deg and still falling.
+    # Measured: history 26.99 -> 26.81 deg; viscous 20.56 -> 19.55 deg and still falling.
     # Limits: a standing pile changes by < 0.5 deg over the second half second and keeps an
     # angle > 15 deg; the history-free pile loses > 1 deg in the same time.
     (h1, h2), (v1, v2) = pile_angles("history"), pile_angles("viscous")
     assert h2 > 15 and abs(h2 - h1) < 0.5
     assert v1 - v2 > 1.0
+
+
+V0 = 1e-3  # initial slip of the perturbed spheres [m/s]
+SLIP_BOUND = 1e-2 * V0
+
+
+def resting_slips(ratio, dt_fraction, pyramid):
+    """Spheres at rest under gravity on a floor (hooke, e = 0.5, mu = 0.5, history), nudged at V0:
+    sphere 0 alone on the floor (rolling along y); with `pyramid`, sphere 3 resting in the groove
+    of spheres 1 and 2, which sit on the floor between the x walls (sphere 3 nudged along x): pair
+    contacts (m* = m/2, the ones the critical step is computed for) under load. Returns the
+    largest contact-point slip speed over the last 40 % of 0.05 s: (floor contact of sphere 0,
+    the pair contacts of sphere 3)."""
+    r = 0.005
+    positions, velocities = [[-0.02 + r, 0.03, r]], [[0, V0, 0]]
+    if pyramid:
+        positions += [[-0.02 + r, 0, r], [-0.02 + 3 * r, 0, r], [-0.02 + 2 * r, 0, r + math.sqrt(3) * r]]
+        velocities += [[0, 0, 0], [0, 0, 0], [V0, 0, 0]]
+    sc = dw.Scene.from_dict({
+        "simulation": {"dt_fraction": dt_fraction, "gravity": [0, 0, -9.81]},
+        "domain": {"lower": [-0.02, -0.05, 0], "upper": [-0.02 + 4 * r, 0.05, 0.05], "walls": ["x-", "x+", "z-"]},
+        "material": {"model": "hooke", "density": 2500.0, "stiffness": 1e4, "restitution": 0.5, "friction": 0.5,
+                     "tangential": "history", "tangential_stiffness_ratio": ratio},
+        "particles": [{"kind": "list", "radius": r, "positions": positions, "velocities": velocities}],
+    })
+    sim = dw.Simulation(sc)
+    steps = round(0.05 / sc.dt)
+    wall, pair = 0.0, 0.0
+    floor = np.array([0.0, 0.0, 1.0])
+    for k in range(0, steps, 10):
+        sim.step(10)
+        if k < 0.6 * steps:
+            continue
+        s = sim.gather()
+        x, v, w = (s[key].astype(float) for key in ("position", "velocity", "angular_velocity"))
+        slip = v[0] - np.cross(w[0] * r, floor)  # the contact kernel's v_rel at the floor
+        wall = max(wall, np.linalg.norm(slip - floor * (slip @ floor)))
+        for j in (1, 2) if pyramid else ():
+            n = (x[3] - x[j]) / np.linalg.norm(x[3] - x[j])
+            slip = v[3] - v[j] - np.cross((w[3] + w[j]) * r, n)
+            pair = max(pair, np.linalg.norm(slip - n * (slip @ n)))
+    return wall, pair
+
+
+@pytest.mark.parametrize("ratio,dt_fraction,pyramid", [(0.05, 0.1, True), (2 / 7, 0.1, True), (0.5, 0.1, True),
+                                                      (1.0, 0.1, True), (1.0, 0.5, True), (1.0, 0.9, False)])
+def test_resting_sphere_does_not_chatter(ratio, dt_fraction, pyramid):
+    # A sticking contact's slip is a damped oscillator at w_t = sqrt(3.5 k_t / m*) with
+    # zeta_t = sqrt(3.5) zeta = 0.40 (materials.tangential_dt_factor): started at V0 it decays as
+    # V0 exp(-zeta_t w_t t) (the spring stays below mu F_n: k_t V0 / w_t <= 2e-3 N < 6.4e-3 N).
+    # The slowest decay here (ratio 0.05 on the floor: w_t = 1157 /s, 466 /s) is e^-14 by
+    # t = 0.03 s, the coupled floor-sphere-sphere modes of the stack are slower by at most ~2.6x
+    # (e^-5), and a stable step contracts at least as fast per unit time (per step
+    # sqrt(1 - 2 zeta_t w_t dt) <= exp(-zeta_t w_t dt)). So the slip must be below
+    # SLIP_BOUND = 1e-3 V0 from t = 0.03 s on; float32 rounding of these velocities is ~1e-10 m/s.
+    # A step beyond the tangential limit instead chatters at mm/s (issue 11: 6.9 mm/s at ratio 1
+    # and dt_fraction 0.9 on the floor; the pair contact at 0.5), as it did when the critical
+    # step ignored the tangential spring.
+    wall, pair = resting_slips(ratio, dt_fraction, pyramid)
+    assert wall < SLIP_BOUND and pair < SLIP_BOUND, (wall, pair)
