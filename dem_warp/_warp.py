@@ -41,16 +41,15 @@ def init() -> list[str]:
         os.dup2(captured.fileno(), 2)
         try:
             wp.init()
-        finally:
+        finally:  # also when the start fails: what the library said is then the explanation
             os.dup2(saved, 2)
             os.close(saved)
-        captured.seek(0)
-        lines = captured.read().decode("utf-8", "replace").splitlines()
-    notes = [line for line in lines if line.startswith(CUDA_NOTE)]
-    for line in lines:
-        if not line.startswith(CUDA_NOTE):
-            print(line, file=sys.stderr, flush=True)
-    return notes
+            captured.seek(0)
+            lines = captured.read().decode("utf-8", "replace").splitlines()
+            for line in lines:
+                if not line.startswith(CUDA_NOTE):
+                    print(line, file=sys.stderr, flush=True)
+    return [line for line in lines if line.startswith(CUDA_NOTE)]
 
 
 def device_name(alias: str) -> str:
