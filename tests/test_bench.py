@@ -13,7 +13,13 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
 
 
 @pytest.mark.parametrize("script,check", [
-    ("throughput", lambda d: all(r["ratio_vs_example"] > 0 for r in d["rows"] if r["method"] != "warp_example")),
+    # both scenes, each method timed against the example at its interaction range in the same run
+    ("throughput", lambda d: {(r["scene"], r["method"]) for r in d["rows"] if r["ratio_vs_example"] > 0}
+     == {(s, m) for s in ("bed", "lattice") for m in ("warp_example", "warp_example_5r", "dem_warp_frictionless",
+                                                     "dem_warp_friction", "dem_warp_history")}),
+    # 1 and 2 devices timed, the 2-device bed counted against the same lattice (no particle lost)
+    ("dense_bed", lambda d: {r["procs"] for r in d["rows"] if r["code"] == "dem_warp"} == {1, 2}
+     and all(r["n_final"] == d["n"] for r in d["rows"]) and d["summary"]["ratio_window_vs_quoted_np1"] > 0),
     ("exchange", lambda d: {r["selection"] for r in d["rows"]} == {"grid", "prefix"}),
     # every particle owned exactly once, and slabs beyond the first hold ghosts
     ("scaling", lambda d: all(sum(r["owned"]) == r["N"] and (r["K"] == 1) == (r["ghosts"] == 0) for r in d["rows"])),

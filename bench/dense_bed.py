@@ -1,0 +1,237 @@
+"""Dense settled bed on the CPU: dem_warp on 1 and 2 devices against LIGGGHTS on 1 and 2 ranks.
+
+The settle of issue 14: 10,000 spheres (d 2 mm, rho 2500) from a jittered lattice (this file's
+generator) in a box with 5 walls (x-, x+, y-, y+, z-), Hertz with the Tsuji dashpot, e 0.5,
+mu 0.5 with tangential history (Mindlin spring capped by Coulomb), Y 1e7, nu 0.3, dt 1e-5 s,
+25,000 steps (0.25 s: the lattice lands and comes to rest). LIGGGHTS (`pair_style gran model
+hertz tangential history`, `fix wall/gran` on the same five planes) reads the same positions
+from a data file.
+
+Each code settles the lattice (timed: the whole settle, compilation excluded for dem_warp), then
+runs a window of `--window` steps on the settled bed (timed: the dense bed users spend their
+time on). dem_warp settles once on 2 devices; its 1- and 2-device windows start from that
+settled state (positions, velocities, spins and contact springs), interleaved `--repeats`
+times. The beds are compared by contacts per particle (pair overlaps / N x 2) and the mean
+centre height, both measured on the final positions by the same NumPy function.
+Without LIGGGHTS installed the ratios use the figures quoted in issue 14.
+
+    python bench/dense_bed.py [--n 20,20,25] [--window 2000] [--quick]
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import beds as B
+import common as C
+
+dw = C.dw
+
+#: Issue 14, LIGGGHTS 3.8 on this 2-core machine, 10k spheres, the whole 25,000-step settle.
+QUOTED = {1: 6.6e6, 2: 1.23e7}
+#: The beds agree when contacts per particle differ by less than this fraction and the mean
+#: centre height by less than HEIGHT_TOL: two codes settling a random packing from the same
+#: lattice end in different packings (the dynamics is chaotic), and the spread of loose random
+#: packings with mu = 0.5 (solid fraction 0.55-0.60) is ~5 % in height and ~10 % in contacts.
+CONTACT_TOL = 0.10
+HEIGHT_TOL = 0.05
+
+
+# ---- LIGGGHTS --------------------------------------------------------------------------------
+def liggghts_binary() -> str | None:
+    for name in ("liggghts", "lmp_auto", "lmp"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+LIGGGHTS_INPUT = """# issue 14 settle (written by bench/dense_bed.py)
+atom_style granular
+atom_modify map array
+boundary f f f
+newton off
+communicate single vel yes
+units si
+read_data {data}
+neighbor {skin} bin
+neigh_modify delay 0
+fix m1 all property/global youngsModulus peratomtype {E}
+fix m2 all property/global poissonsRatio peratomtype {nu}
+fix m3 all property/global coefficientRestitution peratomtypepair 1 {e}
+fix m4 all property/global coefficientFriction peratomtypepair 1 {mu}
+pair_style gran model hertz tangential history
+pair_coeff * *
+timestep {dt}
+fix gravi all gravity 9.81 vector 0.0 0.0 -1.0
+fix wx0 all wall/gran model hertz tangential history primitive type 1 xplane 0.0
+fix wx1 all wall/gran model hertz tangential history primitive type 1 xplane {x1}
+fix wy0 all wall/gran model hertz tangential history primitive type 1 yplane 0.0
+fix wy1 all wall/gran model hertz tangential history primitive type 1 yplane {y1}
+fix wz0 all wall/gran model hertz tangential history primitive type 1 zplane 0.0
+fix integr all nve/sphere
+thermo 5000
+thermo_modify lost ignore norm no
+run {settle}
+run {window}
+write_dump all custom {dump} id x y z radius modify sort id
+"""
+
+
+def liggghts_run(binary: str, ranks: int, dims, positions: np.ndarray, settle: int, window: int, work: Path) -> dict:
+    """One LIGGGHTS settle + window on `ranks` MPI ranks; the loop times it prints and its final bed."""
+    upper = B.lattice_box(dims)
+    n = len(positions)
+    data = work / "lattice.data"
+    if not data.exists():
+        lines = ["issue 14 lattice (bench/dense_bed.py)", "", f"{n} atoms", "1 atom types", "",
+                 f"0.0 {upper[0]} xlo xhi", f"0.0 {upper[1]} ylo yhi", f"0.0 {upper[2]} zlo zhi",
+                 "", "Atoms", ""]
+        lines += [f"{k + 1} 1 {2 * B.RADIUS} {B.DENSITY} {p[0]:.9g} {p[1]:.9g} {p[2]:.9g}" for k, p in enumerate(positions)]
+        data.write_text("\n".join(lines) + "\n")
+    dump = work / f"final_np{ranks}.dump"
+    script = work / f"in.settle_np{ranks}"
+    script.write_text(LIGGGHTS_INPUT.format(data=data, skin=0.5 * B.RADIUS, E=B.YOUNGS, nu=B.POISSON, e=B.RESTITUTION,
+                                            mu=B.FRICTION, dt=B.DT, x1=upper[0], y1=upper[1], settle=settle,
+                                            window=window, dump=dump))
+    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", OMP_NUM_THREADS="1")
+    cmd = [binary, "-in", str(script), "-log", str(work / f"log_np{ranks}.lammps"), "-echo", "none", "-screen", "none"]
+    if ranks > 1:
+        root = ["--allow-run-as-root"] if os.geteuid() == 0 else []
+        cmd = ["mpirun", *root, "--oversubscribe", "-np", str(ranks)] + cmd
+    t0 = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=work)
+    wall = time.perf_counter() - t0
+    log = (work / f"log_np{ranks}.lammps").read_text() if (work / f"log_np{ranks}.lammps").exists() else ""
+    if done.returncode != 0:
+        raise RuntimeError(f"LIGGGHTS np {ranks} failed (rc {done.returncode}): {(done.stdout + done.stderr)[-1500:]}"
+                           f"\n{log[-1500:]}")
+    loops = [float(t) for t in re.findall(r"Loop time of ([0-9.eE+-]+) on", log)]
+    if len(loops) != 2:
+        raise RuntimeError(f"LIGGGHTS np {ranks}: expected two 'Loop time' lines in its log, found {len(loops)}")
+    bed = np.loadtxt(dump, skiprows=9)
+    return {"settle_s": loops[0], "window_s": loops[1], "process_wall_s": wall, "n_final": len(bed),
+            "bed": B.metrics(bed[:, 1:4], bed[:, 4])}
+
+
+def liggghts_version(binary: str) -> str:
+    try:
+        out = subprocess.run([binary, "-h"], capture_output=True, text=True, timeout=20).stdout
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    m = re.search(r"LIGGGHTS \(Version ([^)]*)\)", out) or re.search(r"(LIGGGHTS[^\n]*)", out)
+    return m.group(1).strip() if m else "unknown"
+
+
+# ---- dem_warp --------------------------------------------------------------------------------
+def dem_settle(dims, positions, devices: int, settle: int, warm: int):
+    """Settle the lattice on `devices` CPU devices; (snapshot, seconds of the steps after `warm`)."""
+    scene = B.scene(B.lattice_box(dims), len(positions), devices)
+    sim = dw.Simulation(scene, devices=["cpu"] * devices, initial=B.state(positions, True, scene.material.contact_slots))
+    sim.step(warm)  # compiles every kernel variant
+    t = C.timed_steps(sim, settle - warm, "cpu")
+    snap = sim.gather()
+    sim.close()
+    return snap, t
+
+
+def dem_window(dims, snap: dict, devices: int, window: int, warm: int) -> float:
+    scene = B.scene(B.lattice_box(dims), len(snap["id"]), devices)
+    sim = dw.Simulation(scene, devices=["cpu"] * devices, initial=B.as_initial(snap))
+    sim.step(warm)
+    t = C.timed_steps(sim, window, "cpu")
+    sim.close()
+    return t
+
+
+def main():
+    ap = C.parser(__doc__.splitlines()[0])
+    ap.add_argument("--n", default="", help="lattice counts nx,ny,nz (default 20,20,25: 10,000 spheres)")
+    ap.add_argument("--settle", type=int, default=0, help="settle steps (default 25000)")
+    ap.add_argument("--window", type=int, default=0, help="timed steps on the settled bed (default 2000)")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats of the dem_warp windows")
+    ap.add_argument("--no-liggghts", action="store_true", help="skip LIGGGHTS even if installed")
+    args = ap.parse_args()
+    if args.device != "cpu":
+        raise SystemExit(f"--device {args.device}: this benchmark is the CPU comparison (use gpu_dense.py on a GPU)")
+    dims = tuple(int(s) for s in args.n.split(",")) if args.n else ((6, 6, 8) if args.quick else (20, 20, 25))
+    settle = args.settle or (600 if args.quick else 25000)
+    window = args.window or (50 if args.quick else 2000)
+    repeats = 1 if args.quick else args.repeats
+    warm = 5
+    positions = B.lattice(dims)
+    n = len(positions)
+    binary = None if args.no_liggghts else liggghts_binary()
+    res = C.Results(args, "dense_bed", dims=dims, n=n, settle_steps=settle, window_steps=window, dt=B.DT,
+                    liggghts=liggghts_version(binary) if binary else None, quoted_liggghts=QUOTED,
+                    tolerances={"contacts_per_particle": CONTACT_TOL, "mean_height": HEIGHT_TOL})
+    print(f"{n} spheres, settle {settle} steps, window {window} steps, LIGGGHTS: {binary or 'not installed'}")
+    rows = []
+    peer = {}
+    if binary:
+        with tempfile.TemporaryDirectory(prefix="dense_bed_") as tmp:
+            for ranks in (1, 2):
+                out = liggghts_run(binary, ranks, dims, positions, settle, window, Path(tmp))
+                row = {"code": "liggghts", "procs": ranks, "settle_pss": n * settle / out["settle_s"],
+                       "window_pss": n * window / out["window_s"], **out}
+                peer[ranks] = row
+                res.add(row)
+                rows.append(row)
+    snap, t_settle = dem_settle(dims, positions, 2, settle, warm)
+    bed = B.metrics(snap["position"], snap["radius"])
+    if not args.quick and dims == (20, 20, 25):
+        B.save_settled(snap, B.lattice_box(dims))  # the bed throughput.py and gpu_dense.py tile
+    times = {1: [], 2: []}
+    for _ in range(repeats):
+        for k in (1, 2):
+            times[k].append(dem_window(dims, snap, k, window, warm))
+    for k in (1, 2):
+        best = min(times[k])
+        row = {"code": "dem_warp", "procs": k, "window_pss": n * window / best, "window_s": best,
+               "window_s_all": times[k], "spread": (max(times[k]) - best) / best, "n_final": len(snap["id"])}
+        if k == 2:
+            row.update(settle_s=t_settle, settle_pss=n * (settle - warm) / t_settle, bed=bed)
+        res.add(row)
+        rows.append(row)
+    dem = {r["procs"]: r for r in rows if r["code"] == "dem_warp"}
+    summary = {"speedup_2_vs_1": dem[2]["window_pss"] / dem[1]["window_pss"]}
+    for k in (1, 2):
+        if k in peer:
+            summary[f"ratio_window_vs_liggghts_np{k}"] = dem[k]["window_pss"] / peer[k]["window_pss"]
+        summary[f"ratio_window_vs_quoted_np{k}"] = dem[k]["window_pss"] / QUOTED[k]
+    summary["ratio_settle_2dev_vs_quoted_np2"] = dem[2]["settle_pss"] / QUOTED[2]
+    if 2 in peer:
+        summary["ratio_settle_2dev_vs_liggghts_np2"] = dem[2]["settle_pss"] / peer[2]["settle_pss"]
+        pb = peer[2]["bed"]
+        summary["contacts_rel_diff"] = bed["contacts_per_particle"] / pb["contacts_per_particle"] - 1.0
+        summary["height_rel_diff"] = bed["mean_height"] / pb["mean_height"] - 1.0
+        summary["beds_agree"] = bool(abs(summary["contacts_rel_diff"]) < CONTACT_TOL
+                                     and abs(summary["height_rel_diff"]) < HEIGHT_TOL)
+    res.doc["summary"] = summary
+    for r in rows:
+        r["settle Mps/s"] = r["settle_pss"] / 1e6 if "settle_pss" in r else ""
+        r["window Mps/s"] = r["window_pss"] / 1e6
+        b = r.get("bed")
+        if b:
+            r["contacts/particle"] = b["contacts_per_particle"]
+            r["mean z mm"] = b["mean_height"] * 1e3
+        if "spread" in r:
+            r["spread %"] = 100 * r["spread"]
+    res.doc["table"] = C.table(rows, ["code", "procs", "settle Mps/s", "window Mps/s", "spread %", "contacts/particle",
+                                      "mean z mm", "n_final"], f"dense bed, {n} spheres, on {res.doc['machine']['cpu']}")
+    for k, v in summary.items():
+        print(f"{k:36s} {v:.3f}" if isinstance(v, float) else f"{k:36s} {v}")
+    res.save()
+    print(f"wrote {res.path}")
+
+
+if __name__ == "__main__":
+    main()
