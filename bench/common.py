@@ -207,14 +207,16 @@ def plt():
 class PhaseTimer:
     """Times the phases of a step by wrapping each device's phase methods.
 
-    compute (grid + force + integrate), monitor (read_back), select, transfer (receive: the
+    compute (grid + force + integrate), monitor (read_back), select (compact_sends, the prefix
+    baseline's kernels, plus select), transfer (receive: the
     copies of the neighbours' send sets). On CUDA each phase is synchronised after it, so the
     times are device times, and partitions of one GPU, which run one after another, add up; on
     the CPU the partitions run in parallel threads and a phase costs its slowest device.
     `other` = step time not in a phase.
     """
 
-    PHASES = {"compute": "compute", "read_back": "monitor", "select": "select", "receive": "transfer"}
+    PHASES = {"compute": "compute", "read_back": "monitor", "compact_sends": "select", "select": "select",
+              "receive": "transfer"}
 
     def __init__(self, sim, device: str):
         self.sim, self.device = sim, device

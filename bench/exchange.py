@@ -1,5 +1,9 @@
 """Selection + transfer cost per step: grid-column selection against the prefix-sum baseline.
 
+The baseline runs at its best: one flag kernel, two scans and two compactions enqueued right
+after integration, its two counts read back with the monitor (the sync every step has), no
+sync of its own. The headline is the whole step's time, prefix over grid, in the same run.
+
 K = 2, 4, 8 slabs of a lattice gas (n particles per slab, cube-shaped slabs, random velocities,
 max Courant about 0.009, walled box). For each (K, n) both selections run the same scene; the
 phases of each step are timed by wrapping Simulation._map (synchronised per phase on CUDA, where
@@ -73,12 +77,15 @@ def main():
             for row in (g, p):
                 row["select_ratio_prefix_over_grid"] = p["select_s"] / g["select_s"] if g["select_s"] else float("inf")
                 row["exchange_ratio_prefix_over_grid"] = p["exchange_s"] / g["exchange_s"] if g["exchange_s"] else float("inf")
+                row["step_ratio_prefix_over_grid"] = p["step_s"] / g["step_s"]
                 row["extra_sent_vs_exact"] = g["received_per_step"] - p["received_per_step"]
                 row["sent_ratio_vs_exact"] = g["received_per_step"] / p["received_per_step"] if p["received_per_step"] else float("inf")
                 res.add(row)
                 rows.append(row)
-            print(f"K={k} n={n}: select grid {g['select_s'] * 1e6:.1f} us, prefix {p['select_s'] * 1e6:.1f} us, "
-                  f"share grid {g['exchange_share']:.3f} prefix {p['exchange_share']:.3f}", flush=True)
+            print(f"K={k} n={n}: step grid {g['step_s'] * 1e3:.3f} ms, prefix {p['step_s'] * 1e3:.3f} ms "
+                  f"(x{p['step_s'] / g['step_s']:.3f}); select grid {g['select_s'] * 1e6:.1f} us, prefix "
+                  f"{p['select_s'] * 1e6:.1f} us; share grid {g['exchange_share']:.3f} prefix {p['exchange_share']:.3f}",
+                  flush=True)
     for r in rows:
         r["select us"] = r["select_s"] * 1e6
         r["transfer us"] = r["transfer_s"] * 1e6
@@ -87,9 +94,10 @@ def main():
         r["share %"] = 100 * r["exchange_share"]
         r["prefix/grid sel"] = r["select_ratio_prefix_over_grid"]
         r["prefix/grid exch"] = r["exchange_ratio_prefix_over_grid"]
+        r["prefix/grid step"] = r["step_ratio_prefix_over_grid"]
     res.doc["table"] = C.table(rows, ["K", "n_per_device", "selection", "step ms", "select us", "transfer us",
                                       "share %", "received_per_step", "KB/step", "sent_ratio_vs_exact",
-                                      "prefix/grid sel", "prefix/grid exch", "fallbacks"],
+                                      "prefix/grid sel", "prefix/grid exch", "prefix/grid step", "fallbacks"],
                                f"exchange on {args.device} ({res.doc['machine']['device_name']})")
     res.save()
     plot(res, rows, ks)

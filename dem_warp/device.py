@@ -166,19 +166,22 @@ class Device:
         """(count, id checksum) of the owned run into `census` (census.py), read with the monitor."""
         wp.launch(owned_census, dim=self.n, inputs=[self.state.id, self.bounds], outputs=[self.census])
 
-    def compute(self, census: bool = False, prefix: bool = False):
-        """Grid, forces and integration: everything before the exchange; with `prefix`, the
-        prefix-sum selection is enqueued too (its counts come back in read_back)."""
+    def compute(self, census: bool = False):
+        """Grid, forces and integration: everything before the exchange."""
         with self.scoped():
             self.build_grid()
             if census:
                 self.take_census()
             self.compute_forces()
             self.integrate()
-            if prefix:
-                t0 = time.perf_counter()
-                self.prefix.enqueue(self.state, self.bounds, self.n, self.slab, self.grid_args)
-                self._timed("select", t0)
+
+    def compact_sends(self):
+        """Prefix-sum selection's flag, scan and compact, enqueued before the read-back (its two
+        counts come back with the monitor: no sync of its own)."""
+        t0 = time.perf_counter()
+        with self.scoped():
+            self.prefix.enqueue(self.state, self.bounds, self.n, self.slab, self.grid_args)
+        self._timed("select", t0)
 
     def read_back(self) -> np.ndarray:
         """Bounds to the host (one sync); returns the monitor values of this step."""
@@ -205,8 +208,8 @@ class Device:
 
     def select(self, method: str, has_left: bool, has_right: bool) -> dict:
         """Send sets {"left": (state, begin, count), "right": ...} for the existing neighbours.
-        grid: the two column runs read off this step's bounds; prefix: the compacted buffers
-        that compute(prefix=True) filled, with the counts read back."""
+        grid: the two column runs read off this step's bounds; prefix: the buffers that
+        compact_sends filled, with the counts read back."""
         t0 = time.perf_counter()
         b = self.host_bounds
         if method == "grid":

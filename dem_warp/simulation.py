@@ -293,13 +293,19 @@ class Simulation:
             return
         k = self.n_slabs
         prefix = self.selection == "prefix"
+
+        def enqueue(d):
+            d.compute(take)
+            if prefix:
+                d.compact_sends()
+
         if self._pool is None:  # GPUs: enqueue every device's work before the first sync
             for d in self.devices:
-                d.compute(take, prefix)
+                enqueue(d)
 
         def local(d):
             if self._pool is not None:
-                d.compute(take, prefix)
+                enqueue(d)
             return d.read_back()
 
         courant = self._judge(self._map(local), take)
