@@ -165,7 +165,8 @@ def test_time_dependent_elements(traj):
     path, _ = traj
     elements = []
     with h5py.File(path, "r") as f:
-        f.visititems(lambda name, obj: elements.append(name) if isinstance(obj, h5py.Group) and "value" in obj else None)
+        f.visititems(lambda name, obj: elements.append(name)
+                     if isinstance(obj, h5py.Group) and "value" in obj else None)
         assert {"particles/all/position", "particles/all/velocity", "particles/all/radius", "particles/all/id",
                 "observables/kinetic_energy"} <= set(elements)
         for name in elements:

@@ -53,7 +53,8 @@ def run(tmp_path_factory):
 
 def pane_box(image: np.ndarray):
     """(first row, last row, first column, last column) of the grey pane behind the particles."""
-    light = (image[..., 0] == image[..., 1]) & (image[..., 1] == image[..., 2]) & (image[..., 0] > 200) & (image[..., 0] < 255)
+    r, g, b = image[..., 0], image[..., 1], image[..., 2]
+    light = (r == g) & (g == b) & (r > 200) & (r < 255)
     pane = np.bincount(image[..., 0][light]).argmax()  # each axis's pane has its own light grey
     grey = (image == pane).all(axis=-1)
     rows, cols = np.nonzero(grey.sum(axis=1) > 20)[0], np.nonzero(grey.sum(axis=0) > 20)[0]

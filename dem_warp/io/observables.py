@@ -76,7 +76,8 @@ def wall_contacts(position: np.ndarray, radius: np.ndarray, walls=()) -> tuple[n
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
     x = np.asarray(position, np.float64)[:, None, :]  # (N, 1, 3) against (W, 3)
     r = np.asarray(radius, np.float64)[:, None]
-    point, normal, lo, hi = (np.array([getattr(w, k) for w in walls], np.float64) for k in ("point", "normal", "lo", "hi"))
+    point, normal, lo, hi = (np.array([getattr(w, k) for w in walls], np.float64)
+                             for k in ("point", "normal", "lo", "hi"))
     h = np.einsum("nwk,wk->nw", x - point, normal)
     q = np.minimum(np.maximum(x - normal * h[..., None], lo), hi)  # nearest point of the bounded plane
     dist = np.linalg.norm(x - q, axis=-1)

@@ -9,7 +9,8 @@ The state lists only the proxies and the properties it sets; ParaView gives ever
 property its default when it loads it. Proxy and property names are those of ParaView 5.11's
 server-manager XML (checked by loading the file with pvpython in tests/test_render.py).
 The reader's file name is absolute; a moved run folder loads with the dialog's "Search files
-under specified directory" (its default directory is the state file's own).
+under specified directory" set to the folder of the state file (pvpython: LoadState(...,
+data_directory=folder)).
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ def _text(v) -> str:
 
 
 def _proxy(group: str, kind: str, pid: int, servers: int, props: list[str], extra: str = "") -> str:
-    return f'    <Proxy group="{group}" type="{kind}" id="{pid}" servers="{servers}">\n{"".join(props)}{extra}    </Proxy>\n'
+    head = f'    <Proxy group="{group}" type="{kind}" id="{pid}" servers="{servers}">\n'
+    return f'{head}{"".join(props)}{extra}    </Proxy>\n'
 
 
 def _collections(items: dict[str, list[tuple[int, str]]]) -> str:
