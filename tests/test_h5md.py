@@ -246,3 +246,66 @@ def test_unit_grammar_rejects():
     for bad in ("m/s", "s-1 60", "m m", "m2", "furlong", "m  s-1"):
         with pytest.raises(AssertionError):
             unit_dimension(bad)
+
+
+RESTING = """
+[simulation]
+duration = 0.15
+gravity = [0.0, 0.0, -9.81]
+output_every = 100
+
+[domain]
+lower = [0.0, 0.0, 0.0]
+upper = [0.1, 0.1, 0.1]
+walls = ["z-"]
+
+[material]
+model = "hooke"
+density = 2500.0
+stiffness = 10000.0
+restitution = 0.3
+
+[[particles]]
+kind = "list"
+radius = 0.01
+positions = [[0.05, 0.05, 0.01]]
+"""
+
+
+def test_real_run_counts_the_floor_and_the_peak_between_frames(tmp_path):
+    """A run's traj.h5 keeps the spec's rules, and its contact observables see a wall: a sphere
+    released at rest just touching a floor sinks to the static overlap m g / k' and stays there,
+    k' being the hooke law's discrete-matched stiffness (contact.py's module doc:
+    k' = m ((1 - rho)^2 + 4 rho sin^2(theta / 2)) / dt^2, theta = w0 dt sqrt(1 - zeta^2),
+    rho = e^(theta / pi), 3.6 % below k at this step). Frame samples then read one contact and
+    overlap / r = m g / (k' r); peak_overlap_ratio, the largest over the steps between frames,
+    exceeds that static value in the first interval (the sphere overshoots as it sinks) but stays
+    below twice it (released at rest onto a spring-dashpot, it can reach no further).
+    Tolerance 1 %: float32 positions resolve the 1e-5 m overlap to ~4e-9 m, the bounce has died
+    out after ~45 contact times at restitution 0.3, and the dashpot's pull on the residual
+    float32-stuck velocity is ~0.04 % of m g."""
+    from dem_warp import cli
+
+    scene = tmp_path / "resting.toml"
+    scene.write_text(RESTING)
+    assert cli.main(["run", str(scene), "--out", str(tmp_path / "run"), "--quiet"]) == 0
+    with h5py.File(tmp_path / "run" / "traj.h5", "r") as f:
+        assert_fixed_scalar_string(f["h5md/author"], "name")
+        np.testing.assert_array_equal(unit_dimension(text(f["particles/all/position/value"], "unit")), dims(m=1))
+        dt = f["particles/all/position/time"][1] / f["particles/all/position/step"][1]
+        obs = f["observables"]
+        count = obs["contact_count/value"][()]
+        sampled = obs["max_overlap_ratio/value"][()]
+        peak = obs["peak_overlap_ratio/value"][()]
+    m, k, e, r = 2500.0 * 4.0 / 3.0 * np.pi * 0.01**3, 10000.0, 0.3, 0.01
+    zeta = -np.log(e) / np.hypot(np.log(e), np.pi)
+    theta = np.sqrt(k / m) * dt * np.sqrt(1.0 - zeta**2)
+    rho = np.exp(theta * np.log(e) / np.pi)
+    k_step = m * ((1.0 - rho) ** 2 + 4.0 * rho * np.sin(0.5 * theta) ** 2) / dt**2
+    static = m * 9.81 / k_step / r
+    assert len(count) >= 5
+    assert np.all(count[1:] == 1)  # the floor, at every frame after the release
+    assert sampled[-1] == pytest.approx(static, rel=0.01)
+    assert peak[-1] == pytest.approx(static, rel=0.01)
+    assert static * 1.05 < peak[1] <= 2.0 * static * 1.01  # 1 % on the bound: float32 overlaps
+    assert peak[0] == 0.0  # nothing stepped before the first frame
