@@ -66,38 +66,47 @@ def sphere_mass(r: float, density: float):
 
 
 @wp.func
-def hooke_normal(
-    delta: float, vn: float, m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float
-):
-    """(F_n, k_eff) of the linear spring-dashpot, matched to the discrete step (module doc)."""
-    theta = wp.sqrt(k / m_eff) * dt * wp.sqrt(1.0 - zeta * zeta)
+def hooke_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float):
+    """(k', c', sqrt(k m*)) of the discrete-matched spring-dashpot for one (m*, R*) (module doc)."""
+    w0 = wp.sqrt(k / m_eff)
+    theta = w0 * dt * wp.sqrt(1.0 - zeta * zeta)
     rho = wp.exp(theta * ln_e / wp.pi)
     sin_half = wp.sin(0.5 * theta)
     k_step = m_eff * ((1.0 - rho) * (1.0 - rho) + 4.0 * rho * sin_half * sin_half) / (dt * dt)
     c_step = (1.0 - rho * rho) * m_eff / dt
-    return wp.vec2(k_step * delta - c_step * vn, k)
+    return wp.vec3(k_step, c_step, w0 * m_eff)
 
 
 @wp.func
-def hertz_normal(
-    delta: float, vn: float, m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float
-):
-    """(F_n, S_n) of the Hertz spring with the Tsuji dashpot."""
-    a = wp.sqrt(r_eff * delta)
-    s_n = 2.0 * e_star * a
-    return wp.vec2(
-        4.0 / 3.0 * e_star * a * delta - 1.8257418583505538 * zeta * wp.sqrt(s_n * m_eff) * vn, s_n
-    )
+def hooke_normal(delta: float, vn: float, coef: wp.vec3, k: float, zeta: float):
+    """(F_n, k_eff, sqrt(k_eff m*)) of the linear spring-dashpot from its coefficients."""
+    return wp.vec3(coef[0] * delta - coef[1] * vn, k, coef[2])
 
 
 @wp.func
-def coulomb_friction(vrel: wp.vec3, n: wp.vec3, fn: float, k_eff: float, m_eff: float, mu: float, zeta_t: float):
-    """Regularised Coulomb force opposing the tangential slip velocity."""
+def hertz_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float):
+    """(2 E* sqrt(R*), sqrt(2 E* sqrt(R*) m*), 0): S_n = c0 sqrt(delta), sqrt(S_n m*) = c1 delta^(1/4)."""
+    c0 = 2.0 * e_star * wp.sqrt(r_eff)
+    return wp.vec3(c0, wp.sqrt(c0 * m_eff), 0.0)
+
+
+@wp.func
+def hertz_normal(delta: float, vn: float, coef: wp.vec3, k: float, zeta: float):
+    """(F_n, S_n, sqrt(S_n m*)) of the Hertz spring (2/3 S_n delta) with the Tsuji dashpot."""
+    root = wp.sqrt(delta)
+    s_n = coef[0] * root
+    damp = coef[1] * wp.sqrt(root)
+    return wp.vec3(0.6666666666666666 * s_n * delta - 1.8257418583505538 * zeta * damp * vn, s_n, damp)
+
+
+@wp.func
+def coulomb_friction(vrel: wp.vec3, n: wp.vec3, fn: float, damp: float, mu: float, zeta_t: float):
+    """Regularised Coulomb force opposing the tangential slip velocity; damp = sqrt(k_eff m*)."""
     vt = vrel - n * wp.dot(vrel, n)
     vs = wp.length(vt)
     ft = wp.vec3()
     if vs > 0.0:
-        mag = wp.min(2.0 * zeta_t * wp.sqrt(k_eff * m_eff) * vs, mu * wp.abs(fn))
+        mag = wp.min(2.0 * zeta_t * damp * vs, mu * wp.abs(fn))
         ft = vt * (-mag / vs)
     return ft
 
@@ -107,33 +116,38 @@ def history_friction(xi_old: wp.vec3, vrel: wp.vec3, n: wp.vec3, fn: float, kt: 
     """(F_t, new xi) of the tangential spring-dashpot with a Coulomb cap (module doc)."""
     vt = vrel - n * wp.dot(vrel, n)
     xi = xi_old - n * wp.dot(xi_old, n)
-    old_len = wp.length(xi_old)
-    new_len = wp.length(xi)
-    if new_len > 0.0:
-        xi = xi * (old_len / new_len)
+    new_len2 = wp.dot(xi, xi)
+    if new_len2 > 0.0:
+        xi = xi * wp.sqrt(wp.dot(xi_old, xi_old) / new_len2)
     xi = xi + vt * dt
     spring = xi * (-kt)
     ft = spring - vt * gt
     cap = mu * wp.abs(fn)
-    spring_len = wp.length(spring)
-    if spring_len > cap:
-        xi = xi * (cap / spring_len)
+    spring_len2 = wp.dot(spring, spring)
+    if spring_len2 > cap * cap:
+        xi = xi * (cap / wp.sqrt(spring_len2))
         ft = xi * (-kt)
     return ft, xi
 
 
 @wp.func
-def hooke_tangential(delta: float, r_eff: float, m_eff: float, k: float, ratio: float, shear: float, zeta: float):
-    """(k_t, g_t) of the hooke tangential spring: k_t = ratio k, g_t = 2 zeta sqrt(k_t m*)."""
-    kt = ratio * k
-    return wp.vec2(kt, 2.0 * zeta * wp.sqrt(kt * m_eff))
+def hooke_tangential_constants(shear: float, modulus: float, ratio: float, zeta: float):
+    """(k_t / k_eff, g_t / sqrt(k_eff m*)) of hooke: k_t = ratio k, g_t = 2 zeta sqrt(k_t m*)."""
+    return wp.vec2(ratio, 2.0 * zeta * wp.sqrt(ratio))
 
 
 @wp.func
-def hertz_tangential(delta: float, r_eff: float, m_eff: float, k: float, ratio: float, shear: float, zeta: float):
-    """(k_t, g_t) of Mindlin's spring: k_t = 8 G* sqrt(R* delta), g_t = 2 sqrt(5/6) zeta sqrt(k_t m*)."""
-    kt = 8.0 * shear * wp.sqrt(r_eff * delta)
-    return wp.vec2(kt, 1.8257418583505538 * zeta * wp.sqrt(kt * m_eff))
+def hertz_tangential_constants(shear: float, modulus: float, ratio: float, zeta: float):
+    """The same for Mindlin's k_t = 8 G* sqrt(R* delta) = 4 G*/E* S_n and
+    g_t = 2 sqrt(5/6) zeta sqrt(k_t m*)."""
+    c = 4.0 * shear / modulus
+    return wp.vec2(c, 1.8257418583505538 * zeta * wp.sqrt(c))
+
+
+@wp.func
+def tangential_spring(fk: wp.vec3, ct: wp.vec2):
+    """(k_t, g_t) of a contact from its normal law's (F_n, k_eff, sqrt(k_eff m*))."""
+    return wp.vec2(ct[0] * fk[1], ct[1] * fk[2])
 
 
 @wp.func
@@ -197,7 +211,8 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     from .integrate import CROSSED, CROSSED_STEP, CROSSED_WALL, WALL_STEP, WALL_STEP_ID
 
     normal_law = hooke_normal if law == "hooke" else hertz_normal
-    tangential_law = hooke_tangential if law == "hooke" else hertz_tangential
+    coefficients = hooke_coefficients if law == "hooke" else hertz_coefficients
+    tangential_constants = hooke_tangential_constants if law == "hooke" else hertz_tangential_constants
     history = friction and slots > 0
     viscous = friction and slots == 0
     rolling = friction and rolling
@@ -259,6 +274,12 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         fi = wp.vec3()
         ti = wp.vec3()
         max_overlap = float(0.0)
+        # a partner of the same radius (every pair of a monodisperse bed): m*, R* and the law's
+        # coefficients once per particle, not once per contact
+        m_same = 0.5 * mi
+        r_same = 0.5 * ri
+        coef_same = coefficients(m_same, r_same, modulus_pair, stiffness, zeta, ln_e, dt)
+        ct_pair = tangential_constants(shear_pair, modulus_pair, kt_ratio, zeta)
         base = i * slots
         used = int(0)
         own = SlotIds()
@@ -300,22 +321,25 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                     dist = wp.sqrt(dist2)
                                     n = d / dist
                                     delta = rsum - dist
-                                    mj = sphere_mass(rj, density)
-                                    m_eff = mi * mj / (mi + mj)
-                                    r_eff = ri * rj / rsum
+                                    m_eff = m_same
+                                    r_eff = r_same
+                                    coef = coef_same
+                                    if rj != ri:
+                                        mj = sphere_mass(rj, density)
+                                        m_eff = mi * mj / (mi + mj)
+                                        r_eff = ri * rj / rsum
+                                        coef = coefficients(m_eff, r_eff, modulus_pair, stiffness, zeta, ln_e, dt)
                                     vrel = vi - v[j]
-                                    fk = normal_law(
-                                        delta, wp.dot(vrel, n), m_eff, r_eff, modulus_pair, stiffness, zeta, ln_e, dt
-                                    )
+                                    fk = normal_law(delta, wp.dot(vrel, n), coef, stiffness, zeta)
                                     fi = fi + n * fk[0]
                                     if wp.static(friction):
                                         wj = omega[j]
                                         vrel = vrel - wp.cross(wi * ri + wj * rj, n)
                                         ft = wp.vec3()
                                         if wp.static(viscous):
-                                            ft = coulomb_friction(vrel, n, fk[0], fk[1], m_eff, mu, zeta_t)
+                                            ft = coulomb_friction(vrel, n, fk[0], fk[2], mu, zeta_t)
                                         if wp.static(history):
-                                            kg = tangential_law(delta, r_eff, m_eff, stiffness, kt_ratio, shear_pair, zeta)
+                                            kg = tangential_spring(fk, ct_pair)
                                             partner = pid[j]
                                             xi_old = wp.vec3()
                                             for k in range(slots):  # a constant bound: unrolled, own in registers
@@ -358,15 +382,16 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                         wp.atomic_max(monitor, CROSSED_WALL, float(w) + 1.0)
                         wp.atomic_max(monitor, CROSSED_STEP, wp.length(vi) * dt / ri)
                 if delta > 0.0:
-                    fk = normal_law(delta, wp.dot(vi, nw), mi, ri, modulus_wall, stiffness, zeta, ln_e, dt)
+                    coef = coefficients(mi, ri, modulus_wall, stiffness, zeta, ln_e, dt)
+                    fk = normal_law(delta, wp.dot(vi, nw), coef, stiffness, zeta)
                     fi = fi + nw * fk[0]
                     if wp.static(friction):
                         vrel = vi - wp.cross(wi * ri, nw)
                         ft = wp.vec3()
                         if wp.static(viscous):
-                            ft = coulomb_friction(vrel, nw, fk[0], fk[1], mi, mu, zeta_t)
+                            ft = coulomb_friction(vrel, nw, fk[0], fk[2], mu, zeta_t)
                         if wp.static(history):
-                            kg = tangential_law(delta, ri, mi, stiffness, kt_ratio, shear_wall, zeta)
+                            kg = tangential_spring(fk, tangential_constants(shear_wall, modulus_wall, kt_ratio, zeta))
                             xi_old = wp.vec3()
                             for k in range(slots):
                                 if own[k] == -2 - w:
