@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import re
+import resource
 import shutil
 import subprocess
 import tempfile
@@ -54,15 +55,7 @@ def liggghts_binary() -> str | None:
     return None
 
 
-LIGGGHTS_INPUT = """# issue 14 settle (written by bench/dense_bed.py)
-atom_style granular
-atom_modify map array
-boundary f f f
-newton off
-communicate single vel yes
-units si
-read_data {data}
-neighbor {skin} bin
+LIGGGHTS_MODEL = """neighbor {skin} bin
 neigh_modify delay 0
 fix m1 all property/global youngsModulus peratomtype {E}
 fix m2 all property/global poissonsRatio peratomtype {nu}
@@ -80,51 +73,80 @@ fix wz0 all wall/gran model hertz tangential history primitive type 1 zplane 0.0
 fix integr all nve/sphere
 thermo 5000
 thermo_modify lost ignore norm no
-run {settle}
-run {window}
+"""
+#: the settle from the lattice; it leaves the settled bed as a restart file and a dump
+LIGGGHTS_SETTLE = """# issue 14 settle (written by bench/dense_bed.py)
+atom_style granular
+atom_modify map array
+boundary f f f
+newton off
+communicate single vel yes
+units si
+read_data {data}
+""" + LIGGGHTS_MODEL + """run {steps}
+write_restart {restart}
 write_dump all custom {dump} id x y z radius modify sort id
+"""
+#: a window on the settled bed (positions, velocities, spins and contact history from the restart)
+LIGGGHTS_WINDOW = """# issue 14 window on the settled bed (written by bench/dense_bed.py)
+atom_modify map array
+read_restart {restart}
+newton off
+communicate single vel yes
+""" + LIGGGHTS_MODEL + """run {steps}
 """
 
 
-def liggghts_run(binary: str, ranks: int, dims, positions: np.ndarray, settle: int, window: int, work: Path) -> dict:
-    """One LIGGGHTS settle + window on `ranks` MPI ranks; the loop times it prints and its final bed."""
-    upper = B.lattice_box(dims)
-    n = len(positions)
-    data = work / "lattice.data"
-    if not data.exists():
-        lines = ["issue 14 lattice (bench/dense_bed.py)", "", f"{n} atoms", "1 atom types", "",
-                 f"0.0 {upper[0]} xlo xhi", f"0.0 {upper[1]} ylo yhi", f"0.0 {upper[2]} zlo zhi",
-                 "", "Atoms", ""]
-        lines += [f"{k + 1} 1 {2 * B.RADIUS} {B.DENSITY} {p[0]:.9g} {p[1]:.9g} {p[2]:.9g}" for k, p in enumerate(positions)]
-        data.write_text("\n".join(lines) + "\n")
-    dump = work / f"final_np{ranks}.dump"
-    script = work / f"in.settle_np{ranks}"
-    script.write_text(LIGGGHTS_INPUT.format(data=data, skin=0.5 * B.RADIUS, E=B.YOUNGS, nu=B.POISSON, e=B.RESTITUTION,
-                                            mu=B.FRICTION, dt=B.DT, x1=upper[0], y1=upper[1], settle=settle,
-                                            window=window, dump=dump))
-    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", OMP_NUM_THREADS="1")
-    cmd = [binary, "-in", str(script), "-log", str(work / f"log_np{ranks}.lammps"), "-echo", "none", "-screen", "none"]
+def liggghts_call(binary: str, ranks: int, text: str, name: str, work: Path) -> float:
+    """Run one LIGGGHTS input on `ranks` MPI ranks; the loop time it reports (s)."""
+    script, log = work / f"in.{name}", work / f"log.{name}"
+    script.write_text(text)
+    cmd = [binary, "-in", str(script), "-log", str(log), "-echo", "none", "-screen", "none"]
     if ranks > 1:
         root = ["--allow-run-as-root"] if os.geteuid() == 0 else []
         cmd = ["mpirun", *root, "--oversubscribe", "-np", str(ranks)] + cmd
-    t0 = time.perf_counter()
-    done = subprocess.run(cmd, capture_output=True, text=True, cwd=work)
-    wall = time.perf_counter() - t0
-    log = (work / f"log_np{ranks}.lammps").read_text() if (work / f"log_np{ranks}.lammps").exists() else ""
-    if done.returncode != 0:
-        raise RuntimeError(f"LIGGGHTS np {ranks} failed (rc {done.returncode}): {(done.stdout + done.stderr)[-1500:]}"
-                           f"\n{log[-1500:]}")
-    loops = [float(t) for t in re.findall(r"Loop time of ([0-9.eE+-]+) on", log)]
-    if len(loops) != 2:
-        raise RuntimeError(f"LIGGGHTS np {ranks}: expected two 'Loop time' lines in its log, found {len(loops)}")
-    bed = np.loadtxt(dump, skiprows=9)
-    return {"settle_s": loops[0], "window_s": loops[1], "process_wall_s": wall, "n_final": len(bed),
-            "bed": B.metrics(bed[:, 1:4], bed[:, 4])}
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=work, env=env)
+    out = log.read_text() if log.exists() else ""
+    loops = [float(t) for t in re.findall(r"Loop time of ([0-9.eE+-]+) on", out)]
+    if done.returncode != 0 or len(loops) != 1:
+        raise RuntimeError(f"LIGGGHTS {name} on {ranks} rank(s) failed (rc {done.returncode}, {len(loops)} loop times): "
+                           f"{(done.stdout + done.stderr)[-1500:]}\n{out[-1500:]}")
+    return loops[0]
+
+
+class Liggghts:
+    """LIGGGHTS on the same lattice: settles (np 1 and 2) and windows on the np-1 settled bed."""
+
+    def __init__(self, binary: str, dims, positions: np.ndarray, work: Path):
+        self.binary, self.work = binary, work
+        upper = B.lattice_box(dims)
+        self.data = work / "lattice.data"
+        lines = ["issue 14 lattice (bench/dense_bed.py)", "", f"{len(positions)} atoms", "1 atom types", "",
+                 f"0.0 {upper[0]} xlo xhi", f"0.0 {upper[1]} ylo yhi", f"0.0 {upper[2]} zlo zhi", "", "Atoms", ""]
+        lines += [f"{k + 1} 1 {2 * B.RADIUS} {B.DENSITY} {p[0]:.9g} {p[1]:.9g} {p[2]:.9g}" for k, p in enumerate(positions)]
+        self.data.write_text("\n".join(lines) + "\n")
+        self.model = dict(skin=0.5 * B.RADIUS, E=B.YOUNGS, nu=B.POISSON, e=B.RESTITUTION, mu=B.FRICTION, dt=B.DT,
+                          x1=upper[0], y1=upper[1])
+
+    def settle(self, ranks: int, steps: int) -> dict:
+        restart, dump = self.work / f"settled_np{ranks}.restart", self.work / f"settled_np{ranks}.dump"
+        t = liggghts_call(self.binary, ranks, LIGGGHTS_SETTLE.format(data=self.data, steps=steps, restart=restart,
+                                                                      dump=dump, **self.model), f"settle_np{ranks}",
+                          self.work)
+        bed = np.loadtxt(dump, skiprows=9, ndmin=2)
+        return {"settle_s": t, "n_final": len(bed), "bed": B.metrics(bed[:, 1:4], bed[:, 4])}
+
+    def window(self, ranks: int, steps: int) -> float:
+        restart = self.work / "settled_np1.restart"
+        return liggghts_call(self.binary, ranks, LIGGGHTS_WINDOW.format(restart=restart, steps=steps, **self.model),
+                             f"window_np{ranks}", self.work)
 
 
 def liggghts_version(binary: str) -> str:
     try:
-        out = subprocess.run([binary, "-h"], capture_output=True, text=True, timeout=20).stdout
+        with tempfile.TemporaryDirectory() as tmp:  # it writes log.liggghts where it runs
+            out = subprocess.run([binary, "-h"], capture_output=True, text=True, timeout=20, cwd=tmp).stdout
     except (OSError, subprocess.TimeoutExpired):
         return "unknown"
     m = re.search(r"LIGGGHTS \(Version ([^)]*)\)", out) or re.search(r"(LIGGGHTS[^\n]*)", out)
@@ -143,13 +165,26 @@ def dem_settle(dims, positions, devices: int, settle: int, warm: int):
     return snap, t
 
 
-def dem_window(dims, snap: dict, devices: int, window: int, warm: int) -> float:
+def dem_window(dims, snap: dict, devices: int, window: int, warm: int) -> tuple:
+    """(seconds, process CPU seconds) of `window` steps from the settled snapshot."""
     scene = B.scene(B.lattice_box(dims), len(snap["id"]), devices)
     sim = dw.Simulation(scene, devices=["cpu"] * devices, initial=B.as_initial(snap))
     sim.step(warm)
+    c0 = time.process_time()
     t = C.timed_steps(sim, window, "cpu")
+    cpu = time.process_time() - c0
     sim.close()
-    return t
+    return t, cpu
+
+
+def relative(a: float, b: float) -> float:
+    """a / b - 1; 0 when both are 0 (a bed still falling has no contacts in either code)."""
+    return a / b - 1.0 if b else (0.0 if a == b else float("inf"))
+
+
+def children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
 
 
 def main():
@@ -157,11 +192,11 @@ def main():
     ap.add_argument("--n", default="", help="lattice counts nx,ny,nz (default 20,20,25: 10,000 spheres)")
     ap.add_argument("--settle", type=int, default=0, help="settle steps (default 25000)")
     ap.add_argument("--window", type=int, default=0, help="timed steps on the settled bed (default 2000)")
-    ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats of the dem_warp windows")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats of every window")
     ap.add_argument("--no-liggghts", action="store_true", help="skip LIGGGHTS even if installed")
     args = ap.parse_args()
     if args.device != "cpu":
-        raise SystemExit(f"--device {args.device}: this benchmark is the CPU comparison (use gpu_dense.py on a GPU)")
+        raise SystemExit(f"--device {args.device}: this benchmark is the CPU comparison (gpu_dense.sh is the GPU one)")
     dims = tuple(int(s) for s in args.n.split(",")) if args.n else ((6, 6, 8) if args.quick else (20, 20, 25))
     settle = args.settle or (600 if args.quick else 25000)
     window = args.window or (50 if args.quick else 2000)
@@ -172,61 +207,73 @@ def main():
     binary = None if args.no_liggghts else liggghts_binary()
     res = C.Results(args, "dense_bed", dims=dims, n=n, settle_steps=settle, window_steps=window, dt=B.DT,
                     liggghts=liggghts_version(binary) if binary else None, quoted_liggghts=QUOTED,
-                    tolerances={"contacts_per_particle": CONTACT_TOL, "mean_height": HEIGHT_TOL})
+                    tolerances={"contacts_per_particle": CONTACT_TOL, "mean_height": HEIGHT_TOL},
+                    note="settle: the whole settle from the lattice (dem_warp: compilation excluded); window: "
+                         "steps on the settled bed, best of the interleaved repeats; cores: CPU seconds / wall "
+                         "seconds of the window (2 = both cores were free)")
     print(f"{n} spheres, settle {settle} steps, window {window} steps, LIGGGHTS: {binary or 'not installed'}")
-    rows = []
-    peer = {}
-    if binary:
-        with tempfile.TemporaryDirectory(prefix="dense_bed_") as tmp:
+    rows = {}
+    with tempfile.TemporaryDirectory(prefix="dense_bed_") as tmp:
+        lig = Liggghts(binary, dims, positions, Path(tmp)) if binary else None
+        if lig:
             for ranks in (1, 2):
-                out = liggghts_run(binary, ranks, dims, positions, settle, window, Path(tmp))
-                row = {"code": "liggghts", "procs": ranks, "settle_pss": n * settle / out["settle_s"],
-                       "window_pss": n * window / out["window_s"], **out}
-                peer[ranks] = row
-                res.add(row)
-                rows.append(row)
-    snap, t_settle = dem_settle(dims, positions, 2, settle, warm)
-    bed = B.metrics(snap["position"], snap["radius"])
-    if not args.quick and dims == (20, 20, 25):
-        B.save_settled(snap, B.lattice_box(dims))  # the bed throughput.py and gpu_dense.py tile
-    times = {1: [], 2: []}
-    for _ in range(repeats):
+                out = lig.settle(ranks, settle)
+                rows[("liggghts", ranks)] = {"code": "liggghts", "procs": ranks, "settle_pss": n * settle / out["settle_s"],
+                                            **out, "window_s_all": [], "cores_all": []}
+        snap, t_settle = dem_settle(dims, positions, 2, settle, warm)
+        bed = B.metrics(snap["position"], snap["radius"])
+        if not args.quick and dims == (20, 20, 25):
+            B.save_settled(snap, B.lattice_box(dims))  # the bed throughput.py and gpu_dense.sh tile
         for k in (1, 2):
-            times[k].append(dem_window(dims, snap, k, window, warm))
-    for k in (1, 2):
-        best = min(times[k])
-        row = {"code": "dem_warp", "procs": k, "window_pss": n * window / best, "window_s": best,
-               "window_s_all": times[k], "spread": (max(times[k]) - best) / best, "n_final": len(snap["id"])}
-        if k == 2:
-            row.update(settle_s=t_settle, settle_pss=n * (settle - warm) / t_settle, bed=bed)
+            rows[("dem_warp", k)] = {"code": "dem_warp", "procs": k, "n_final": len(snap["id"]), "window_s_all": [],
+                                     "cores_all": []}
+        rows[("dem_warp", 2)].update(settle_s=t_settle, settle_pss=n * (settle - warm) / t_settle, bed=bed)
+        for _ in range(repeats):
+            for (code, k), row in rows.items():
+                if code == "liggghts":
+                    c0, t0 = children_cpu(), time.perf_counter()
+                    t = lig.window(k, window)
+                    cores = (children_cpu() - c0) / (time.perf_counter() - t0)  # the process, start-up included
+                else:
+                    t, cpu = dem_window(dims, snap, k, window, warm)
+                    cores = cpu / t
+                row["window_s_all"].append(t)
+                row["cores_all"].append(cores)
+    for row in rows.values():
+        best = min(row["window_s_all"])
+        row.update(window_s=best, window_pss=n * window / best, spread=(max(row["window_s_all"]) - best) / best,
+                   cores=row["cores_all"][row["window_s_all"].index(best)])
         res.add(row)
-        rows.append(row)
-    dem = {r["procs"]: r for r in rows if r["code"] == "dem_warp"}
+    dem = {k: r for (c, k), r in rows.items() if c == "dem_warp"}
+    peer = {k: r for (c, k), r in rows.items() if c == "liggghts"}
     summary = {"speedup_2_vs_1": dem[2]["window_pss"] / dem[1]["window_pss"]}
+    if peer:
+        summary["liggghts_speedup_2_vs_1"] = peer[2]["window_pss"] / peer[1]["window_pss"]
     for k in (1, 2):
         if k in peer:
             summary[f"ratio_window_vs_liggghts_np{k}"] = dem[k]["window_pss"] / peer[k]["window_pss"]
         summary[f"ratio_window_vs_quoted_np{k}"] = dem[k]["window_pss"] / QUOTED[k]
     summary["ratio_settle_2dev_vs_quoted_np2"] = dem[2]["settle_pss"] / QUOTED[2]
-    if 2 in peer:
+    if peer:
         summary["ratio_settle_2dev_vs_liggghts_np2"] = dem[2]["settle_pss"] / peer[2]["settle_pss"]
-        pb = peer[2]["bed"]
-        summary["contacts_rel_diff"] = bed["contacts_per_particle"] / pb["contacts_per_particle"] - 1.0
-        summary["height_rel_diff"] = bed["mean_height"] / pb["mean_height"] - 1.0
+        pb = peer[1]["bed"]
+        summary["contacts_rel_diff"] = relative(bed["contacts_per_particle"], pb["contacts_per_particle"])
+        summary["height_rel_diff"] = relative(bed["mean_height"], pb["mean_height"])
         summary["beds_agree"] = bool(abs(summary["contacts_rel_diff"]) < CONTACT_TOL
                                      and abs(summary["height_rel_diff"]) < HEIGHT_TOL)
     res.doc["summary"] = summary
-    for r in rows:
+    table_rows = list(rows.values())
+    for r in table_rows:
         r["settle Mps/s"] = r["settle_pss"] / 1e6 if "settle_pss" in r else ""
         r["window Mps/s"] = r["window_pss"] / 1e6
+        r["spread %"] = 100 * r["spread"]
         b = r.get("bed")
         if b:
             r["contacts/particle"] = b["contacts_per_particle"]
             r["mean z mm"] = b["mean_height"] * 1e3
-        if "spread" in r:
-            r["spread %"] = 100 * r["spread"]
-    res.doc["table"] = C.table(rows, ["code", "procs", "settle Mps/s", "window Mps/s", "spread %", "contacts/particle",
-                                      "mean z mm", "n_final"], f"dense bed, {n} spheres, on {res.doc['machine']['cpu']}")
+    res.doc["table"] = C.table(table_rows, ["code", "procs", "settle Mps/s", "window Mps/s", "spread %", "cores",
+                                            "contacts/particle", "mean z mm", "n_final"],
+                               f"dense bed, {n} spheres, {settle} + {window} steps, {res.doc['machine']['cpu']}")
     for k, v in summary.items():
         print(f"{k:36s} {v:.3f}" if isinstance(v, float) else f"{k:36s} {v}")
     res.save()
