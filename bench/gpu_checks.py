@@ -1,5 +1,6 @@
 """Correctness on the GPU: K partitions of one CUDA device give bitwise the same trajectory as
-one partition (both selections, rebalancing, tangential history), as the CPU tests assert."""
+one partition (both selections, rebalancing with array growth, tangential history, fast
+particles across 1- and 2-column slabs at Courant up to 3), as the CPU tests assert."""
 
 import json
 import sys
@@ -14,6 +15,7 @@ import dem_warp as dw
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from conftest import dam_break  # noqa: E402
+from test_fast_exchange import lanes_state  # noqa: E402
 
 
 def main():
@@ -34,8 +36,32 @@ def main():
                 sim.step(400)
                 b = sim.gather()
                 equal = all(np.array_equal(a[key], b[key]) for key in a)
-                row = {"tangential": tangential, "partitions": k, "selection": selection, "bitwise_equal": equal,
-                       "migrated": sum(d["migrated"] for d in sim.stats["devices"]), "s": time.perf_counter() - t0}
+                stats = sim.stats
+                row = {"case": f"dam break, {tangential}", "partitions": k, "selection": selection,
+                       "bitwise_equal": equal, "migrated": sum(d["migrated"] for d in stats["devices"]),
+                       "grows": sum(d["grows"] for d in stats["devices"]), "fallbacks": stats["fallbacks"],
+                       "s": time.perf_counter() - t0}
+                rows.append(row)
+                res.add(row)
+    for courant in (1.5, 3.0):  # every step sent within reach; slabs of 1 and 2 columns
+        sc = lanes_state(7, courant)
+        ref = dw.Simulation(sc, devices=[args.device])
+        ref.step(4)
+        a = ref.gather()
+        for splits in [(0, 19, 20, 40), (0, 18, 20, 21, 40), (0, 17, 18, 19, 20, 40)]:
+            for selection in ("grid", "prefix"):
+                t0 = time.perf_counter()
+                k = len(splits) - 1
+                sim = dw.Simulation(sc.with_overrides([f"devices.count={k}"]), devices=[args.device] * k,
+                                    selection=selection, splits=splits)
+                sim.step(4)
+                b = sim.gather()
+                stats = sim.stats
+                row = {"case": f"fast lanes C<={courant}, splits {splits}", "partitions": k, "selection": selection,
+                       "bitwise_equal": all(np.array_equal(a[key], b[key]) for key in a),
+                       "migrated": sum(d["migrated"] for d in stats["devices"]),
+                       "grows": sum(d["grows"] for d in stats["devices"]), "fallbacks": stats["fallbacks"],
+                       "s": time.perf_counter() - t0}
                 rows.append(row)
                 res.add(row)
     res.doc["table"] = C.table(rows, list(rows[0]), f"K partitions on {args.device} == 1 partition")
