@@ -1,6 +1,7 @@
 """Tangential contact history: analytic oblique and spinning impacts, sticking, and every
 guarantee the engine had (decomposition invariance, restart) with the slots travelling."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -241,3 +242,48 @@ def test_resting_sphere_does_not_chatter(ratio, dt_fraction, pyramid):
     # step ignored the tangential spring.
     wall, pair = resting_slips(ratio, dt_fraction, pyramid)
     assert wall < SLIP_BOUND and pair < SLIP_BOUND, (wall, pair)
+
+
+def tangential_map_radius(dt, kt, gt, m, r):
+    """Spectral radius of one step of the engine's update for a sticking pair contact, in NumPy:
+    state (xi, v1, v2, w1, w2) (tangential x, spins about y, normal z from 2 to 1); the slot update
+    xi += v_t dt with v_t = v1 - v2 - (w1 + w2) r (contact.py's v_rel), F = -kt xi - gt v_t on 1
+    and -F on 2, torques -r F on both, then v += F / m dt, w += torque / I dt (integrate.py)."""
+    inertia = 0.4 * m * r * r
+    step = np.zeros((5, 5))
+    for j in range(5):
+        xi, v1, v2, w1, w2 = np.eye(5)[j]
+        vt = v1 - v2 - (w1 + w2) * r
+        xi = xi + vt * dt
+        f = -kt * xi - gt * vt
+        step[:, j] = [xi, v1 + f / m * dt, v2 - f / m * dt, w1 - r * f / inertia * dt, w2 - r * f / inertia * dt]
+    return max(abs(np.linalg.eigvals(step)))
+
+
+@pytest.mark.parametrize("restitution", [0.3, 0.5, 0.9])
+@pytest.mark.parametrize("ratio", [0.05, 2 / 7, 0.5, 1.0])
+def test_critical_step_is_the_tangential_modes_edge(ratio, restitution):
+    # The stability edge of the pair's tangential update (bisection on the NumPy map above, with
+    # contact.hooke_tangential's k_t = ratio k, g_t = 2 zeta sqrt(k_t m*)) must equal the critical
+    # step where the tangential mode binds, and lie above it where the normal mode does.
+    from dem_warp.materials import critical_time_step, damping_ratio
+    r, rho, k = 0.005, 2500.0, 1e4
+    material = dw.Scene.from_dict({
+        "material": {"model": "hooke", "density": rho, "stiffness": k, "restitution": restitution, "friction": 0.5,
+                     "tangential": "history", "tangential_stiffness_ratio": ratio},
+        "domain": {"lower": [-1, -1, -1], "upper": [1, 1, 1]},
+        "particles": [{"kind": "list", "radius": r, "positions": [[0, 0, 0]]}],
+    }).material
+    m = rho * 4 / 3 * math.pi * r**3
+    kt = ratio * k
+    gt = 2 * damping_ratio(restitution) * math.sqrt(kt * m / 2)
+    lo, hi = 1e-7, 1e-2
+    for _ in range(60):
+        mid = math.sqrt(lo * hi)
+        lo, hi = (mid, hi) if tangential_map_radius(mid, kt, gt, m, r) <= 1 + 1e-12 else (lo, mid)
+    critical = critical_time_step(material, r)
+    viscous = critical_time_step(dataclasses.replace(material, tangential="viscous"), r)
+    if critical < viscous:  # the tangential mode binds: the edge is the critical step (bisection to 1e-15)
+        assert lo == pytest.approx(critical, rel=1e-6)
+    else:
+        assert lo >= critical
