@@ -33,13 +33,15 @@ MONITOR_SIZE = EXIT + len(FACES)
 
 
 @wp.func
-def note_exit(xi: wp.vec3, box_lo: wp.vec3, box_hi: wp.vec3, tag: float, monitor: wp.array[wp.float32]):
-    """Record `tag` (id + 1) in the EXIT slot of every face of the domain box that xi is past."""
+def note_exit(xi: wp.vec3, box_lo: wp.vec3, box_hi: wp.vec3, pid: wp.array[wp.int32], i: int,
+              monitor: wp.array[wp.float32]):
+    """Record id + 1 of particle i in the EXIT slot of every face of the domain box that xi is
+    past (the id is read only then: inside the box this costs six comparisons)."""
     for a in range(3):
         if xi[a] < box_lo[a]:
-            wp.atomic_max(monitor, EXIT + 2 * a, tag)
+            wp.atomic_max(monitor, EXIT + 2 * a, float(pid[i]) + 1.0)
         if xi[a] > box_hi[a]:
-            wp.atomic_max(monitor, EXIT + 2 * a + 1, tag)
+            wp.atomic_max(monitor, EXIT + 2 * a + 1, float(pid[i]) + 1.0)
 
 
 @functools.cache
@@ -79,7 +81,7 @@ def integrate_kernel(rotation: bool):
         courant = wp.length(vi) * dt_over_voxel
         if courant > monitor[COURANT]:  # read before the atomic: almost no particle needs one
             wp.atomic_max(monitor, COURANT, courant)
-        note_exit(xi, box_lo, box_hi, float(pid[i]) + 1.0, monitor)
+        note_exit(xi, box_lo, box_hi, pid, i, monitor)
         if not finite:
             wp.atomic_add(monitor, NONFINITE, 1.0)
 
