@@ -1,9 +1,10 @@
 """The particle census: a device-side count and id checksum of the owned particles.
 
 Nothing may be lost or duplicated between slabs, however a step went. Each device reduces
-(count, sum of mix(id)) over the particles it owns at its grid build; the host sums these over
-every device and rank and compares them with the scene's (N, checksum). mix is the splitmix64
-finaliser and the sum wraps mod 2^64, so a lost particle, a duplicate, or a loss hidden by a
+(count, sum of mix(id)) over the particles it owns after a step's outlets; the host sums these
+over every device and rank and compares them with the expected (N, checksum): the initial
+particles, plus those inserted, minus those the outlets removed (their tallies hold the same
+sums, outlets.py). mix is the splitmix64 finaliser and the sum wraps mod 2^64, so a lost particle, a duplicate, or a loss hidden by a
 duplicate of another id all change the checksum (a collision needs a 2^-64 coincidence).
 """
 
@@ -29,9 +30,9 @@ def mix_id(i: wp.int32) -> wp.uint64:
 
 @wp.kernel(enable_backward=False)
 def owned_census(pid: wp.array[wp.int32], bounds: wp.array[wp.int32], census: wp.array[wp.uint64]):
-    """census += (1, mix(id)) for every owned entry [bounds[0], bounds[1])."""
+    """census += (1, mix(id)) for every owned entry [bounds[0], bounds[1]) not removed (id >= 0)."""
     i = wp.tid()
-    if i >= bounds[0] and i < bounds[1]:
+    if i >= bounds[0] and i < bounds[1] and pid[i] >= 0:
         wp.atomic_add(census, COUNT, wp.uint64(1))
         wp.atomic_add(census, CHECKSUM, mix_id(pid[i]))
 

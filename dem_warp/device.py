@@ -23,6 +23,7 @@ from .census import CENSUS_SIZE, owned_census
 from .contact import contact_kernel
 from .exchange import PrefixSelector
 from .integrate import MONITOR_SIZE, integrate_kernel
+from .outlets import UNBOUNDED, empty_tallies, remove_in_outlets
 from .state import State, move
 
 OWNED_START, OWNED_END, LIVE, LEFT_SEND_END, RIGHT_SEND_START = range(5)
@@ -33,7 +34,7 @@ def _capacity_for(n: int) -> int:
 
 
 class Device:
-    def __init__(self, model, index: int, warp_device, slab: tuple, window: tuple, particles: dict):
+    def __init__(self, model, index: int, warp_device, slab: tuple, window: tuple, particles: dict, outlets=None):
         self.model = model
         self.index = index
         self.device = wp.get_device(warp_device)
@@ -43,6 +44,8 @@ class Device:
         self.host_bounds = np.array([0, n, n, 0, 0])
         self.host_census = np.zeros(CENSUS_SIZE, np.uint64)
         self.host_send_counts = np.zeros(2, np.int64)
+        self.outlets = outlets
+        self.host_tallies = empty_tallies(len(outlets) if outlets else 0)
         self.times = defaultdict(float)
         self.counts = defaultdict(int)
         self.cell_start = None
@@ -62,7 +65,15 @@ class Device:
                 self.pinned_census = wp.zeros(CENSUS_SIZE, dtype=wp.uint64, device="cpu", pinned=True)
                 self.pinned_counts = wp.zeros(2, dtype=wp.int32, device="cpu", pinned=True)
             self.migrated = wp.zeros(1, dtype=wp.int32, device=self.device)
-            self.box = [wp.vec3(*corner) for corner in model.local_box()]  # the integrate kernel's exit check
+            box = [np.array(corner, np.float32) for corner in model.local_box()]  # the integrate kernel's exit check
+            for face in outlets.faces if outlets else ():  # an outlet face is no exit: outlets.py removes
+                box[face[1] == "+"]["xyz".index(face[0])] = UNBOUNDED if face[1] == "+" else -UNBOUNDED
+            self.box = [wp.vec3(*corner) for corner in box]
+            if outlets:
+                self.outlet_arrays = outlets.to_device(self.device)
+                self.tallies = wp.zeros(len(self.host_tallies), dtype=wp.uint64, device=self.device)
+                if self.stream is not None:
+                    self.pinned_tallies = wp.zeros(len(self.host_tallies), dtype=wp.uint64, device="cpu", pinned=True)
             walls = model.wall_arrays()
             self.walls = [wp.array(walls[c], dtype=wp.vec3, device=self.device) for c in ("point", "normal", "lo", "hi")]
             self.set_slab(slab, window)
@@ -85,13 +96,14 @@ class Device:
                 self.cell_count = wp.zeros(cells, dtype=wp.int32, device=self.device)
             self.queries.assign(np.array(q, np.int64))
 
-    def ensure_capacity(self, n: int):
-        """Room for n entries, keeping the live ones (buffers grow, nothing is lost)."""
+    def ensure_capacity(self, n: int, keep: int | None = None):
+        """Room for n entries, keeping the first `keep` (default: the live ones; buffers grow,
+        nothing is lost)."""
         if n <= self.state.capacity:
             return
         cap = _capacity_for(n)
         with self.scoped():  # ordered before the arrivals' copies and the next grid build
-            self.state.grow(cap, keep=int(self.host_bounds[LIVE]))
+            self.state.grow(cap, keep=int(self.host_bounds[LIVE]) if keep is None else keep)
             self._allocate_scratch(cap)
         self.counts["grows"] += 1
 
@@ -162,18 +174,30 @@ class Device:
         )
         self._timed("integrate", t0)
 
+    def remove_outgoing(self):
+        """Outlets (outlets.py): owned particles now in an outlet get id -1 and are tallied."""
+        t0 = time.perf_counter()
+        wp.launch(remove_in_outlets, dim=self.n,
+                  inputs=[self.state.x, self.state.id, self.state.radius, self.bounds, *self.outlet_arrays,
+                          1.0 / self.outlets.radius_max],
+                  outputs=[self.tallies])
+        self._timed("integrate", t0)
+
     def take_census(self):
-        """(count, id checksum) of the owned run into `census` (census.py), read with the monitor."""
+        """(count, id checksum) of the owned run into `census` (census.py), read with the monitor;
+        after the outlets, so removed entries (id -1) are not counted."""
         wp.launch(owned_census, dim=self.n, inputs=[self.state.id, self.bounds], outputs=[self.census])
 
     def compute(self, census: bool = False):
-        """Grid, forces and integration: everything before the exchange."""
+        """Grid, forces, integration and outlets: everything before the exchange."""
         with self.scoped():
             self.build_grid()
-            if census:
-                self.take_census()
             self.compute_forces()
             self.integrate()
+            if self.outlets:
+                self.remove_outgoing()
+            if census:
+                self.take_census()
 
     def compact_sends(self):
         """Prefix-sum selection's flag, scan and compact, enqueued before the read-back (its two
@@ -189,12 +213,18 @@ class Device:
             self.host_bounds = self.bounds.numpy().astype(np.int64)
             self.host_census = self.census.numpy().copy()
             self.host_send_counts = self.prefix.counts.numpy().astype(np.int64)
+            if self.outlets:
+                self.host_tallies = self.tallies.numpy().copy()
             return self.monitor.numpy().copy()
         wp.copy(self.pinned_bounds, self.bounds, stream=self.stream)
         wp.copy(self.pinned_monitor, self.monitor, stream=self.stream)
         wp.copy(self.pinned_census, self.census, stream=self.stream)
         wp.copy(self.pinned_counts, self.prefix.counts, stream=self.stream)
+        if self.outlets:
+            wp.copy(self.pinned_tallies, self.tallies, stream=self.stream)
         wp.synchronize_stream(self.stream)
+        if self.outlets:
+            self.host_tallies = self.pinned_tallies.numpy().copy()
         self.host_send_counts = self.pinned_counts.numpy().astype(np.int64)
         self.host_bounds = self.pinned_bounds.numpy().astype(np.int64)
         self.host_census = self.pinned_census.numpy().copy()
@@ -256,8 +286,38 @@ class Device:
             parts = [self.state.read(int(b[OWNED_START]), int(b[OWNED_END])), self.state.read(int(b[LIVE]), self.n)]
         held = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         held["cols"] = self.model.grid.columns_of(held["x"])
-        keep = (held["cols"] >= self.window[0]) & (held["cols"] <= self.window[1])
+        keep = (held["cols"] >= self.window[0]) & (held["cols"] <= self.window[1]) & (held["id"] >= 0)
         return {k: v[keep] for k, v in held.items()}
+
+    def owned_in_box(self, lo, hi) -> dict:
+        """x (local), radius and id of the particles this device owns after the exchange (as
+        held() sees them) whose centre lies in the local box [lo, hi]: what insertion tests against."""
+        self.read_back()
+        b = self.host_bounds
+        with self.scoped():
+            spans = [(int(b[OWNED_START]), int(b[OWNED_END])), (int(b[LIVE]), self.n)]
+            parts = {name: np.concatenate([getattr(self.state, name)[a:e].numpy() for a, e in spans])
+                     for name in ("x", "radius", "id")}
+        cols = self.model.grid.columns_of(parts["x"])
+        keep = ((cols >= self.slab[0]) & (cols < self.slab[1]) & (parts["id"] >= 0)
+                & np.all((parts["x"] >= lo) & (parts["x"] <= hi), axis=1))
+        return {k: v[keep] for k, v in parts.items()}
+
+    def append(self, particles: dict, single: bool):
+        """New particles (insertion) after the entries held now; the next grid build keys them
+        like arrivals. `single`: one slab, whose entries past the live ones are all dead (no
+        arrivals), so they are dropped first."""
+        if single:
+            self.read_back()
+            self.n = int(self.host_bounds[LIVE])
+        k = len(particles["id"])
+        self.ensure_capacity(self.n + k, keep=self.n)
+        with self.scoped():
+            self.state.load(particles, offset=self.n)
+        self.n += k
+        self.counts["inserted"] += int(np.count_nonzero(
+            (self.model.grid.columns_of(particles["x"]) >= self.slab[0])
+            & (self.model.grid.columns_of(particles["x"]) < self.slab[1])))
 
     def column_counts(self) -> np.ndarray:
         """Owned particles per column of the slab, from the grid's column starts."""

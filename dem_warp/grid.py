@@ -162,14 +162,15 @@ def compute_cell_keys(
     order: wp.array[wp.int32],
     migrated: wp.array[wp.int32],
 ):
-    """Key = cell; dead for last step's ghosts and for columns outside [keep_lo, keep_hi].
+    """Key = cell; dead for last step's ghosts, for removed entries (id < 0: outlets.py) and for
+    columns outside [keep_lo, keep_hi].
 
     Arrivals (entries past last step's live ones) that land in the slab are counted as migrated.
     """
     i = wp.tid()
     order[i] = i
     c = cell_of(x[i], lower, inv_voxel, dims)
-    stale = i < prev_bounds[0] or (i >= prev_bounds[1] and i < prev_bounds[2])
+    stale = i < prev_bounds[0] or (i >= prev_bounds[1] and i < prev_bounds[2]) or pid[i] < 0
     if stale or c[0] < keep_lo or c[0] > keep_hi:
         keys[i] = dead_key
     else:

@@ -49,6 +49,8 @@ DEVICE_KINDS = ("auto", "cpu", "cuda")
 TANGENTIAL_LAWS = ("viscous", "history")
 SELECTIONS = ("grid", "prefix")
 SPLIT_AXES = ("x",)
+INSERTION_KINDS = ("box", "cylinder")
+OUTLET_KINDS = ("face", "box", "cylinder")
 
 #: Relative slack of geometric comparisons, so that exactly touching spheres or a lattice
 #: that exactly fills its box are not rejected for a rounding error.
@@ -167,7 +169,47 @@ class OutputSpec:
     overwrite: bool = False  # replace an existing run folder instead of refusing
 
 
-_SECTIONS = ("simulation", "domain", "material", "particles", "devices", "output")
+@dataclass(frozen=True)
+class Region:
+    """An axis-aligned box (lower, upper) or cylinder (center, axis, cylinder_radius, height:
+    centred on center along axis), or for an outlet a domain face (everything past it)."""
+
+    kind: str  # "box" | "cylinder" | "face"
+    lower: tuple[float, float, float] | None = None
+    upper: tuple[float, float, float] | None = None
+    center: tuple[float, float, float] | None = None
+    axis: str | None = None
+    cylinder_radius: float | None = None
+    height: float | None = None
+    face: str | None = None
+
+
+@dataclass(frozen=True)
+class InsertionSpec:
+    """One [[insertions]] region: particles added during the run (dem_warp.lifecycle)."""
+
+    region: Region
+    radius: float
+    rate: float | None = None  # particles per second; exactly one of rate / mass_rate
+    mass_rate: float | None = None  # kg per second
+    total: int | None = None  # None: no cap on the count
+    start: float = 0.0
+    end: float | None = None  # None: until the run ends
+    interval: float = 0.01
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    velocity_max: tuple[float, float, float] | None = None  # per component uniform in [velocity, velocity_max]
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class OutletSpec:
+    """One [[outlets]] entry: particles whose centre enters the region (or passes the face) are removed."""
+
+    name: str
+    region: Region
+
+
+_SECTIONS = ("simulation", "domain", "material", "particles", "devices", "output", "insertions", "outlets")
 _OPTIONAL_SECTIONS = ("simulation", "devices", "output")
 
 
@@ -205,6 +247,24 @@ class Key:
         if self.default is _MISSING:
             return "required"
         return "absent" if self.default is None else _show(self.default)
+
+
+def _region_keys(kinds: tuple) -> tuple:
+    """The keys of a box or cylinder region (insertions, outlets)."""
+    box = tuple(k for k in kinds if k == "box")
+    cyl = tuple(k for k in kinds if k == "cylinder")
+    return (
+        Key("lower", "vector", "Lower corner of the box.", "lower = [0.0, 0.0, 0.1]", unit="m", kinds=box),
+        Key("upper", "vector", "Upper corner of the box, > lower on every axis.", "upper = [0.1, 0.1, 0.15]",
+            unit="m", kinds=box),
+        Key("center", "vector", "Centre of the cylinder (middle of its axis).", "center = [0.05, 0.05, 0.12]",
+            unit="m", kinds=cyl),
+        Key("axis", "choice", "Axis of the cylinder.", 'axis = "z"', choices=("x", "y", "z"), kinds=cyl),
+        Key("cylinder_radius", "number", "Radius of the cylinder.", "cylinder_radius = 0.02", unit="m",
+            bounds={"gt": 0}, kinds=cyl),
+        Key("height", "number", "Length of the cylinder along its axis.", "height = 0.03", unit="m",
+            bounds={"gt": 0}, kinds=cyl),
+    )
 
 
 SCHEMA: dict[str, tuple[Key, ...]] = {
@@ -330,6 +390,44 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("overwrite", "boolean", "Replace an existing run in the run folder instead of refusing.",
             "overwrite = true", False),
     ),
+    "insertions": (
+        Key("kind", "choice", "Region the new spheres are placed in: box or cylinder (axis-aligned).",
+            'kind = "box"', choices=INSERTION_KINDS, kinds=INSERTION_KINDS),
+        *_region_keys(INSERTION_KINDS),
+        Key("radius", "number", "Radius of the inserted spheres.", "radius = 0.003", unit="m", bounds={"gt": 0},
+            kinds=INSERTION_KINDS),
+        Key("rate", "number", "Spheres inserted per second (give rate or mass_rate).", "rate = 2000.0", None,
+            "1/s", {"gt": 0}, kinds=INSERTION_KINDS),
+        Key("mass_rate", "number", "Mass inserted per second (give rate or mass_rate).", "mass_rate = 0.5", None,
+            "kg/s", {"gt": 0}, kinds=INSERTION_KINDS),
+        Key("total", "integer", "Stop after this many spheres.", "total = 5000", None, "", {"ge": 1},
+            default_text="no limit", kinds=INSERTION_KINDS),
+        Key("start", "number", "Time of the first insertion.", "start = 0.05", 0.0, "s", {"ge": 0},
+            kinds=INSERTION_KINDS),
+        Key("end", "number", "No insertion from this time on.", "end = 0.5", None, "s", {"gt": 0},
+            default_text="the end of the run", kinds=INSERTION_KINDS),
+        Key("interval", "number", "Time between insertion events; each inserts what the rate owes since the "
+            "last (a shortfall, when the region is full, is carried over).", "interval = 0.005", 0.01, "s",
+            {"gt": 0}, kinds=INSERTION_KINDS),
+        Key("velocity", "vector", "Velocity of each inserted sphere (with velocity_max: the lower end of a "
+            "uniform range per component).", "velocity = [0.0, 0.0, -1.0]", (0.0, 0.0, 0.0), "m/s",
+            kinds=INSERTION_KINDS),
+        Key("velocity_max", "vector", "Upper end of the velocity range, >= velocity per component.",
+            "velocity_max = [0.1, 0.1, -0.5]", None, "m/s", default_text="velocity exactly", kinds=INSERTION_KINDS),
+        Key("seed", "integer", "Seed of the placement and velocity draws.", "seed = 3", 0, "", {"ge": 0},
+            kinds=INSERTION_KINDS),
+    ),
+    "outlets": (
+        Key("kind", "choice", "face: an open domain face, a sphere whose centre passes it is removed; box / "
+            "cylinder: a sphere whose centre enters the region is removed.", 'kind = "face"',
+            choices=OUTLET_KINDS, kinds=OUTLET_KINDS),
+        Key("name", "string", "Name of the outlet's observables (outlet_<name>_count, outlet_<name>_mass).",
+            'name = "orifice"', None, default_text="outlet<index> (outlet0, ...)",
+            allowed="letters, digits and _, unique", kinds=OUTLET_KINDS),
+        Key("face", "choice", "The domain face; it must not be in domain.walls.", 'face = "z-"', choices=WALLS,
+            kinds=("face",)),
+        *_region_keys(("box", "cylinder")),
+    ),
 }
 
 _SECTION_TEXT = {
@@ -341,7 +439,14 @@ _SECTION_TEXT = {
                  "not overlap. The kinds column says which kinds use a key; any other key is refused.",
     "devices": "How the domain is split and where the slabs run.",
     "output": "The run folder (see README: what a run writes).",
+    "insertions": "Zero or more regions (`[[insertions]]`) that add spheres during the run at a rate, never "
+                  "overlapping spheres or walls; ids continue after the largest so far, drawn in one global order "
+                  "(the same on any device count and after a restart).",
+    "outlets": "Zero or more outlets (`[[outlets]]`) that remove the spheres whose centre passes an open domain "
+               "face or enters a region; the count and mass each removes per frame are observables in traj.h5.",
 }
+
+_ARRAYS_OF_TABLES = ("particles", "insertions", "outlets")
 
 
 def _keys_of(section: str, kind: str | None = None) -> tuple[str, ...]:
@@ -357,13 +462,14 @@ def reference() -> str:
            "`--set particles[0].count=[4,4,4]`); overrides are applied in order, then `--devices`, `--steps`",
            "and `--selection`, and the result is validated once.", ""]
     for section, keys in SCHEMA.items():
-        title = "[[particles]]" if section == "particles" else f"[{section}]"
+        title = f"[[{section}]]" if section in _ARRAYS_OF_TABLES else f"[{section}]"
+        by_kind = any(k.kinds for k in keys)
         out += [f"## {title}", "", _SECTION_TEXT[section], ""]
-        cols = ["key", "meaning", "unit", "default", "allowed", "example"] + (["kinds"] if section == "particles" else [])
+        cols = ["key", "meaning", "unit", "default", "allowed", "example"] + (["kinds"] if by_kind else [])
         out += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         for k in keys:
             row = [f"`{k.name}`", k.meaning, k.unit or "-", k.default_shown(), k.allowed_text(), f"`{k.example}`"]
-            row += [", ".join(k.kinds)] if section == "particles" else []
+            row += [", ".join(k.kinds)] if by_kind else []
             out.append("| " + " | ".join(x.replace("|", "\\|") for x in row) + " |")
         out.append("")
     return "\n".join(out)
@@ -383,6 +489,8 @@ class Scene:
     simulation: SimulationSpec = SimulationSpec()
     devices: DeviceSpec = DeviceSpec()
     output: OutputSpec = OutputSpec()
+    insertions: tuple[InsertionSpec, ...] = ()
+    outlets: tuple[OutletSpec, ...] = ()
     source: str = field(default="<dict>", compare=False)
 
     def __post_init__(self):
@@ -401,12 +509,14 @@ class Scene:
             except SceneError as e:
                 raise _with_origin(e, overrides) from None
         root = _Table(source, "", mapping, None, what="section")
-        for name in ("domain", "material", "particles"):
+        for name in ("domain", "material") + (() if root.data.get("insertions") else ("particles",)):
             if name not in root.data:
-                raise SceneError(source, name, _MISSING, f"missing; the [{name}] section is required")
-        blocks = root.data["particles"]
-        if isinstance(blocks, (str, Mapping)) or not isinstance(blocks, Sequence) or not blocks:
+                raise SceneError(source, name, _MISSING, f"missing; the [{name}] section is required"
+                                 + (" (or [[insertions]] that add spheres)" if name == "particles" else ""))
+        blocks = root.data.get("particles", ())
+        if isinstance(blocks, (str, Mapping)) or not isinstance(blocks, Sequence) or not (blocks or "particles" not in root.data):
             raise SceneError(source, "particles", blocks, "must be a non-empty array of tables ([[particles]])")
+        lifecycle = {name: _array(source, name, root.data.get(name, ())) for name in ("insertions", "outlets")}
         return cls(
             simulation=_simulation(source, root.data.get("simulation", {})),
             domain=_domain(source, root.data["domain"]),
@@ -414,6 +524,8 @@ class Scene:
             particles=tuple(_block(source, f"particles[{i}]", b) for i, b in enumerate(blocks)),
             devices=_devices(source, root.data.get("devices", {})),
             output=_output(source, root.data.get("output", {})),
+            insertions=tuple(_insertion(source, f"insertions[{i}]", d) for i, d in enumerate(lifecycle["insertions"])),
+            outlets=tuple(_outlet(source, f"outlets[{i}]", d, i) for i, d in enumerate(lifecycle["outlets"])),
             source=source,
         )
 
@@ -448,6 +560,8 @@ class Scene:
             "particles": [_plain(b) for b in self.particles],
             "devices": _plain(self.devices),
             "output": _plain(self.output),
+            **{name: [_plain(x) for x in getattr(self, name)] for name in ("insertions", "outlets")
+               if getattr(self, name)},
         }
 
     def to_toml(self) -> str:
@@ -473,11 +587,13 @@ class Scene:
 
     @property
     def radius_min(self) -> float:
-        return float(self._arrays["radius"].min())
+        """The smallest radius, of the initial spheres and the inserted ones (it sets dt)."""
+        return float(min([self._arrays["radius"].min(initial=math.inf), *(s.radius for s in self.insertions)]))
 
     @property
     def radius_max(self) -> float:
-        return float(self._arrays["radius"].max())
+        """The largest radius, initial or inserted (it sets the voxel)."""
+        return float(max([self._arrays["radius"].max(initial=0.0), *(s.radius for s in self.insertions)]))
 
     @property
     def voxel_size(self) -> float:
@@ -506,7 +622,8 @@ class Scene:
     def _arrays(self) -> dict:
         built = [_build_block(self.source, f"particles[{i}]", b) for i, b in enumerate(self.particles)]
         arrays = {
-            name: np.concatenate([b[k] for b in built]) for k, name in enumerate(("position", "velocity", "radius"))
+            name: np.concatenate([b[k] for b in built] + [np.zeros((0, 3) if k < 2 else 0)])
+            for k, name in enumerate(("position", "velocity", "radius"))
         }
         for a in arrays.values():
             a.setflags(write=False)
@@ -549,6 +666,7 @@ class Scene:
             raise SceneError(src, "devices.count", self.devices.count,
                              f"the domain's x extent {extent:g} holds {columns} voxel columns of {self.voxel_size:g} "
                              f"(2 * radius_max) and each device needs >= 2, so at most {columns // 2} device(s)")
+        _check_lifecycle(self, tol)
 
 
 def load_scene(path: str | Path, overrides: Sequence = ()) -> Scene:
@@ -863,6 +981,118 @@ def _output(src, data) -> OutputSpec:
     if directory is not None and not directory.strip():
         raise SceneError(src, "output.dir", directory, "must be a non-empty path")
     return OutputSpec(dir=directory, checkpoint_every=t.read("checkpoint_every"), overwrite=t.read("overwrite"))
+
+
+def _kinded(src, key, data, section, kinds) -> tuple[_Table, str]:
+    """The table of an [[insertions]] / [[outlets]] entry and its kind; keys of other kinds are refused."""
+    if not isinstance(data, Mapping):
+        raise SceneError(src, key, data, f"must be a table ([[{section}]] with a kind and its keys)")
+    if "kind" not in data:
+        raise SceneError(src, f"{key}.kind", _MISSING, f"missing; required: one of {', '.join(map(repr, kinds))}")
+    kind = _choice(src, f"{key}.kind", data["kind"], kinds)
+    known = _keys_of(section, kind)
+    for name in data:
+        if name in _keys_of(section) and name not in known:
+            raise SceneError(src, f"{key}.{name}", data[name], f"not used by kind {kind!r}; its keys are {', '.join(known)}")
+    return _Table(src, key, data, section, kind), kind
+
+
+def _region(src, key, t: _Table, kind: str) -> Region:
+    if kind == "face":
+        return Region(kind="face", face=t.read("face"))
+    if kind == "box":
+        lower, upper = t.read("lower"), t.read("upper")
+        if any(u <= l for l, u in zip(lower, upper)):
+            raise SceneError(src, f"{key}.upper", t.data["upper"], f"must be > {key}.lower = {_show(lower)} on every axis")
+        return Region(kind="box", lower=lower, upper=upper)
+    return Region(kind="cylinder", center=t.read("center"), axis=t.read("axis"),
+                  cylinder_radius=t.read("cylinder_radius"), height=t.read("height"))
+
+
+def _insertion(src, key, data) -> InsertionSpec:
+    t, kind = _kinded(src, key, data, "insertions", INSERTION_KINDS)
+    rate, mass_rate = t.read("rate"), t.read("mass_rate")
+    if (rate is None) == (mass_rate is None):
+        raise SceneError(src, f"{key}.rate", data.get("rate", _MISSING),
+                         "give exactly one of rate (spheres per second) and mass_rate (kg per second), a number > 0")
+    start, end = t.read("start"), t.read("end")
+    if end is not None and end <= start:
+        raise SceneError(src, f"{key}.end", end, f"must be > {key}.start = {start:g}")
+    velocity, velocity_max = t.read("velocity"), t.read("velocity_max")
+    if velocity_max is not None and any(b < a for a, b in zip(velocity, velocity_max)):
+        raise SceneError(src, f"{key}.velocity_max", data["velocity_max"],
+                         f"must be >= {key}.velocity = {_show(velocity)} on every component")
+    return InsertionSpec(region=_region(src, key, t, kind), radius=t.read("radius"), rate=rate, mass_rate=mass_rate,
+                         total=t.read("total"), start=start, end=end, interval=t.read("interval"), velocity=velocity,
+                         velocity_max=velocity_max, seed=t.read("seed"))
+
+
+def _outlet(src, key, data, index: int) -> OutletSpec:
+    t, kind = _kinded(src, key, data, "outlets", OUTLET_KINDS)
+    name = t.read("name")
+    if name is not None and not re.fullmatch(r"[A-Za-z0-9_]+", name):
+        raise SceneError(src, f"{key}.name", name, "must be letters, digits and _ (it names observables)")
+    return OutletSpec(name=name or f"outlet{index}", region=_region(src, key, t, kind))
+
+
+def _region_box(region: Region) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding box (lower, upper) of a box or cylinder region."""
+    if region.kind == "box":
+        return np.array(region.lower), np.array(region.upper)
+    a = "xyz".index(region.axis)
+    half = np.full(3, region.cylinder_radius)
+    half[a] = 0.5 * region.height
+    return np.array(region.center) - half, np.array(region.center) + half
+
+
+def _check_lifecycle(scene: Scene, tol: float):
+    """Insertion regions inside the domain, clear of the walls and big enough for a sphere;
+    outlets open, inside the domain and uniquely named."""
+    src, dom = scene.source, scene.domain
+    lo, hi = np.array(dom.lower), np.array(dom.upper)
+    for j, ins in enumerate(scene.insertions):
+        key, reg, r = f"insertions[{j}]", ins.region, ins.radius
+        where = f"{key}.lower" if reg.kind == "box" else f"{key}.center"
+        rlo, rhi = _region_box(reg)
+        if np.any(rlo < lo - tol) or np.any(rhi > hi + tol):
+            raise SceneError(src, where, _rounded(rlo if reg.kind == "box" else reg.center),
+                             f"the region {_show(_rounded(rlo))}..{_show(_rounded(rhi))} leaves the domain "
+                             f"{_show(dom.lower)}..{_show(dom.upper)}; an insertion region must lie inside it")
+        small = (np.any(rhi - rlo < 2 * r * (1 - _TOL)) if reg.kind == "box"
+                 else reg.cylinder_radius < r * (1 - _TOL) or reg.height < 2 * r * (1 - _TOL))
+        if small:
+            size = (f"spans {_show(_rounded(rhi - rlo))}" if reg.kind == "box"
+                    else f"has cylinder_radius {reg.cylinder_radius:g} and height {reg.height:g}")
+            raise SceneError(src, f"{key}.radius", r, f"the region {size}, too small for one sphere of this radius "
+                             f"(needs >= {2 * r:g} across{'' if reg.kind == 'box' else ', cylinder_radius >= radius'})")
+        corners = np.array([[(rlo + r, rhi - r)[(c >> a) & 1][a] for a in range(3)] for c in range(8)])
+        for k, plane in enumerate(dom.planes):
+            h = (corners - np.array(plane.point)) @ np.array(plane.normal)
+            q = corners - np.outer(h, plane.normal)
+            on = np.ones(8, bool)
+            if plane.lower is not None:
+                on &= np.all((q >= np.array(plane.lower) - tol) & (q <= np.array(plane.upper) + tol), axis=1)
+            if np.all(on & (h < r)):
+                raise SceneError(src, where, _rounded(rlo if reg.kind == "box" else reg.center),
+                                 f"the region lies behind or within one radius ({r:g}) of the wall domain.planes[{k}]: "
+                                 "no sphere fits in front of it; move the region into the open part of the domain")
+    names = set()
+    for i, out in enumerate(scene.outlets):
+        key, reg = f"outlets[{i}]", out.region
+        if out.name in names:
+            raise SceneError(src, f"{key}.name", out.name, "must be unique among the outlets")
+        names.add(out.name)
+        if reg.kind == "face":
+            if reg.face in dom.walls:
+                raise SceneError(src, f"{key}.face", reg.face, "is in domain.walls; an outlet face must be open "
+                                 f"(remove {reg.face!r} from domain.walls)")
+            continue
+        rlo, rhi = _region_box(reg)
+        if np.any(rhi <= lo) or np.any(rlo >= hi):
+            raise SceneError(src, f"{key}.lower" if reg.kind == "box" else f"{key}.center",
+                             _rounded(rlo if reg.kind == "box" else reg.center),
+                             f"the region {_show(_rounded(rlo))}..{_show(_rounded(rhi))} lies outside the domain "
+                             f"{_show(dom.lower)}..{_show(dom.upper)}: it could never remove a sphere")
 
 
 # --------------------------------------------------------------------------- particle placement

@@ -30,6 +30,8 @@ import warnings
 
 from . import census, monitor
 from .device import Device
+from .lifecycle import Inserter
+from .outlets import OutletArrays, combine_tallies, COUNT as T_COUNT, CHECKSUM as T_CHECKSUM, MASS as T_MASS, TALLY
 from .domain import MIN_SLAB_COLUMNS, Decomposition
 from .exchange import SELECTIONS
 from .integrate import COURANT, OVERLAP
@@ -98,12 +100,21 @@ class Simulation:
     def __init__(self, scene, device: str | None = None, devices=None, selection: str | None = None,
                  rebalance_every: int | None = None, strict_courant: bool | None = None,
                  courant_guard: bool | None = None, initial: dict | None = None, step: int = 0,
-                 splits: tuple | None = None, transport=None):
+                 splits: tuple | None = None, transport=None, lifecycle: dict | None = None):
         wp.init()
         spec = scene.devices
         self.scene = scene
-        n_ids = None if initial is None else int(np.max(initial["id"])) + 1
-        self.model = Model.from_scene(scene, n_ids)
+        lifecycle = lifecycle or {}
+        n_ids = scene.n_particles if initial is None or not len(initial["id"]) else int(np.max(initial["id"])) + 1
+        grid_n = lifecycle.get("grid_particles") or max(n_ids, scene.n_particles + self._expected_inserts(scene))
+        self.model = Model.from_scene(scene, int(grid_n))
+        self.outlets = OutletArrays(scene.outlets, self.model) if scene.outlets else None
+        self.inserter = Inserter(scene.insertions, scene.material.density, self.model.walls, self.model.dt,
+                                 n_ids, lifecycle.get("insertion"))
+        # outlet totals (count, checksum, mass per outlet) before this Simulation: a restart's
+        self._removed_before = np.asarray(lifecycle.get("removed", [0] * (TALLY * len(scene.outlets))), np.uint64)
+        self._inserted_now = (0, 0)  # (count, checksum) inserted by this Simulation
+        self._first_inserted = self.inserter.next_id
         if device is not None and devices is None:
             devices = [device] * spec.count
         names = resolve_devices(devices, spec.kind, spec.count)
@@ -122,22 +133,26 @@ class Simulation:
         self._warned_unguarded = False
         self.wall_time = 0.0
         self._steps_run = 0
+        self._particle_steps = 0
 
         particles = initial if initial is not None else self._initial_particles()
-        if float(np.max(particles["radius"])) > scene.radius_max * (1 + 1e-6):
+        if len(particles["radius"]) and float(np.max(particles["radius"])) > scene.radius_max * (1 + 1e-6):
             raise ValueError(
                 f"initial state has radius {float(np.max(particles['radius'])):g} above the scene's largest "
                 f"radius {scene.radius_max:g}, which sets the voxel size"
             )
         particles = self._to_local(particles)
-        check_precision(scene.domain.lower, scene.domain.upper, float(np.min(particles["radius"])), self.model.dt,
+        check_precision(scene.domain.lower, scene.domain.upper,
+                        float(np.min(particles["radius"], initial=scene.radius_min)), self.model.dt,
                         self._expected_speed(particles["v"]))
         self._ids = np.sort(np.asarray(particles["id"]))
         self._census = census.checksum(self._ids)
+        self._n_present = len(self._ids)
         g = self.model.grid
         cols = g.columns_of(particles["x"])
         if splits is None:
-            self.decomposition = Decomposition.balanced(np.bincount(cols, minlength=g.n_columns), self.n_slabs)
+            counts = np.bincount(cols, minlength=g.n_columns) if len(cols) else np.ones(g.n_columns, np.int64)
+            self.decomposition = Decomposition.balanced(counts, self.n_slabs)
         else:
             splits = tuple(int(c) for c in splits)
             if (len(splits) != self.n_slabs + 1 or splits[0] != 0 or splits[-1] != g.n_columns
@@ -151,7 +166,7 @@ class Simulation:
             lo, hi = self.decomposition.keep_window(i)
             mask = (cols >= lo) & (cols <= hi)
             part = {key: v[mask] for key, v in particles.items()}
-            self.devices.append(Device(self.model, i, name, self.decomposition.slab(i), (lo, hi), part))
+            self.devices.append(Device(self.model, i, name, self.decomposition.slab(i), (lo, hi), part, self.outlets))
         self._by_index = {d.index: d for d in self.devices}
         if isinstance(self.transport, LocalTransport):
             self.transport.connect(self.devices)
@@ -173,11 +188,20 @@ class Simulation:
         return out
 
     def _expected_speed(self, v) -> float:
-        """The fastest speed to expect: the initial speeds, or free fall across the domain."""
+        """The fastest speed to expect: the initial and insertion speeds, or free fall across the domain."""
         d = self.scene.domain
         height = max(float(hi) - float(lo) for lo, hi in zip(d.lower, d.upper))
         fall = math.sqrt(2.0 * float(np.linalg.norm(self.model.gravity)) * height)
-        return max(fall, float(np.max(np.linalg.norm(v, axis=1))) if len(v) else 0.0)
+        inserted = [float(np.linalg.norm(u)) for s in self.scene.insertions for u in (s.velocity, s.velocity_max) if u]
+        return max([fall, *inserted] + ([float(np.max(np.linalg.norm(v, axis=1)))] if len(v) else []))
+
+    @staticmethod
+    def _expected_inserts(scene) -> int:
+        """Spheres the insertions add over the scene's run (sizes the grid's dense-table rule)."""
+        ins = Inserter(scene.insertions, scene.material.density, (), scene.dt, 0)
+        run = scene.n_steps * scene.dt
+        return sum(int(min(ins.cap(j), ins._owed(j, max(0.0, run - s.start + s.interval))))
+                   for j, s in enumerate(scene.insertions))
 
     def _initial_particles(self) -> dict:
         p = self.scene.build_particles()
@@ -242,6 +266,58 @@ class Simulation:
         peak, self._peak_overlap = self._peak_overlap, 0.0
         return {"max_overlap_ratio": float(peak)}
 
+    def lifecycle_totals(self) -> dict:
+        """Since step 0 (restarts included): spheres inserted {"inserted": (count, mass)} and per
+        outlet name removed {"removed": {name: (count, mass)}}; "present", the particles now.
+        Collective under MPI (reads every device's tallies)."""
+        for d in self.devices:
+            d.read_back()
+        with np.errstate(over="ignore"):
+            removed = self._removed_before + self._removed_now() if self.outlets is not None else self._removed_before
+        out = {"removed": {}}
+        for k, name in enumerate(o.name for o in self.scene.outlets):
+            out["removed"][name] = (int(removed[TALLY * k + T_COUNT]),
+                                    self.outlets.mass(int(removed[TALLY * k + T_MASS])))
+        ins = self.inserter
+        out["inserted"] = (sum(ins.inserted), float(sum(n * ins.mass_of(j) for j, n in enumerate(ins.inserted))))
+        self._n_present = self._expected_census(self._removed_now())[0]
+        out["present"] = self._n_present
+        return out
+
+    def lifecycle_state(self) -> dict:
+        """What a checkpoint keeps of insertion and outlets (JSON-able); Simulation(lifecycle=)."""
+        for d in self.devices:
+            d.read_back()
+        with np.errstate(over="ignore"):
+            removed = self._removed_before + self._removed_now() if self.outlets is not None else self._removed_before
+        return {"insertion": self.inserter.state(), "removed": [int(v) for v in removed],
+                "grid_particles": self.model.n_particles}
+
+    def _insert(self):
+        """This step's insertion events: new spheres, checked against the particles present near
+        the regions (gathered from every device and rank), into every slab whose window holds them."""
+        lo, hi = (self.model.to_local(c[None])[0] for c in self.inserter.box())
+        near = self._collect([d.owned_in_box(lo, hi) for d in self.devices])
+        new = self.inserter.insert(self.time, self.model.to_absolute(near["x"]), near["radius"])
+        k = len(new["id"])
+        if not k:
+            return
+        n_count, n_sum = census.checksum(new["id"])
+        self._inserted_now = (self._inserted_now[0] + n_count, (self._inserted_now[1] + n_sum) % (1 << 64))
+        self._n_present += k
+        part = {"x": self.model.to_local(new["position"]), "v": new["velocity"], "id": new["id"],
+                "radius": new["radius"]}
+        if self.model.rotation:
+            part["omega"] = np.zeros((k, 3), np.float32)
+        if self.model.slots:
+            part["hist_id"] = np.full((k, self.model.slots), EMPTY_SLOT, np.int32)
+            part["hist_xi"] = np.zeros((k, self.model.slots, 3), np.float32)
+        cols = self.model.grid.columns_of(part["x"])
+        for d in self.devices:
+            mask = (cols >= d.window[0]) & (cols <= d.window[1])
+            if mask.any():
+                d.append({key: v[mask] for key, v in part.items()}, single=self.n_slabs == 1)
+
     @property
     def stats(self) -> dict:
         """Counters and per-device phase times of this process's devices."""
@@ -257,7 +333,7 @@ class Simulation:
             })
         return {
             "steps": self.step_count, "time": self.time, "dt": self.dt, "wall_time": self.wall_time,
-            "particle_steps_per_s": self.model.n_particles * self._steps_run / self.wall_time if self.wall_time else 0.0,
+            "particle_steps_per_s": self._particle_steps / self.wall_time if self.wall_time else 0.0,
             "selection": self.selection,
             "split_planes": (self.decomposition.planes(self.model.grid.lower[0], self.model.grid.voxel)
                              + self.model.origin[0]).tolist(),
@@ -284,6 +360,12 @@ class Simulation:
     def _advance(self):
         self.step_count += 1
         self._steps_run += 1
+        self._particle_steps += self._n_present
+        self._step_and_exchange()
+        if self.inserter and self.inserter.due(self.time):
+            self._insert()
+
+    def _step_and_exchange(self):
         take = self.n_slabs > 1 and self._census_due()
         if self.n_slabs == 1:
             d = self.devices[0]
@@ -366,17 +448,37 @@ class Simulation:
             d.reset_monitor()
         return courant
 
+    def _expected_census(self, removed: np.ndarray) -> tuple:
+        """(count, checksum) the devices must own: the initial particles, plus those inserted,
+        minus those the outlets removed (`removed`: this Simulation's summed tallies)."""
+        count, total = self._census
+        count += self._inserted_now[0]
+        total += self._inserted_now[1]
+        for k in range(len(self.scene.outlets)):
+            count -= int(removed[TALLY * k + T_COUNT])
+            total -= int(removed[TALLY * k + T_CHECKSUM])
+        return count, total % (1 << 64)
+
+    def _removed_now(self) -> np.ndarray:
+        """This Simulation's outlet tallies summed over devices and ranks (as last read back)."""
+        if self.outlets is None:
+            return np.zeros(0, np.uint64)
+        return combine_tallies([p for rank in self.transport.allgather([d.host_tallies for d in self.devices])
+                                for p in rank])
+
     def _check_census(self, courant: float):
-        """Owned counts and id checksum of all devices against the scene's (census.py)."""
+        """Owned counts and id checksum of all devices against the expected ones (census.py)."""
         parts = [p for rank in self.transport.allgather([d.host_census for d in self.devices]) for p in rank]
-        if census.combine(parts) == self._census:
+        expected = self._expected_census(self._removed_now())
+        if census.combine(parts) == expected:
             return
         owned = self._collect([self._owned_now(d) for d in self.devices])["id"]
         ids, counts = np.unique(owned, return_counts=True)
-        lost = np.setdiff1d(self._ids, ids)[:5].tolist()
+        known = np.union1d(self._ids, np.arange(self._first_inserted, self.inserter.next_id))
+        lost = np.setdiff1d(known, ids)[:5].tolist() if self.outlets is None else "unknown (outlets remove ids)"
         doubled = ids[counts > 1][:5].tolist()
         raise ParticleLossError(
-            f"step {self.step_count}: the devices own {len(owned)} particles, the scene has {len(self._ids)} "
+            f"step {self.step_count}: the devices own {len(owned)} particles, {expected[0]} are expected "
             f"(missing ids {lost}, owned twice {doubled}); largest Courant number {self.counters['max_courant']:.3g} "
             f"voxels per step with selection {self.selection!r}, courant_guard {self.courant_guard}. Keep "
             "devices.courant_guard = true (sends within reach on fast steps) or lower dt."
