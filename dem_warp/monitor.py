@@ -1,11 +1,11 @@
 """The stability monitor's host side: thresholds, and errors that say what, where and what to do.
 
 The device kernels reduce, per step (slots in integrate.py): the Courant number max |v| dt / d,
-the largest overlap as a fraction of the smaller radius, a count of non-finite values, the
-largest step as a fraction of the particle's radius, a particle whose centre crossed a wall
-plane (contact.py), and per face of the domain box a particle whose centre left it. This
-module judges them and, when a run must stop, names the particle responsible (from the slots
-or a gathered snapshot) and what to change.
+the largest overlap as a fraction of the smaller radius, a count of non-finite values, a
+particle moving more than contact.WALL_STEP_LIMIT of its radius per step next to a wall, a
+particle whose centre crossed a wall plane (contact.py), and per face of the domain box a
+particle whose centre left it. This module judges them and, when a run must stop, names the
+particle responsible (from the slots or a gathered snapshot) and what to change.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ import numpy as np
 from .contact import WALL_REACH_STEPS, WALL_STEP_LIMIT
 from .integrate import (COURANT, CROSSED, CROSSED_STEP, CROSSED_WALL, EXIT, FACES, NONFINITE, OVERLAP, SLOTS_NEEDED,
                         WALL_STEP, WALL_STEP_ID)
-
 
 
 class StabilityError(RuntimeError):
@@ -80,10 +79,13 @@ def _wall_name(model, w: int) -> str:
 
 
 def _lower_dt(model, step_over_radius: float) -> str:
-    """What to change when particles move too far per step."""
-    target = model.dt * WALL_STEP_LIMIT / max(step_over_radius, WALL_STEP_LIMIT)
-    return (f"Lower simulation.dt (or simulation.dt_fraction) to at most {target:.3g} s so that no particle moves "
-            f"more than {WALL_STEP_LIMIT:g} of its radius per step, or slow the particles down")
+    """What to change when a particle moved too far in a step (step_over_radius = |v| dt / r)."""
+    if step_over_radius > WALL_STEP_LIMIT:
+        target = model.dt * WALL_STEP_LIMIT / step_over_radius
+        return (f"Lower simulation.dt (or simulation.dt_fraction) to at most {target:.3g} s so that no particle "
+                f"moves more than {WALL_STEP_LIMIT:g} of its radius per step, or slow the particles down")
+    return (f"It went through from a deep contact: lower simulation.dt (or simulation.dt_fraction) below "
+            f"{model.dt:.3g} s, or stiffen the contacts (material.stiffness / youngs_modulus) so that overlaps stay small")
 
 
 def _crossed(values, step: int, model):

@@ -100,7 +100,7 @@ def test_centre_that_crossed_a_bounded_plane_stops_the_run():
     step = 0.3 * R / sc.dt
     sim = dw.Simulation(sc, initial=initial_state([[0.0, 0.0, -0.1 * R]], [[0.0, 0.0, -step]]))
     with pytest.raises(dw.StabilityError, match=r"step 1: particle 0 crossed the wall domain\.planes\[0\]: .*"
-                                                r"moving 0\.3 of its radius .*Lower simulation\.dt"):
+                                                r"moving 0\.3 of its radius .*from a deep contact: lower simulation\.dt"):
         sim.step(1)
 
 
@@ -127,7 +127,8 @@ def test_tunnelling_through_a_wall_face_stops_the_run():
     })
     sim = dw.Simulation(sc, initial=initial_state([[0.0, 0.0, 0.2 * R]], [[0.0, 0.0, -0.9 * R / sc.dt]]))
     with pytest.raises(dw.StabilityError, match=r"step 1: particle 0 left the domain .* through the face 'z-' "
-                                                r".*which is a wall: it tunnelled through it\. Lower simulation\.dt"):
+                                                r".*which is a wall: it tunnelled through it\. It went through from a deep "
+                                                r"contact: lower simulation\.dt"):
         sim.step(1)
 
 
@@ -146,5 +147,5 @@ def test_leaving_through_an_open_face_stops_the_run():
     sim.step(10)
     assert sim.gather()["position"][0, 0] < 0.05
     with pytest.raises(dw.StabilityError, match=r"step 11: particle 0 left the domain .* through the open face 'x\+' "
-                                                r".*add 'x\+' to domain\.walls, or enlarge domain\.lower / domain\.upper"):
+                                                r".*add 'x\+' to domain\.walls.*or enlarge domain\.lower / domain\.upper"):
         sim.step(1)
