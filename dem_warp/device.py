@@ -45,6 +45,7 @@ class Device:
         self.host_census = np.zeros(CENSUS_SIZE, np.uint64)
         self.host_send_counts = np.zeros(2, np.int64)
         self.outlets = outlets
+        self.pending_inserted = 0  # inserted into the slab since the last grid build (not migrations)
         self.host_tallies = empty_tallies(len(outlets) if outlets else 0)
         self.times = defaultdict(float)
         self.counts = defaultdict(int)
@@ -131,6 +132,8 @@ class Device:
                     self.slab[0], self.slab[1], lower, inv_voxel, dims, shift_x, shift_y, id_bits, wp.int64(g.dead_key)],
             outputs=[self.keys, self.order, self.migrated],
         )
+        self.counts["inserted"] += self.pending_inserted  # the build counts them as arrivals
+        self.pending_inserted = 0
         wp.utils.radix_sort_pairs(self.keys, self.order, n, end_bit=g.key_bits + 1)
         wp.launch(grid_mod.order_by_id, dim=n, inputs=[self.keys, self.order, self.state.id, n, wp.int64(g.dead_key)],
                   outputs=[self.by_id])
@@ -315,7 +318,7 @@ class Device:
         with self.scoped():
             self.state.load(particles, offset=self.n)
         self.n += k
-        self.counts["inserted"] += int(np.count_nonzero(
+        self.pending_inserted += int(np.count_nonzero(
             (self.model.grid.columns_of(particles["x"]) >= self.slab[0])
             & (self.model.grid.columns_of(particles["x"]) < self.slab[1])))
 

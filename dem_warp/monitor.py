@@ -119,8 +119,9 @@ def _left_domain(pid: int, face: str, step: int, model, snap: dict):
         )
     raise StabilityError(
         f"step {step}: particle {pid} left the domain {box} through the open face {face!r}{where}. A particle "
-        f"outside the domain is outside the grid and would go on unseen, and outlets do not exist yet: add {face!r} "
-        "to domain.walls, or enlarge domain.lower / domain.upper so that the particles stay inside."
+        f"outside the domain is outside the grid and would go on unseen: add {face!r} to domain.walls, make it "
+        f"an outlet ([[outlets]] kind = \"face\", face = {face!r}) that removes what passes it, or enlarge "
+        "domain.lower / domain.upper so that the particles stay inside."
     )
 
 

@@ -85,19 +85,24 @@ def info(path: str | Path) -> str:
         pos = part["position"]
         steps, times = pos["step"][()], pos["time"][()]
         n_frames, n = pos["value"].shape[0], pos["value"].shape[1]
+        counts = f["observables/particle_count/value"][()] if "observables/particle_count" in f else None
+        rows = int(counts[-1]) if counts is not None and n_frames else n  # a varying count: the last frame's
         creator = f["h5md/creator"].attrs
+        howmany = (f"{n} particles" if counts is None else
+                   f"{counts.min(initial=0)}-{counts.max(initial=0)} particles (insertion / outlets)")
         lines = [f"{p}: H5MD {'.'.join(str(v) for v in f['h5md'].attrs['version'])}, "
                  f"written by {_text(creator['name'])} {_text(creator['version'])}",
-                 f"  {n_frames} frame(s), {n} particles, elements {', '.join(k for k in part if k != 'box')}"]
+                 f"  {n_frames} frame(s), {howmany}, elements {', '.join(k for k in part if k != 'box')}"]
         if n_frames:
             lines.append(f"  steps {steps[0]} .. {steps[-1]}, time {times[0]:.6g} .. {times[-1]:.6g} s")
             edges = part["box/edges"][()]
             lines.append(f"  box edges {np.array2string(edges, precision=4)}")
-            x = pos["value"][-1]
-            v = part["velocity/value"][-1]
-            lines.append(f"  last frame: x in {np.array2string(x.min(axis=0), precision=4)} .. "
-                         f"{np.array2string(x.max(axis=0), precision=4)}, max speed "
-                         f"{float(np.linalg.norm(v, axis=1).max()):.4g} m/s")
+            x = pos["value"][-1][:rows]
+            v = part["velocity/value"][-1][:rows]
+            if rows:
+                lines.append(f"  last frame: x in {np.array2string(x.min(axis=0), precision=4)} .. "
+                             f"{np.array2string(x.max(axis=0), precision=4)}, max speed "
+                             f"{float(np.linalg.norm(v, axis=1).max()):.4g} m/s")
             rows = []
             for name in f["observables"]:
                 val = f["observables"][name]["value"][()]

@@ -129,8 +129,9 @@ class _Log:
 class _Progress:
     """A tqdm bar on a terminal, else a plain line at every ~10 % of the steps."""
 
-    def __init__(self, log: _Log, start: int, total: int, n_particles: int, enabled: bool | None):
-        self.log, self.start, self.total, self.n = log, start, total, n_particles
+    def __init__(self, log: _Log, start: int, total: int, particle_steps, enabled: bool | None):
+        """`particle_steps`: a callable, the particle-steps simulated so far (the count may change)."""
+        self.log, self.start, self.total, self.particle_steps = log, start, total, particle_steps
         self.t0 = time.perf_counter()
         tty = sys.stdout.isatty() if enabled is None else enabled
         self.bar = None
@@ -154,7 +155,7 @@ class _Progress:
             while self.next_mark <= done * 10:
                 self.next_mark += 1
             wall = time.perf_counter() - self.t0
-            rate = self.n * (step - self.start) / wall if wall > 0 else 0.0
+            rate = self.particle_steps() / wall if wall > 0 else 0.0
             self.log.info(f"step {step}/{self.total} ({100 * step / max(1, self.total):.0f}%)  "
                           f"t = {sim_time:.5g} s  wall {wall:.1f} s  {rate:.3g} particle-steps/s")
 
@@ -203,7 +204,7 @@ def _physics(scene: Scene) -> dict:
     d = scene.to_dict()
     sim = {k: v for k, v in d["simulation"].items() if k not in ("steps", "duration", "output_every")}
     return {"simulation": sim, "dt": scene.dt, "domain": d["domain"], "material": d["material"],
-            "n_particles": scene.n_particles}
+            "n_particles": scene.n_particles, "insertions": d.get("insertions"), "outlets": d.get("outlets")}
 
 
 def _default_dir(scene: Scene, scene_path: str | None) -> Path:
@@ -282,7 +283,7 @@ def prepare(opts: RunOptions):
         if ck["step"] >= scene.n_steps:
             raise UsageError(f"--restart {opts.restart}: the checkpoint is at step {ck['step']}, and the scene "
                              f"ends at step {scene.n_steps}; pass --steps N with N > {ck['step']}")
-        if len(ck["initial"]["id"]) != scene.n_particles:
+        if len(ck["initial"]["id"]) != scene.n_particles and not (scene.insertions or scene.outlets):
             raise UsageError(f"--restart {opts.restart}: holds {len(ck['initial']['id'])} particles, "
                              f"the scene {scene.n_particles}")
     if opts.out:
@@ -407,7 +408,8 @@ def execute(opts: RunOptions) -> int:
     try:
         sim = Simulation(scene, devices=names, courant_guard=scene.devices.courant_guard,
                          initial=ck["initial"] if ck else None, step=start_step,
-                         splits=ck["splits"] if ck else None, transport=transport)
+                         splits=ck["splits"] if ck else None, transport=transport,
+                         lifecycle=ck.get("lifecycle") if ck else None)
     except ValueError as e:  # devices that are not there, too few columns for the devices, ...
         raise UsageError(str(e)) from None
 
@@ -435,7 +437,7 @@ def execute(opts: RunOptions) -> int:
     devices_text = f"{describe_devices(hardware['slabs'])} ({why})"
     head = (f"dem_warp {versions['dem_warp']} (warp {versions['warp']}) on {devices_text}{ranks}\n"
             f"  {scene.source} -> {run_dir}/\n"
-            f"  {scene.n_particles} particles, {scene.material.model} law, dt = {sim.dt:.4g} s, "
+            f"  {_count_text(scene, sim)}, {scene.material.model} law, dt = {sim.dt:.4g} s, "
             f"steps {start_step} -> {scene.n_steps}, frame every {scene.simulation.output_every} steps, "
             f"selection {sim.selection}")
     if ck is not None:
@@ -452,20 +454,29 @@ def execute(opts: RunOptions) -> int:
         slab = np.searchsorted(np.asarray(sim.decomposition.splits[1:-1]), cols, side="right")
         return np.bincount(slab, minlength=sim.n_devices)
 
+    varying = bool(scene.insertions or scene.outlets)
+    last_totals = sim.lifecycle_totals() if varying else None  # inserted / removed up to the start
+
     def frame():
-        nonlocal frames_this_run
+        nonlocal frames_this_run, last_totals
         gathered = sim.gather()  # collective under MPI
         peaks = sim.take_peaks()  # the monitor's maxima since the previous frame
+        lifecycle = None
+        if varying:
+            totals = sim.lifecycle_totals()
+            lifecycle = _lifecycle_observables(totals, last_totals)
+            last_totals = totals
         if root:
-            writer.write_frame(sim.step_count, sim.time, gathered, owned(gathered), peaks)
+            writer.write_frame(sim.step_count, sim.time, gathered, owned(gathered), peaks, lifecycle)
             dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
         frames_this_run += 1
 
     def checkpoint():
         gathered = sim.gather(local=True)  # the devices' float32 frame + origin: restart is bitwise
+        state = sim.lifecycle_state() if varying else None  # collective under MPI
         if root:
             dio.write_checkpoint(run_dir / "checkpoint.h5", gathered, sim.step_count, sim.time, sim.dt,
-                                 sim.decomposition.splits, scene.to_toml(), run_dir, versions["dem_warp"])
+                                 sim.decomposition.splits, scene.to_toml(), run_dir, versions["dem_warp"], state)
 
     try:
         with _Signals() as signals:
@@ -475,7 +486,8 @@ def execute(opts: RunOptions) -> int:
                     frame()
                 elif root:
                     dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
-                progress = _Progress(log, start_step, scene.n_steps, scene.n_particles, opts.progress if root else False)
+                progress = _Progress(log, start_step, scene.n_steps, lambda: sim.particle_steps,
+                                     opts.progress if root else False)
                 chunk = max(1, (scene.n_steps - start_step) // 200)
                 every_ck = scene.output.checkpoint_every
                 stopped = False
@@ -510,6 +522,8 @@ def execute(opts: RunOptions) -> int:
             writer.close()
         stats = _all_stats(sim)
         stats["steps_run"] = stats["steps"] - start_step
+        if varying:
+            stats["lifecycle"] = _lifecycle_summary(sim.lifecycle_totals())
         sim.close()
     if not root:
         return code
@@ -540,10 +554,13 @@ def execute(opts: RunOptions) -> int:
                            "its stats are not included")
     summary["segments"] = (previous.get("segments") or [_segment_of(previous)] if previous else []) + [segment]
     if previous:
-        summary["stats"] = _combined(previous["stats"], stats, scene.n_particles)
+        summary["stats"] = _combined(previous["stats"], stats)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
     if status == "completed" or not opts.quiet:
-        log.info(report.run_summary(stats, scene.n_particles, n_frames, run_dir), always=False)
+        log.info(report.run_summary(stats, stats.get("lifecycle", {}).get("present", scene.n_particles), n_frames,
+                                    run_dir), always=False)
+        if varying:
+            log.info(_lifecycle_text(stats["lifecycle"]), always=False)
         log.info(f"  devices: {devices_text}; CUDA driver {hardware['cuda_driver'] or 'none'}, warp {versions['warp']}")
     if message is not None:
         if status == "unstable":
@@ -562,7 +579,7 @@ def _segment_of(summary: dict) -> dict:
             "devices": summary.get("devices")}
 
 
-def _combined(before: dict, now: dict, n_particles: int) -> dict:
+def _combined(before: dict, now: dict) -> dict:
     """Stats of a whole run from those up to a restart and those of the segment after it: times,
     counts and events add up, the state (step, owned, slabs, split planes) is the latest."""
     out = dict(now)
@@ -570,7 +587,9 @@ def _combined(before: dict, now: dict, n_particles: int) -> dict:
         out[key] = before.get(key, 0) + now[key]
     out["max_courant"] = max(before.get("max_courant", 0.0), now["max_courant"])
     out["steps_run"] = before.get("steps_run", before["steps"]) + now["steps_run"]
-    out["particle_steps_per_s"] = n_particles * out["steps_run"] / out["wall_time"] if out["wall_time"] else 0.0
+    out["particle_steps"] = (before.get("particle_steps", before["particle_steps_per_s"] * before["wall_time"])
+                             + now["particle_steps"])
+    out["particle_steps_per_s"] = out["particle_steps"] / out["wall_time"] if out["wall_time"] else 0.0
     devices = []
     for old, new in zip(before["devices"], now["devices"]):
         d = dict(new)
@@ -580,6 +599,38 @@ def _combined(before: dict, now: dict, n_particles: int) -> dict:
         devices.append(d)
     out["devices"] = devices
     return out
+
+
+def _count_text(scene: Scene, sim) -> str:
+    """ "1000 particles", or with insertions / outlets what changes the count."""
+    if not (scene.insertions or scene.outlets):
+        return f"{scene.n_particles} particles"
+    parts = [f"{len(scene.insertions)} insertion region(s)"] if scene.insertions else []
+    parts += [f"outlets {', '.join(o.name for o in scene.outlets)}"] if scene.outlets else []
+    return f"{sim.lifecycle_totals()['present']} particles at the start, {', '.join(parts)}"
+
+
+def _lifecycle_observables(totals: dict, last: dict) -> dict:
+    """The frame's inserted / outlet observables: what changed since the previous frame."""
+    out = {"inserted_count": totals["inserted"][0] - last["inserted"][0],
+           "inserted_mass": totals["inserted"][1] - last["inserted"][1]}
+    for name, (count, mass) in totals["removed"].items():
+        out[f"outlet_{name}_count"] = count - last["removed"][name][0]
+        out[f"outlet_{name}_mass"] = mass - last["removed"][name][1]
+    return out
+
+
+def _lifecycle_summary(totals: dict) -> dict:
+    """summary.json's stats.lifecycle: totals since step 0."""
+    return {"present": totals["present"], "inserted": {"count": totals["inserted"][0], "mass": totals["inserted"][1]},
+            "removed": {name: {"count": c, "mass": m} for name, (c, m) in totals["removed"].items()}}
+
+
+def _lifecycle_text(life: dict) -> str:
+    ins = life["inserted"]
+    parts = [f"inserted {ins['count']} ({ins['mass']:.4g} kg)"]
+    parts += [f"outlet {name} removed {v['count']} ({v['mass']:.4g} kg)" for name, v in life["removed"].items()]
+    return f"  {'; '.join(parts)}; present {life['present']} (observables in traj.h5: per frame)"
 
 
 def _stop_requested(sim, received) -> bool:

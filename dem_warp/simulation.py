@@ -229,6 +229,11 @@ class Simulation:
         return self.step_count * self.model.dt
 
     @property
+    def particle_steps(self) -> int:
+        """Particles x steps simulated by this Simulation (the count as last known on the host)."""
+        return self._particle_steps
+
+    @property
     def n_devices(self) -> int:
         return self.n_slabs
 
@@ -327,12 +332,13 @@ class Simulation:
             owned = int(np.count_nonzero((held["cols"] >= d.slab[0]) & (held["cols"] < d.slab[1])))
             per_device.append({
                 "device": str(d.device), "slab": list(d.slab), "owned": owned, "ghosts": len(held["id"]) - owned,
-                "times": dict(d.times), "migrated": int(d.migrated.numpy()[0]),
+                "times": dict(d.times), "migrated": int(d.migrated.numpy()[0]) - d.counts["inserted"],
                 "received": d.counts["received"], "bytes_received": d.counts["bytes_received"],
                 "grows": d.counts["grows"],
             })
         return {
             "steps": self.step_count, "time": self.time, "dt": self.dt, "wall_time": self.wall_time,
+            "particle_steps": self._particle_steps,
             "particle_steps_per_s": self._particle_steps / self.wall_time if self.wall_time else 0.0,
             "selection": self.selection,
             "split_planes": (self.decomposition.planes(self.model.grid.lower[0], self.model.grid.voxel)

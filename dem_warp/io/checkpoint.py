@@ -3,7 +3,9 @@
 The engine sorts by (cell, id) every step, so the owned particles (sorted by id), the step
 count and the split planes are the whole state. Saved: x, v, id, radius[, omega] exactly as
 gathered (with the tangential contact history when the model keeps one), step, time, dt,
-splits, the resolved scene TOML and the run folder it belongs to. Positions are stored as the
+splits, the resolved scene TOML, the run folder it belongs to and, for scenes with insertions
+or outlets, their state (`lifecycle`: generator states, counts, next id, outlet tallies, as
+JSON). Positions are stored as the
 devices hold them, float32 relative to the `origin` attribute (the domain centre), so that
 restarting reproduces them bit for bit wherever the domain lies.
 Written to a temporary name and renamed, so an interrupt never leaves half a checkpoint.
@@ -11,6 +13,7 @@ Written to a temporary name and renamed, so an interrupt never leaves half a che
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -27,7 +30,7 @@ class CheckpointError(ValueError):
 
 
 def write_checkpoint(path: str | Path, frame: dict, step: int, time: float, dt: float, splits,
-                     scene_toml: str, run_dir: str | Path, version: str):
+                     scene_toml: str, run_dir: str | Path, version: str, lifecycle: dict | None = None):
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     with h5py.File(tmp, "w") as f:
@@ -41,6 +44,8 @@ def write_checkpoint(path: str | Path, frame: dict, step: int, time: float, dt: 
             f.attrs["origin"] = np.asarray(frame["origin"], np.float64)
         f.attrs.create("scene_toml", scene_toml, dtype=h5py.string_dtype())
         f.attrs.create("run_dir", str(Path(run_dir).resolve()), dtype=h5py.string_dtype())
+        if lifecycle is not None:
+            f.attrs.create("lifecycle", json.dumps(lifecycle), dtype=h5py.string_dtype())
         for key, name in GATHERED.items():
             if name in frame:
                 f.create_dataset(key, data=frame[name])
@@ -48,7 +53,8 @@ def write_checkpoint(path: str | Path, frame: dict, step: int, time: float, dt: 
 
 
 def read_checkpoint(path: str | Path) -> dict:
-    """{"initial": {x (local), origin, v, id, radius[, omega]...}, step, time, dt, splits, scene_toml, run_dir}."""
+    """{"initial": {x (local), origin, v, id, radius[, omega]...}, step, time, dt, splits, scene_toml, run_dir,
+    lifecycle (None without insertions and outlets)}."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
@@ -67,8 +73,9 @@ def read_checkpoint(path: str | Path) -> dict:
                 "splits": tuple(int(s) for s in f.attrs["splits"]),
                 "scene_toml": f.attrs["scene_toml"],
                 "run_dir": f.attrs["run_dir"],
+                "lifecycle": json.loads(f.attrs["lifecycle"]) if "lifecycle" in f.attrs else None,
             }
     except CheckpointError:
         raise
-    except (OSError, KeyError) as e:
+    except (OSError, KeyError, ValueError) as e:
         raise CheckpointError(f"{path}: cannot read checkpoint ({e})") from None

@@ -7,6 +7,7 @@
                                [, angular_velocity [rad s-1]]: step (F,), time (F,) [s],
                                value (F, N, 3) or (F, N); rows sorted by id
     /observables/<name>        OBSERVABLES below (F,), owned (F, K): step, time, value
+                               [, LIFECYCLE_OBSERVABLES and per outlet outlet_<name>_count / _mass]
     /parameters                dem_warp's own: scene TOML, domain lower / upper
 
 Every element of a group shares one step and one time dataset (HDF5 hard links, which H5MD
@@ -16,6 +17,12 @@ $DEM_WARP_AUTHOR, else the scene's output.author if it has one, else "unknown" (
 the real name, which a login name is not).
 Datasets are chunked with maxshape None along frames and the file is flushed after every frame,
 so an interrupted run leaves a readable file with every frame written so far.
+
+A scene with insertions or outlets has a varying particle count: the particle axis of every
+element's value grows to the largest count so far (maxshape None), each frame's rows are its
+particles sorted by id, and the rows past them hold the dataset's fill value (id -1, NaN
+elsewhere); observables/particle_count says how many rows each frame has, and read_frame and
+the XDMF take just those.
 """
 
 from __future__ import annotations
@@ -45,7 +52,13 @@ OBSERVABLES = {  # name -> (dtype, unit or None for dimensionless counts and rat
     "peak_overlap_ratio": (np.float64, None, "largest overlap / smaller radius over every step since the "
                                              "previous frame (the engine's monitor), pairs and walls"),
 }
+LIFECYCLE_OBSERVABLES = {  # scenes with insertions or outlets: counts since the previous frame
+    "particle_count": (np.int64, None, "particles present at the frame (the rows of this frame)"),
+    "inserted_count": (np.int64, None, "spheres inserted since the previous frame"),
+    "inserted_mass": (np.float64, "kg", "mass inserted since the previous frame"),
+}
 STRINGS = h5py.string_dtype()
+CHUNK_ROWS = 4096  # particle rows per chunk of a varying particle count
 
 
 def fixed_string(text: str) -> np.ndarray:
@@ -66,7 +79,18 @@ def author_name(scene=None) -> str:
             or "unknown")
 
 
-def _time_dependent(group: h5py.Group, name: str, dtype, trailing: tuple, step, time, unit) -> h5py.Group:
+def outlet_observables(names) -> dict:
+    """The per-outlet observables (LIFECYCLE_OBSERVABLES' layout) of outlets named `names`."""
+    out = {}
+    for name in names:
+        out[f"outlet_{name}_count"] = (np.int64, None, f"spheres removed by outlet {name!r} since the previous frame")
+        out[f"outlet_{name}_mass"] = (np.float64, "kg", f"mass removed by outlet {name!r} since the previous frame "
+                                                        "(divide by the frame interval for the mass flow rate)")
+    return out
+
+
+def _time_dependent(group: h5py.Group, name: str, dtype, trailing: tuple, step, time, unit,
+                    varying: bool = False) -> h5py.Group:
     g = group.create_group(name)
     if step is None:
         step = g.create_dataset("step", (0,), dtype=np.int64, maxshape=(None,), chunks=(256,))
@@ -76,8 +100,13 @@ def _time_dependent(group: h5py.Group, name: str, dtype, trailing: tuple, step, 
         g["step"], g["time"] = step, time  # hard links to the group's shared datasets
     per_frame = int(np.prod(trailing)) if trailing else 1
     rows = 1 if per_frame >= 64 else 64  # a frame per chunk, or 64 frames of small values
-    value = g.create_dataset("value", (0, *trailing), dtype=dtype, maxshape=(None, *trailing),
-                             chunks=(rows, *trailing))
+    if varying:  # trailing = (n, ...): the particle axis grows too; absent rows read as the fill value
+        fill = -1 if np.dtype(dtype).kind == "i" else np.nan
+        value = g.create_dataset("value", (0, *trailing), dtype=dtype, maxshape=(None, None, *trailing[1:]),
+                                 chunks=(1, CHUNK_ROWS, *trailing[1:]), fillvalue=fill)
+    else:
+        value = g.create_dataset("value", (0, *trailing), dtype=dtype, maxshape=(None, *trailing),
+                                 chunks=(rows, *trailing))
     if unit is not None:
         _set_string(value, "unit", unit)
     return g
@@ -95,6 +124,11 @@ class TrajectoryWriter:
         self.n_devices = n_devices
         self.walls = walls
         self.elements = [e for e in PARTICLE_ELEMENTS if e != "angular_velocity" or rotation]
+        self.varying = bool(getattr(scene, "insertions", ()) or getattr(scene, "outlets", ()))
+        self.observables = dict(OBSERVABLES)
+        if self.varying:
+            self.observables.update(LIFECYCLE_OBSERVABLES)
+            self.observables.update(outlet_observables(o.name for o in scene.outlets))
         if append_after_step is not None:
             self.file = h5py.File(self.path, "a")
             self._reopen(append_after_step)
@@ -125,11 +159,11 @@ class TrajectoryWriter:
         step = time = None
         for name in self.elements:
             dtype, trailing, unit = PARTICLE_ELEMENTS[name]
-            g = _time_dependent(part, name, dtype, (n, *trailing), step, time, unit)
+            g = _time_dependent(part, name, dtype, (n, *trailing), step, time, unit, self.varying)
             step, time = g["step"], g["time"]
         obs = f.create_group("observables")
         step = time = None
-        for name, (dtype, unit, description) in OBSERVABLES.items():
+        for name, (dtype, unit, description) in self.observables.items():
             g = _time_dependent(obs, name, dtype, (), step, time, unit)
             _set_string(g, "description", description)
             step, time = g["step"], g["time"]
@@ -148,7 +182,7 @@ class TrajectoryWriter:
         have = [e for e in PARTICLE_ELEMENTS if e in part]
         observed = sorted(f["observables"])
         if (have != self.elements or f["observables/owned/value"].shape[1] != self.n_devices
-                or observed != sorted([*OBSERVABLES, "owned"])):
+                or observed != sorted([*self.observables, "owned"])):
             raise ValueError(f"{self.path}: its layout (elements {have}, observables {observed}, "
                              f"{f['observables/owned/value'].shape[1]} devices) does not match this run")
         steps = part["position/step"][()]
@@ -175,15 +209,20 @@ class TrajectoryWriter:
         return int(steps[-1]) if steps.shape[0] else None
 
     # ---- frames
-    def write_frame(self, step: int, time: float, frame: dict, owned, peaks: dict) -> dict:
+    def write_frame(self, step: int, time: float, frame: dict, owned, peaks: dict, lifecycle: dict | None = None) -> dict:
         """Append one gathered frame; `peaks` is Simulation.take_peaks() (the maxima since the
-        previous frame). Returns the frame's observables."""
+        previous frame), `lifecycle` the inserted / outlet observables since then (scenes with a
+        varying count). Returns the frame's observables."""
         f = self.file
         k = self.n_frames
         part, obs = f["particles/all"], f["observables"]
         values = observables.frame_observables(frame, self.density, self.walls)
         values["peak_overlap_ratio"] = float(peaks["max_overlap_ratio"])
         values["owned"] = np.asarray(owned, np.int64)
+        n = len(frame["id"])
+        if self.varying:
+            values["particle_count"] = n
+            values.update(lifecycle or {})
         shared = [part[self.elements[0]], obs["kinetic_energy"]]
         for g in shared:
             for key, v in (("step", step), ("time", time)):
@@ -192,7 +231,13 @@ class TrajectoryWriter:
         for name in self.elements:
             d = part[name]["value"]
             d.resize(k + 1, axis=0)
-            d[k] = frame[name]
+            if self.varying:
+                if n > d.shape[1]:
+                    d.resize(n, axis=1)
+                if n:
+                    d[k, :n] = frame[name]
+            else:
+                d[k] = frame[name]
         for name, v in values.items():
             d = obs[name]["value"]
             d.resize(k + 1, axis=0)
@@ -217,7 +262,10 @@ def read_frame(path: str | Path, frame: int = -1) -> dict:
         if not 0 <= k < n:
             raise ValueError(f"{path}: frame {frame} out of range; it holds {n} frames (0..{n - 1}, or -1 for the last)")
         out = {"frame": k, "step": int(part["position/step"][k]), "time": float(part["position/time"][k])}
+        rows = None
+        if "particle_count" in f.get("observables", {}):  # a varying count: this frame's rows only
+            rows = int(f["observables/particle_count/value"][k])
         for name in PARTICLE_ELEMENTS:
             if name in part:
-                out[name] = part[name]["value"][k]
+                out[name] = part[name]["value"][k] if rows is None else part[name]["value"][k, :rows]
         return out

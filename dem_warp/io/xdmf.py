@@ -2,7 +2,8 @@
 
 One Grid per frame: Polyvertex topology, XYZ geometry and the velocity / radius / id attributes
 (plus angular_velocity when present), each a HyperSlab DataItem selecting that frame's rows
-of the /particles/all/<element>/value dataset. The file is rewritten (to a temporary name,
+of the /particles/all/<element>/value dataset (with a varying particle count, only the
+frame's first observables/particle_count rows: its particles). The file is rewritten (to a temporary name,
 then renamed) after every frame, so it always describes exactly the frames traj.h5 holds; so is
 the ParaView state beside it (traj.pvsm, paraview.py) that shows them.
 """
@@ -20,8 +21,9 @@ from .paraview import write_state
 NUMBER_TYPES = {"f": "Float", "i": "Int", "u": "UInt"}
 
 
-def _hyperslab(h5name: str, dataset: h5py.Dataset, frame: int, indent: str) -> str:
-    frames, n, *rest = dataset.shape
+def _hyperslab(h5name: str, dataset: h5py.Dataset, frame: int, n: int, indent: str) -> str:
+    """Rows [0, n) of frame `frame` of `dataset`."""
+    frames, _, *rest = dataset.shape
     trailing = " ".join(str(x) for x in rest)
     one = f"{n} {trailing}".strip()
     full = " ".join(str(x) for x in dataset.shape)
@@ -45,22 +47,25 @@ def write_xdmf(xdmf_path: str | Path, h5: h5py.File, h5name: str = "traj.h5"):
     part = h5["particles/all"]
     position = part["position/value"]
     times = part["position/time"][()]
-    frames, n = position.shape[0], position.shape[1]
+    frames = position.shape[0]
+    counts = (h5["observables/particle_count/value"][()] if "observables/particle_count" in h5
+              else [position.shape[1]] * frames)
     attrs = [name for name in ("velocity", "angular_velocity", "radius", "id") if name in part]
     out = ['<?xml version="1.0" ?>\n', '<Xdmf Version="3.0">\n', "  <Domain>\n",
            '    <Grid Name="trajectory" GridType="Collection" CollectionType="Temporal">\n']
     for k in range(frames):
+        n = int(counts[k])
         out.append(f'      <Grid Name="frame_{k}" GridType="Uniform">\n')
         out.append(f'        <Time Value="{float(times[k])!r}"/>\n')
         out.append(f'        <Topology TopologyType="Polyvertex" NumberOfElements="{n}" NodesPerElement="1"/>\n')
         out.append('        <Geometry GeometryType="XYZ">\n')
-        out.append(_hyperslab(h5name, position, k, "          "))
+        out.append(_hyperslab(h5name, position, k, n, "          "))
         out.append("        </Geometry>\n")
         for name in attrs:
             d = part[name]["value"]
             kind = "Vector" if d.ndim == 3 else "Scalar"
             out.append(f'        <Attribute Name={quoteattr(name)} AttributeType="{kind}" Center="Node">\n')
-            out.append(_hyperslab(h5name, d, k, "          "))
+            out.append(_hyperslab(h5name, d, k, n, "          "))
             out.append("        </Attribute>\n")
         out.append("      </Grid>\n")
     out += ["    </Grid>\n", "  </Domain>\n", "</Xdmf>\n"]
