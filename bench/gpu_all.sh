@@ -27,7 +27,7 @@ run() {
 OUT_ABS="$(cd "$OUT" && pwd)"
 
 run gpu_checks  60
-run throughput 170 --budget 120
+run throughput 170 --budget 120 --scenes lattice  # the dense bed: gpu_dense.sh
 run exchange   120 --budget 80
 run scaling     80 --budget 50
 run accuracy    50 --budget 30
