@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 BENCH = Path(__file__).resolve().parent.parent / "bench"
@@ -34,3 +35,26 @@ def test_benchmark_runs_quick(tmp_path, script, check):
     (path,) = tmp_path.glob(f"{script}_*.json")
     doc = json.loads(path.read_text())
     assert doc["machine"]["warp_version"] and doc["rows"] and check(doc)
+
+
+def test_tiled_bed_contacts_match_a_direct_count():
+    """The tiled bed's contacts per particle, assembled from four small tilings (tile, x seam,
+    y seam, corner), equal a direct count over the whole 3 x 2 tiling; and the copies meet at
+    their walls without overlapping deeper than two wall contacts."""
+    sys.path.insert(0, str(BENCH))
+    try:
+        import beds
+        from dem_warp.io.observables import contact_pairs
+    finally:
+        sys.path.remove(str(BENCH))
+    pos, upper = beds.tiled(3, 2)
+    i, _, overlap = contact_pairs(pos, np.full(len(pos), beds.RADIUS))
+    assert beds.tiled_contacts_per_particle(3, 2) == pytest.approx(2.0 * len(i) / len(pos), rel=1e-12)
+    tile, tile_upper = beds.tiled(1, 1)
+    inside = contact_pairs(tile, np.full(len(tile), beds.RADIUS))[2].max()
+    # a seam pair is two particles each pressed into its own tile's side wall: its overlap is at
+    # most the sum of two wall overlaps (r - distance to the nearest side wall)
+    wall = beds.RADIUS - min(tile[:, 0].min(), tile[:, 1].min(), (tile_upper[0] - tile[:, 0]).min(),
+                             (tile_upper[1] - tile[:, 1]).min())
+    assert overlap.max() <= max(inside, 2.0 * wall) * (1 + 1e-9)
+    assert np.all(pos <= np.asarray(upper)) and np.all(pos >= 0.0)
