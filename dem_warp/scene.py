@@ -17,7 +17,6 @@ import math
 import numbers
 import re
 import tomllib
-from collections import defaultdict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -25,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dem_warp import generate
 from dem_warp.materials import NORMAL_LAWS, critical_time_step
 
 __all__ = [
@@ -45,6 +45,8 @@ __all__ = [
 INTEGRATORS = ("symplectic_euler",)
 WALLS = ("x-", "x+", "y-", "y+", "z-", "z+")
 BLOCK_KINDS = ("lattice", "random", "list")
+DISTRIBUTIONS = ("uniform", "normal", "lognormal", "discrete")
+FRACTIONS_OF = ("number", "mass")
 DEVICE_KINDS = ("auto", "cpu", "cuda")
 TANGENTIAL_LAWS = ("viscous", "history")
 SELECTIONS = ("grid", "prefix")
@@ -55,8 +57,6 @@ OUTLET_KINDS = ("face", "box", "cylinder")
 #: Relative slack of geometric comparisons, so that exactly touching spheres or a lattice
 #: that exactly fills its box are not rejected for a rounding error.
 _TOL = 1e-9
-#: Rejection sampling gives up after this many candidates per requested particle.
-_ATTEMPTS_PER_PARTICLE = 100
 
 _MISSING = object()  # a key that is absent and has no default
 
@@ -129,11 +129,28 @@ class Material:
 
 
 @dataclass(frozen=True)
+class SizeDistribution:
+    """A block's [particles.size] table: how radii are drawn (`dem_warp.generate.sample_radii`);
+    keys its distribution does not use are None."""
+
+    distribution: str  # one of DISTRIBUTIONS
+    r_min: float | None = None  # uniform, normal, lognormal: the range, r_min < r_max
+    r_max: float | None = None
+    mean: float | None = None  # normal, lognormal: of the radius, before truncation to the range
+    std: float | None = None
+    radii: tuple[float, ...] | None = None  # discrete: distinct radii
+    fractions: tuple[float, ...] | None = None  # discrete: one per radius, >= 0, summing to 1
+    fraction_of: str | None = None  # discrete: "number" or "mass"
+
+
+@dataclass(frozen=True)
 class ParticleBlock:
     """One [[particles]] block; keys a kind does not use are None."""
 
     kind: str
-    radius: float | tuple[float, ...]  # a tuple only for kind "list"
+    radius: float | tuple[float, ...] | None  # a tuple only for kind "list"; None when size is given
+    size: SizeDistribution | None = None  # lattice, random: radii drawn from a distribution
+    packing_fraction: float | None = None  # random: instead of count
     lower: tuple[float, float, float] | None = None
     upper: tuple[float, float, float] | None = None
     count: int | tuple[int, int, int] | None = None
@@ -145,10 +162,15 @@ class ParticleBlock:
     velocities: tuple[tuple[float, float, float], ...] | None = None
 
     @property
+    def largest_radius(self) -> float:
+        """The fixed radius, or the largest its size distribution can give."""
+        return generate.radius_bounds(self.size if self.size is not None else self.radius)[1]
+
+    @property
     def centre_spacing(self) -> float:
         """Lattice pitch: spacing, or by default the closest packing that jitter cannot overlap,
-        2 * radius * (1 + jitter)."""
-        return self.spacing if self.spacing is not None else 2.0 * self.radius * (1.0 + self.jitter)
+        2 * largest radius * (1 + jitter)."""
+        return self.spacing if self.spacing is not None else 2.0 * self.largest_radius * (1.0 + self.jitter)
 
 
 @dataclass(frozen=True)
@@ -343,15 +365,29 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("kind", "choice", "How the block places its spheres: lattice (a cubic lattice in a box), random "
             "(non-overlapping random centres in a box) or list (given centres).", 'kind = "lattice"',
             choices=BLOCK_KINDS, kinds=BLOCK_KINDS),
-        Key("radius", "other", "Sphere radius (list: one number, or one per position).", "radius = 0.003",
-            unit="m", allowed="a number > 0 (list: or a list of numbers > 0, one per position)", kinds=BLOCK_KINDS),
+        Key("radius", "other", "Sphere radius (list: one number, or one per position). Lattice and random "
+            "blocks give radius or size.", "radius = 0.003", unit="m",
+            allowed="a number > 0 (list: or a list of numbers > 0, one per position)",
+            default_text="required unless size is given", kinds=BLOCK_KINDS),
+        Key("size", "other", "Radii drawn from a distribution instead of one radius: a table of the keys in "
+            "[particles.size] below (inline, or a [particles.size] table after the block). The voxel is the "
+            "largest diameter of the scene, dt follows the smallest radius.",
+            'size = {distribution = "uniform", r_min = 0.002, r_max = 0.003}', None,
+            allowed="a table (distribution and its keys)", default_text="absent: every sphere has radius",
+            kinds=("lattice", "random")),
         Key("lower", "vector", "Lower corner of the box the block fills.", "lower = [0.0, 0.0, 0.0]", unit="m",
             kinds=("lattice", "random")),
         Key("upper", "vector", "Upper corner of that box, > lower on every axis.", "upper = [0.08, 0.03, 0.17]",
             unit="m", kinds=("lattice", "random")),
         Key("count", "other", "Number of spheres (lattice: or sites along x, y, z; a single number fills the "
             "smallest cube of sites, x fastest).", "count = [12, 4, 25]", allowed="an integer >= 1 (lattice: "
-            "or a list of 3 integers >= 1)", kinds=("lattice", "random")),
+            "or a list of 3 integers >= 1)", default_text="required (random: unless packing_fraction is given)",
+            kinds=("lattice", "random")),
+        Key("packing_fraction", "number", "random, instead of count: draw radii until the spheres' volume "
+            "reaches this fraction of the box's, and place them without overlap (random sequential addition, "
+            "then relaxation; measured in a large box, it reaches 0.60 monodisperse, more for wide "
+            "distributions: bench/README.md).", "packing_fraction = 0.3", None, "", {"gt": 0, "lt": 1},
+            kinds=("random",)),
         Key("spacing", "number", "Lattice pitch between centres, >= 2 radius (1 + jitter).", "spacing = 0.0066",
             None, "m", {"gt": 0}, default_text="2 radius (1 + jitter)", kinds=("lattice",)),
         Key("jitter", "number", "Random displacement of each lattice centre, up to jitter x radius per axis.",
@@ -365,6 +401,27 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("velocities", "other", "Initial velocity of each sphere.",
             "velocities = [[0.5, 0.0, 0.0], [-0.5, 0.0, 0.0]]", None, "m/s",
             allowed="a list of [vx, vy, vz], one per position", default_text="at rest", kinds=("list",)),
+    ),
+    "particles.size": (
+        Key("distribution", "choice", "uniform (in [r_min, r_max]), normal or lognormal (given mean and std of "
+            "the radius, truncated to [r_min, r_max]), or discrete (radii with fractions by number or mass).",
+            'distribution = "lognormal"', choices=DISTRIBUTIONS, kinds=DISTRIBUTIONS),
+        Key("r_min", "number", "Smallest radius.", "r_min = 0.002", unit="m", bounds={"gt": 0},
+            kinds=DISTRIBUTIONS[:3]),
+        Key("r_max", "number", "Largest radius, > r_min.", "r_max = 0.004", unit="m", bounds={"gt": 0},
+            kinds=DISTRIBUTIONS[:3]),
+        Key("mean", "number", "Mean radius of the distribution before truncation (lognormal: of the radius, "
+            "not of its logarithm).", "mean = 0.003", unit="m", bounds={"gt": 0}, kinds=DISTRIBUTIONS[1:3]),
+        Key("std", "number", "Standard deviation of the radius before truncation; [r_min, r_max] must hold at "
+            f"least {generate.MIN_ACCEPTANCE:g} of the distribution.", "std = 0.0005", unit="m",
+            bounds={"gt": 0}, kinds=DISTRIBUTIONS[1:3]),
+        Key("radii", "other", "The radii of a mixture (bimodal: two).", "radii = [0.002, 0.004]", unit="m",
+            allowed="a list of distinct numbers > 0, at least one", kinds=("discrete",)),
+        Key("fractions", "other", "Share of each radius, by number of spheres or by mass (fraction_of).",
+            "fractions = [0.5, 0.5]", allowed="a list of numbers >= 0, one per radius, summing to 1 (within 1e-6)",
+            kinds=("discrete",)),
+        Key("fraction_of", "choice", "What the fractions count: spheres (number) or mass (every sphere has "
+            "the material's density).", 'fraction_of = "mass"', choices=FRACTIONS_OF, kinds=("discrete",)),
     ),
     "devices": (
         Key("count", "integer", "Slabs (simulated devices) along x; each needs >= 2 voxel columns.",
@@ -437,6 +494,9 @@ _SECTION_TEXT = {
     "material": "One material for every particle and wall.",
     "particles": "One or more blocks (`[[particles]]`); each places spheres in one way (`kind`). Blocks must "
                  "not overlap. The kinds column says which kinds use a key; any other key is refused.",
+    "particles.size": "The `size` table of a lattice or random block: the distribution its radii are drawn "
+                      "from (seeded by the block's seed). The kinds column names the distributions that use a "
+                      "key; any other key is refused.",
     "devices": "How the domain is split and where the slabs run.",
     "output": "The run folder (see README: what a run writes).",
     "insertions": "Zero or more regions (`[[insertions]]`) that add spheres during the run at a rate, never "
@@ -620,7 +680,10 @@ class Scene:
 
     @cached_property
     def _arrays(self) -> dict:
-        built = [_build_block(self.source, f"particles[{i}]", b) for i, b in enumerate(self.particles)]
+        try:
+            built = [generate.build_block(f"particles[{i}]", b) for i, b in enumerate(self.particles)]
+        except generate.GenerateError as e:
+            raise SceneError(self.source, e.key, e.value, e.problem) from None
         arrays = {
             name: np.concatenate([b[k] for b in built] + [np.zeros((0, 3) if k < 2 else 0)])
             for k, name in enumerate(("position", "velocity", "radius"))
@@ -921,26 +984,72 @@ def _block(src, key, data) -> ParticleBlock:
     t = _Table(src, key, data, "particles", kind)
     if kind == "list":
         return _list_block(src, key, t)
-    radius = _number(src, f"{key}.radius", data["radius"], gt=0) if "radius" in data else t.read("radius")
+    size = None
+    if "size" in data:
+        if "radius" in data:
+            raise SceneError(src, f"{key}.size", data["size"], f"give {key}.radius or {key}.size, not both")
+        size, radius = _size(src, f"{key}.size", data["size"]), None
+    else:
+        radius = _number(src, f"{key}.radius", data["radius"], gt=0) if "radius" in data else t.read("radius")
     lower, upper = _box(src, t)
     raw = data.get("count", _MISSING)
-    if kind == "random" or _is_real(raw):
+    packing = t.read("packing_fraction")
+    if packing is not None:
+        if raw is not _MISSING:
+            raise SceneError(src, f"{key}.packing_fraction", packing, f"give {key}.count or {key}.packing_fraction, not both")
+        count = None
+    elif kind == "random" or _is_real(raw):
         count = _integer(src, f"{key}.count", raw, ge=1) if raw is not _MISSING else t.read("count")
     else:
         if raw is _MISSING or isinstance(raw, str) or not isinstance(raw, Sequence) or len(raw) != 3:
             raise SceneError(src, f"{key}.count", raw, "must be an integer >= 1 or a list of 3 integers >= 1")
         count = tuple(_integer(src, f"{key}.count[{a}]", n, ge=1) for a, n in enumerate(raw))
-    block = ParticleBlock(kind=kind, radius=radius, lower=lower, upper=upper, count=count,
-                          velocity=t.read("velocity"), seed=t.read("seed"))
+    block = ParticleBlock(kind=kind, radius=radius, size=size, packing_fraction=packing, lower=lower, upper=upper,
+                          count=count, velocity=t.read("velocity"), seed=t.read("seed"))
     if kind == "random":
         return block
     jitter = t.read("jitter")
     spacing = t.read("spacing")
-    closest = 2.0 * radius * (1.0 + jitter)
+    closest = 2.0 * block.largest_radius * (1.0 + jitter)
     if spacing is not None and spacing < closest * (1.0 - _TOL):
+        largest = "radius" if size is None else "the largest radius"
         raise SceneError(src, f"{key}.spacing", data["spacing"],
-                         f"must be >= 2 * radius * (1 + jitter) = {closest:g}, or neighbours could overlap")
+                         f"must be >= 2 * {largest} * (1 + jitter) = {closest:g}, or neighbours could overlap")
     return dataclasses.replace(block, spacing=spacing, jitter=jitter)
+
+
+def _size(src, key, data) -> SizeDistribution:
+    """A [particles.size] table: its distribution's keys, a valid range, fractions that sum to 1."""
+    t, dist = _kinded(src, key, data, "particles.size", DISTRIBUTIONS, "distribution")
+    if dist != "discrete":
+        r_min, r_max = t.read("r_min"), t.read("r_max")
+        if r_max <= r_min:
+            raise SceneError(src, f"{key}.r_max", data["r_max"], f"must be > {key}.r_min = {r_min:g} "
+                             f"(one radius: give the block's radius instead of size)")
+        spec = SizeDistribution(dist, r_min=r_min, r_max=r_max)
+        if dist == "uniform":
+            return spec
+        spec = dataclasses.replace(spec, mean=t.read("mean"), std=t.read("std"))
+        share = generate.acceptance(spec)
+        if not share >= generate.MIN_ACCEPTANCE:
+            raise SceneError(src, f"{key}.std", spec.std, f"[r_min, r_max] = [{r_min:g}, {r_max:g}] holds {share:.2g} "
+                             f"of this {dist} distribution (mean {spec.mean:g}); it must hold at least "
+                             f"{generate.MIN_ACCEPTANCE:g}: move the range or the mean, or widen std")
+        return spec
+    if "radii" not in data:
+        raise SceneError(src, f"{key}.radii", _MISSING, f"missing; required: {t.schema['radii'].allowed_text()}")
+    radii = tuple(_number(src, f"{key}.radii[{k}]", r, gt=0) for k, r in enumerate(_array(src, f"{key}.radii", data["radii"])))
+    if not radii or len(set(radii)) != len(radii):
+        raise SceneError(src, f"{key}.radii", data["radii"], "must be a list of distinct numbers > 0, at least one")
+    if "fractions" not in data:
+        raise SceneError(src, f"{key}.fractions", _MISSING, f"missing; required: {t.schema['fractions'].allowed_text()}")
+    raw = _array(src, f"{key}.fractions", data["fractions"])
+    if len(raw) != len(radii):
+        raise SceneError(src, f"{key}.fractions", raw, f"must hold {len(radii)} numbers (one per radius)")
+    fractions = tuple(_number(src, f"{key}.fractions[{k}]", f, ge=0) for k, f in enumerate(raw))
+    if abs(sum(fractions) - 1.0) > 1e-6:
+        raise SceneError(src, f"{key}.fractions", raw, f"must sum to 1 (within 1e-6); they sum to {sum(fractions):.9g}")
+    return SizeDistribution("discrete", radii=radii, fractions=fractions, fraction_of=t.read("fraction_of"))
 
 
 def _list_block(src, key, t: _Table) -> ParticleBlock:
@@ -983,17 +1092,19 @@ def _output(src, data) -> OutputSpec:
     return OutputSpec(dir=directory, checkpoint_every=t.read("checkpoint_every"), overwrite=t.read("overwrite"))
 
 
-def _kinded(src, key, data, section, kinds) -> tuple[_Table, str]:
-    """The table of an [[insertions]] / [[outlets]] entry and its kind; keys of other kinds are refused."""
+def _kinded(src, key, data, section, kinds, by="kind") -> tuple[_Table, str]:
+    """The table of an [[insertions]] / [[outlets]] entry (or a size table) and its kind (the
+    value of key `by`); keys of other kinds are refused."""
     if not isinstance(data, Mapping):
-        raise SceneError(src, key, data, f"must be a table ([[{section}]] with a kind and its keys)")
-    if "kind" not in data:
-        raise SceneError(src, f"{key}.kind", _MISSING, f"missing; required: one of {', '.join(map(repr, kinds))}")
-    kind = _choice(src, f"{key}.kind", data["kind"], kinds)
+        what = f"[{section}]" if "." in section else f"[[{section}]]"
+        raise SceneError(src, key, data, f"must be a table ({what} with a {by} and its keys)")
+    if by not in data:
+        raise SceneError(src, f"{key}.{by}", _MISSING, f"missing; required: one of {', '.join(map(repr, kinds))}")
+    kind = _choice(src, f"{key}.{by}", data[by], kinds)
     known = _keys_of(section, kind)
     for name in data:
         if name in _keys_of(section) and name not in known:
-            raise SceneError(src, f"{key}.{name}", data[name], f"not used by kind {kind!r}; its keys are {', '.join(known)}")
+            raise SceneError(src, f"{key}.{name}", data[name], f"not used by {by} {kind!r}; its keys are {', '.join(known)}")
     return _Table(src, key, data, section, kind), kind
 
 
@@ -1093,106 +1204,6 @@ def _check_lifecycle(scene: Scene, tol: float):
                              _rounded(rlo if reg.kind == "box" else reg.center),
                              f"the region {_show(_rounded(rlo))}..{_show(_rounded(rhi))} lies outside the domain "
                              f"{_show(dom.lower)}..{_show(dom.upper)}: it could never remove a sphere")
-
-
-# --------------------------------------------------------------------------- particle placement
-
-
-class _SphereGrid:
-    """Spheres hashed into cubic cells at least one largest diameter wide, so an overlap test
-    only visits the 27 cells around a centre."""
-
-    def __init__(self, cell: float):
-        self.cell = cell
-        self.cells = defaultdict(list)
-
-    def _cell(self, p):
-        return tuple(math.floor(c / self.cell) for c in p)
-
-    def find_overlap(self, p, r) -> int | None:
-        """Index of a stored sphere that overlaps (touching is fine), or None."""
-        cx, cy, cz = self._cell(p)
-        for dx in (-1, 0, 1):
-            for dy in (-1, 0, 1):
-                for dz in (-1, 0, 1):
-                    for i, q, rq in self.cells.get((cx + dx, cy + dy, cz + dz), ()):
-                        d2 = (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2
-                        if d2 < ((r + rq) * (1.0 - _TOL)) ** 2:
-                            return i
-        return None
-
-    def add(self, i, p, r):
-        self.cells[self._cell(p)].append((i, tuple(p), r))
-
-
-def _build_block(src, key, block: ParticleBlock):
-    """(positions, velocities, radii) of one block, checking it can be placed as asked."""
-    if block.kind == "list":
-        pos = np.array(block.positions, dtype=np.float64)
-        rad = np.broadcast_to(np.asarray(block.radius, dtype=np.float64), (len(pos),)).copy()
-        grid = _SphereGrid(2.0 * rad.max())
-        for j, (p, r) in enumerate(zip(block.positions, rad.tolist())):
-            other = grid.find_overlap(p, r)
-            if other is not None:
-                raise SceneError(src, f"{key}.positions[{j}]", list(p),
-                                 f"overlaps {key}.positions[{other}] {_show(list(block.positions[other]))}: centres "
-                                 "must be at least the sum of the radii apart")
-            grid.add(j, p, r)
-        vel = np.array(block.velocities, dtype=np.float64) if block.velocities else np.zeros_like(pos)
-        return pos, vel, rad
-    pos = _lattice(src, key, block) if block.kind == "lattice" else _random(src, key, block)
-    return pos, np.tile(np.array(block.velocity), (len(pos), 1)), np.full(len(pos), block.radius)
-
-
-def _lattice(src, key, block: ParticleBlock) -> np.ndarray:
-    """Centres from lower + radius*(1 + jitter), pitch centre_spacing, x fastest."""
-    r, s, j = block.radius, block.centre_spacing, block.jitter
-    lo, extent = np.array(block.lower), np.subtract(block.upper, block.lower)
-    reach = 2.0 * r * (1.0 + j)  # what one particle, jittered both ways, occupies on an axis
-    fits = [math.floor((e - reach) / s + _TOL) + 1 if e >= reach * (1.0 - _TOL) else 0 for e in extent]
-    if isinstance(block.count, tuple):
-        for a, n in enumerate(block.count):
-            need = (n - 1) * s + reach
-            if need > extent[a] * (1.0 + _TOL):
-                raise SceneError(src, f"{key}.count", list(block.count),
-                                 f"{n} particles along {'xyz'[a]} need (n-1)*spacing + 2*radius*(1+jitter) = {need:g} "
-                                 f"> the box extent {extent[a]:g}; at most {fits[a]} fit")
-        dims, n_total = block.count, math.prod(block.count)
-    else:
-        n_total = block.count
-        if n_total > math.prod(fits):
-            raise SceneError(src, f"{key}.count", n_total,
-                             f"only {math.prod(fits)} lattice sites ({fits[0]} x {fits[1]} x {fits[2]}) fit in the box")
-        side = 1  # the smallest cube, clipped by the box, that holds count sites
-        while math.prod(min(side, f) for f in fits) < n_total:
-            side += 1
-        dims = tuple(min(side, f) for f in fits)
-    i = np.arange(n_total)
-    ijk = np.stack([i % dims[0], (i // dims[0]) % dims[1], i // (dims[0] * dims[1])], axis=1)
-    pos = lo + r * (1.0 + j) + ijk * s
-    if j > 0.0:
-        pos += np.random.default_rng(block.seed).uniform(-j * r, j * r, size=pos.shape)
-    return pos
-
-
-def _random(src, key, block: ParticleBlock) -> np.ndarray:
-    """Rejection sampling of non-overlapping centres in the box, a bounded number of tries."""
-    r, n = block.radius, block.count
-    lo, hi = np.array(block.lower) + r, np.array(block.upper) - r
-    if np.any(hi < lo):
-        raise SceneError(src, f"{key}.radius", r, f"must be <= half the smallest box extent "
-                         f"{float(np.min(np.subtract(block.upper, block.lower))) / 2:g}")
-    rng = np.random.default_rng(block.seed)
-    grid, placed = _SphereGrid(2.0 * r), []
-    for _ in range(_ATTEMPTS_PER_PARTICLE):
-        for p in rng.uniform(lo, hi, size=(n, 3)).tolist():
-            if grid.find_overlap(p, r) is None:
-                grid.add(len(placed), p, r)
-                placed.append(p)
-                if len(placed) == n:
-                    return np.array(placed)
-    raise SceneError(src, f"{key}.count", n, f"too dense: placed {len(placed)} of {n} spheres of radius {r:g} "
-                     f"after {_ATTEMPTS_PER_PARTICLE * n} tries; lower count or enlarge the box")
 
 
 # --------------------------------------------------------------------------- TOML text

@@ -368,7 +368,7 @@ def test_impossible_lattice_counts():
 def test_random_too_dense():
     b = {"kind": "random", "radius": 0.05, "lower": [0, 0, 0], "upper": [0.2, 0.2, 0.2], "count": 100}
     e = error(scene_dict(particles=[b]))
-    assert_message(e, "particles[0].count = 100", "too dense: placed ", " of 100")
+    assert_message(e, "particles[0].count = 100", "too dense: 100 spheres fill 6.54 of the box volume")
 
 
 def test_dt_above_stability_limit():
@@ -522,7 +522,7 @@ from dem_warp import scene as scene_mod  # noqa: E402
 
 SPECS = {"simulation": scene_mod.SimulationSpec, "domain": scene_mod.DomainSpec, "domain.planes": Plane,
          "material": scene_mod.Material, "particles": scene_mod.ParticleBlock, "devices": scene_mod.DeviceSpec,
-         "output": scene_mod.OutputSpec}
+         "output": scene_mod.OutputSpec, "particles.size": scene_mod.SizeDistribution}
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
 
@@ -556,6 +556,13 @@ EXAMPLE_BLOCKS = {
     "random": {"kind": "random", "radius": 0.003, "lower": [0, 0, 0], "upper": [0.08, 0.03, 0.17], "count": 50},
     "list": {"kind": "list", "radius": 0.005, "positions": [[-0.01, 0, 0], [0.01, 0, 0]]},
 }
+EXAMPLE_SIZES = {
+    "uniform": {"distribution": "uniform", "r_min": 0.002, "r_max": 0.003},
+    "normal": {"distribution": "normal", "r_min": 0.002, "r_max": 0.004, "mean": 0.003, "std": 0.0005},
+    "lognormal": {"distribution": "lognormal", "r_min": 0.002, "r_max": 0.004, "mean": 0.003, "std": 0.0005},
+    "discrete": {"distribution": "discrete", "radii": [0.002, 0.003], "fractions": [0.5, 0.5], "fraction_of": "mass"},
+}
+REPLACES = {"size": "radius", "packing_fraction": "count"}  # a key given instead of another
 
 
 def example_scene(section, k):
@@ -568,7 +575,12 @@ def example_scene(section, k):
     if section == "domain.planes":
         d["domain"]["planes"] = [{"point": [0, 0, 0], "normal": [0, 0, 1], k.name: value}]
     elif section == "particles":
+        d["particles"][0].pop(REPLACES.get(k.name), None)
         d["particles"][0][k.name] = value
+    elif section == "particles.size":
+        base = EXAMPLE_SIZES[value if k.name == "distribution" else k.kinds[0]]
+        d["particles"] = [{**EXAMPLE_BLOCKS["random"], "size": {**base, k.name: value}}]
+        del d["particles"][0]["radius"]
     else:
         d.setdefault(section, {})[k.name] = value
     return d
@@ -586,7 +598,8 @@ def test_each_documented_example_is_accepted_and_each_bound_enforced(section, na
         outside = {"gt": limit, "ge": limit - (step or 1e-9 * max(1.0, abs(limit))), "lt": limit, "le": limit + (step or 1e-3)}
         bad = type(limit)(outside[bound]) if k.type == "integer" else float(outside[bound])
         target = d["domain"]["planes"][0] if section == "domain.planes" else (
-            d["particles"][0] if section == "particles" else d[section])
+            d["particles"][0] if section == "particles" else d["particles"][0]["size"] if section == "particles.size"
+            else d[section])
         target[k.name] = bad
         with pytest.raises(SceneError) as info:
             Scene.from_dict(d)
