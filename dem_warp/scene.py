@@ -295,7 +295,8 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
             None, "s", {"gt": 0}, default_text="dt_fraction x the critical time step"),
         Key("dt_fraction", "number", "Time step as a fraction of the critical time step of the stiffest contact "
             "(hooke: the symplectic-Euler limit of two of the smallest spheres; hertz: the Rayleigh step of the "
-            "smallest sphere). Above 1 the validator refuses unless force_dt = true.", "dt_fraction = 0.1",
+            "smallest sphere; with tangential history, times the tangential spring's factor "
+            "materials.tangential_dt_factor). Above 1 the validator refuses unless force_dt = true.", "dt_fraction = 0.1",
             0.1, "", {"gt": 0}),
         Key("steps", "integer", "Steps to run. Give steps or duration, not both.", "steps = 20000",
             1000, "", {"ge": 0}, default_text="1000 when duration is absent"),
@@ -620,7 +621,7 @@ class Scene:
             "particles": [_plain(b) for b in self.particles],
             "devices": _plain(self.devices),
             "output": _plain(self.output),
-            **{name: [_plain(x) for x in getattr(self, name)] for name in ("insertions", "outlets")
+            **{name: [_flat(x) for x in getattr(self, name)] for name in ("insertions", "outlets")
                if getattr(self, name)},
         }
 
@@ -1180,9 +1181,9 @@ def _check_lifecycle(scene: Scene, tol: float):
         for k, plane in enumerate(dom.planes):
             h = (corners - np.array(plane.point)) @ np.array(plane.normal)
             q = corners - np.outer(h, plane.normal)
-            on = np.ones(8, bool)
-            if plane.lower is not None:
-                on &= np.all((q >= np.array(plane.lower) - tol) & (q <= np.array(plane.upper) + tol), axis=1)
+            plo = np.array(plane.lower if plane.lower is not None else [-math.inf] * 3)
+            phi = np.array(plane.upper if plane.upper is not None else [math.inf] * 3)
+            on = np.all((q >= plo - tol) & (q <= phi + tol), axis=1)
             if np.all(on & (h < r)):
                 raise SceneError(src, where, _rounded(rlo if reg.kind == "box" else reg.center),
                                  f"the region lies behind or within one radius ({r:g}) of the wall domain.planes[{k}]: "
@@ -1226,6 +1227,12 @@ def _plain(spec) -> dict:
         return [plain(x) for x in v] if isinstance(v, tuple) else v
 
     return plain(spec)
+
+
+def _flat(spec) -> dict:
+    """An insertion or outlet as its table in the scene file: the region's keys inline."""
+    d = _plain(spec)
+    return {**d.pop("region"), **d}
 
 
 def _toml_value(v, multiline=False) -> str:
