@@ -21,6 +21,8 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
     # 1 and 2 devices timed, the 2-device bed counted against the same lattice (no particle lost)
     ("dense_bed", lambda d: {r["procs"] for r in d["rows"] if r["code"] == "dem_warp"} == {1, 2}
      and all(r["n_final"] == d["n"] for r in d["rows"]) and d["summary"]["ratio_window_vs_quoted_np1"] > 0),
+    # the phases of 1 and 2 devices account for every owned particle
+    ("cpu_work", lambda d: {r["K"] for r in d["rows"]} == {1, 2} and all(sum(r["owned"]) == d["n"] for r in d["rows"])),
     ("exchange", lambda d: {r["selection"] for r in d["rows"]} == {"grid", "prefix"}),
     # every particle owned exactly once, and slabs beyond the first hold ghosts
     ("scaling", lambda d: all(sum(r["owned"]) == r["N"] and (r["K"] == 1) == (r["ghosts"] == 0) for r in d["rows"])),
