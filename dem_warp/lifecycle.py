@@ -1,12 +1,14 @@
 """Insertion during a run: where new spheres go, how many, and which ids they get.
 
 Each [[insertions]] region has insertion events every `interval` seconds from `start`; an event
-happens at the end of the first step at or after its time. Event k owes the spheres of the
-rate up to the end of its interval, rate (t_k - start + interval) (mass_rate divided by one
-sphere's mass), capped by `total` and by `end`; what a full region could not take is owed at
-the next event. Candidates are drawn uniformly in the region shrunk by the radius (so a sphere
-lies inside it) and accepted when they overlap no present sphere, no sphere accepted before
-them and no wall plane; each event draws at most ROUNDS rounds of candidates.
+happens at the end of the first step at or after its time. Event k owes what the rate gives up
+to the end of its interval, rate (t_k - start + interval) spheres (or mass_rate times that in
+kg), capped by `total` (spheres) and by `end`, minus what was inserted before: so what a full
+region could not take is owed at the next event, and a sphere that passed the mass owed is
+taken off the next. Candidates get a radius (fixed, or generate.sample_radii of the size
+distribution) and a centre uniform in the region shrunk by it (the sphere inside the region),
+and are accepted when they overlap no present sphere, no sphere accepted before them and no
+wall plane; each event draws at most ROUNDS rounds of candidates.
 
 Everything is a function of the gathered global state and of one seeded generator per region
 (NumPy PCG64, its state in the checkpoint), in one global order: regions in scene order, new
@@ -21,6 +23,8 @@ import math
 
 import numpy as np
 
+from . import generate
+
 ROUNDS = 20  # candidate rounds per event before the shortfall is carried over
 TOUCH = 1e-6  # relative clearance kept between new and present spheres (float32 rounding of radii)
 
@@ -30,7 +34,7 @@ def sphere_mass(r, density: float):
 
 
 def region_box(region) -> tuple[np.ndarray, np.ndarray]:
-    """Bounding box (lower, upper) of a box or cylinder region (scene.Region)."""
+    """Bounding box (lower, upper) of a box or cylinder region (an InsertionSpec or OutletSpec)."""
     if region.kind == "box":
         return np.array(region.lower, np.float64), np.array(region.upper, np.float64)
     a = "xyz".index(region.axis)
@@ -39,11 +43,12 @@ def region_box(region) -> tuple[np.ndarray, np.ndarray]:
     return np.array(region.center) - half, np.array(region.center) + half
 
 
-def sample_in_region(region, r: float, n: int, rng) -> np.ndarray:
-    """n centres uniform in the region shrunk by r (the sphere inside the region)."""
+def sample_in_region(region, r: np.ndarray, rng) -> np.ndarray:
+    """A centre per radius in r, uniform in the region shrunk by that radius (the sphere inside it)."""
+    n = len(r)
     if region.kind == "box":
         lo, hi = region_box(region)
-        return rng.uniform(lo + r, hi - r, size=(n, 3))
+        return lo + r[:, None] + rng.uniform(size=(n, 3)) * (hi - lo - 2.0 * r[:, None])
     a = "xyz".index(region.axis)
     u, w, s = rng.uniform(size=(3, n))
     rho = (region.cylinder_radius - r) * np.sqrt(u)
@@ -56,8 +61,8 @@ def sample_in_region(region, r: float, n: int, rng) -> np.ndarray:
     return out
 
 
-def clear_of_walls(x: np.ndarray, r: float, walls) -> np.ndarray:
-    """Which centres keep a sphere of radius r in front of every wall plane (model.Wall,
+def clear_of_walls(x: np.ndarray, r: np.ndarray, walls) -> np.ndarray:
+    """Which centres keep their sphere (radii r) in front of every wall plane (model.Wall,
     absolute): a centre less than r in front of a plane, or behind it, is refused where its
     projection lies within r of the plane's bounded part."""
     ok = np.ones(len(x), bool)
@@ -71,8 +76,9 @@ def clear_of_walls(x: np.ndarray, r: float, walls) -> np.ndarray:
 
 
 class Inserter:
-    """The insertion state of a run: per region the count inserted, the next event and the
-    generator; the next id. `state()` / `Inserter(..., state=)` round-trip it through a checkpoint."""
+    """The insertion state of a run: per region the count and mass inserted, the next event and
+    the generator; the next id. `state()` / `Inserter(..., state=)` round-trip it through a
+    checkpoint."""
 
     def __init__(self, specs, density: float, walls, dt: float, next_id: int, state: dict | None = None):
         self.specs = tuple(specs)
@@ -81,12 +87,14 @@ class Inserter:
         self.dt = float(dt)
         self.next_id = int(next_id)
         self.inserted = [0] * len(self.specs)
+        self.inserted_mass = [0.0] * len(self.specs)
         self.next_event = [0] * len(self.specs)
         self.rngs = [np.random.Generator(np.random.PCG64(np.random.SeedSequence([s.seed, j])))
                      for j, s in enumerate(self.specs)]
         if state is not None:
             self.next_id = int(state["next_id"])
             self.inserted = [int(v) for v in state["inserted"]]
+            self.inserted_mass = [float(v) for v in state["inserted_mass"]]
             self.next_event = [int(v) for v in state["next_event"]]
             for rng, saved in zip(self.rngs, state["rng"]):
                 rng.bit_generator.state = saved
@@ -95,25 +103,31 @@ class Inserter:
         return bool(self.specs)
 
     def state(self) -> dict:
-        return {"next_id": self.next_id, "inserted": list(self.inserted), "next_event": list(self.next_event),
-                "rng": [rng.bit_generator.state for rng in self.rngs]}
+        return {"next_id": self.next_id, "inserted": list(self.inserted), "inserted_mass": list(self.inserted_mass),
+                "next_event": list(self.next_event), "rng": [rng.bit_generator.state for rng in self.rngs]}
 
-    def mass_of(self, j: int) -> float:
-        """Mass [kg] of one sphere of region j."""
-        return float(sphere_mass(self.specs[j].radius, self.density))
-
-    def cap(self, j: int) -> float:
-        """The most spheres region j will ever insert (inf without total and end)."""
+    def _size(self, j: int):
         s = self.specs[j]
-        caps = [math.inf if s.total is None else s.total]
+        return s.size if s.size is not None else s.radius
+
+    def owed(self, j: int, elapsed: float) -> tuple[float, float]:
+        """(count, mass) region j owes `elapsed` seconds after its start: the rate's, within total
+        (the count only) and end; what is not given is inf."""
+        s = self.specs[j]
         if s.end is not None:
-            caps.append(self._owed(j, s.end - s.start))
-        return min(caps)
+            elapsed = min(elapsed, s.end - s.start)
+        count = math.inf if s.total is None else float(s.total)
+        if s.rate is not None:
+            return min(count, math.floor(s.rate * elapsed * (1.0 + 1e-12))), math.inf
+        return count, s.mass_rate * elapsed
 
-    def _owed(self, j: int, elapsed: float) -> int:
-        s = self.specs[j]
-        rate = s.rate if s.rate is not None else s.mass_rate / self.mass_of(j)
-        return int(math.floor(rate * elapsed * (1.0 + 1e-12)))
+    def count_bound(self, j: int, elapsed: float) -> int:
+        """At most how many spheres region j inserts in `elapsed` seconds (a mass rate counts
+        spheres of its smallest radius)."""
+        count, mass = self.owed(j, elapsed)
+        if math.isfinite(mass):
+            count = min(count, math.ceil(mass / float(sphere_mass(self.specs[j].radius_range[0], self.density))) + 1)
+        return int(count)
 
     def _due(self, j: int, time: float) -> bool:
         s = self.specs[j]
@@ -131,15 +145,15 @@ class Inserter:
     def box(self) -> tuple[np.ndarray, np.ndarray]:
         """A box around every region, widened by twice the largest radius: the present spheres
         that can touch a new one lie in it."""
-        boxes = [region_box(s.region) for s in self.specs]
-        reach = 2.0 * max(s.radius for s in self.specs)
+        boxes = [region_box(s) for s in self.specs]
+        reach = 2.0 * max(s.radius_range[1] for s in self.specs)
         return np.min([b[0] for b in boxes], axis=0) - reach, np.max([b[1] for b in boxes], axis=0) + reach
 
     def insert(self, time: float, present_x: np.ndarray, present_r: np.ndarray) -> dict:
         """New spheres of every region due at `time`: {position (absolute), velocity, radius, id}.
 
         present_x / present_r: the spheres that exist now near the regions (absolute, any order)."""
-        xs, vs, rs, ids = [], [], [], []
+        xs, vs, rs = [], [], []
         near_x = np.asarray(present_x, np.float64).reshape(-1, 3)
         near_r = np.asarray(present_r, np.float64)
         for j, s in enumerate(self.specs):
@@ -148,27 +162,27 @@ class Inserter:
             t_k = s.start + self.next_event[j] * s.interval
             while s.start + self.next_event[j] * s.interval <= time + 1e-9 * self.dt:
                 self.next_event[j] += 1  # events that fell within this step are one
-            elapsed = min(t_k - s.start + s.interval, (s.end - s.start) if s.end is not None else math.inf)
-            owed = min(self._owed(j, elapsed), self.cap(j)) - self.inserted[j]
-            if owed <= 0:
+            count, mass = self.owed(j, t_k - s.start + s.interval)
+            count, mass = count - self.inserted[j], mass - self.inserted_mass[j]
+            if count <= 0 or mass <= 0:
                 continue
-            placed = self._place(j, int(owed), near_x, near_r)
-            k = len(placed)
-            if not k:
+            x, r = self._place(j, count, mass, near_x, near_r)
+            if not len(r):
                 continue
-            xs.append(placed)
-            rs.append(np.full(k, s.radius))
-            vs.append(self._velocities(j, k))
-            ids.append(np.arange(self.next_id, self.next_id + k))
-            self.next_id += k
-            self.inserted[j] += k
-            near_x = np.concatenate([near_x, placed])
-            near_r = np.concatenate([near_r, rs[-1]])
-        if not xs:
+            xs.append(x)
+            rs.append(r)
+            vs.append(self._velocities(j, len(r)))
+            self.inserted[j] += len(r)
+            self.inserted_mass[j] += float(np.sum(sphere_mass(r.astype(np.float32), self.density)))
+            near_x, near_r = np.concatenate([near_x, x]), np.concatenate([near_r, r])
+        k = sum(len(r) for r in rs)
+        ids = np.arange(self.next_id, self.next_id + k, dtype=np.int32)
+        self.next_id += k
+        if not k:
             return {"position": np.zeros((0, 3)), "velocity": np.zeros((0, 3), np.float32),
-                    "radius": np.zeros(0, np.float32), "id": np.zeros(0, np.int32)}
+                    "radius": np.zeros(0, np.float32), "id": ids}
         return {"position": np.concatenate(xs), "velocity": np.concatenate(vs).astype(np.float32),
-                "radius": np.concatenate(rs).astype(np.float32), "id": np.concatenate(ids).astype(np.int32)}
+                "radius": np.concatenate(rs).astype(np.float32), "id": ids}
 
     def _velocities(self, j: int, k: int) -> np.ndarray:
         s = self.specs[j]
@@ -176,25 +190,32 @@ class Inserter:
             return np.tile(np.asarray(s.velocity, np.float64), (k, 1))
         return self.rngs[j].uniform(s.velocity, s.velocity_max, size=(k, 3))
 
-    def _place(self, j: int, n: int, near_x: np.ndarray, near_r: np.ndarray) -> np.ndarray:
-        """Up to n non-overlapping centres in region j, candidates in rounds of max(2n, 16)."""
+    def _place(self, j: int, count: float, mass: float, near_x: np.ndarray, near_r: np.ndarray):
+        """Non-overlapping spheres (centres, radii) in region j until `count` spheres or `mass`
+        (whichever comes first; the last sphere may pass the mass, which the next event owes
+        less), candidates in rounds of max(2 * the spheres owed, 16)."""
         s = self.specs[j]
-        r = float(s.radius)
-        lo, hi = region_box(s.region)
-        reach = r + (float(near_r.max()) if len(near_r) else r)
+        r_big = s.radius_range[1]
+        lo, hi = region_box(s)
+        reach = r_big + (float(near_r.max()) if len(near_r) else r_big)
         inside = np.all((near_x > lo - reach) & (near_x < hi + reach), axis=1)
         ox, orad = near_x[inside], near_r[inside]
-        accepted = np.zeros((0, 3))
+        want = count if math.isfinite(count) else mass / float(sphere_mass(s.radius_range[0], self.density)) + 1
+        batch = int(min(max(2 * want, 16), 100000))
+        px, pr, placed_mass = [], [], 0.0
         for _ in range(ROUNDS):
-            cand = sample_in_region(s.region, r, max(2 * n, 16), self.rngs[j])
+            r = generate.sample_radii(self._size(j), batch, self.rngs[j])
+            cand = sample_in_region(s, r, self.rngs[j])
             ok = clear_of_walls(cand, r, self.walls)
-            for chunk in range(0, len(ox), 4096):  # candidates x present spheres, in chunks
-                d = np.linalg.norm(cand[:, None, :] - ox[None, chunk:chunk + 4096], axis=2)
-                ok &= np.all(d >= (r + orad[None, chunk:chunk + 4096]) * (1.0 + TOUCH), axis=1)
-            for p in cand[ok]:
-                if len(accepted) and np.min(np.linalg.norm(accepted - p, axis=1)) < 2.0 * r * (1.0 + TOUCH):
+            for c0 in range(0, len(ox), 4096):  # candidates x present spheres, in chunks
+                d = np.linalg.norm(cand[:, None, :] - ox[None, c0:c0 + 4096], axis=2)
+                ok &= np.all(d >= (r[:, None] + orad[None, c0:c0 + 4096]) * (1.0 + TOUCH), axis=1)
+            for p, rp in zip(cand[ok], r[ok]):
+                if px and np.any(np.linalg.norm(np.asarray(px) - p, axis=1) < (np.asarray(pr) + rp) * (1.0 + TOUCH)):
                     continue
-                accepted = np.concatenate([accepted, p[None]])
-                if len(accepted) == n:
-                    return accepted
-        return accepted
+                px.append(p)
+                pr.append(rp)
+                placed_mass += float(sphere_mass(np.float32(rp), self.density))
+                if len(px) >= count or placed_mass >= mass:
+                    return np.asarray(px), np.asarray(pr)
+        return np.asarray(px).reshape(-1, 3), np.asarray(pr)

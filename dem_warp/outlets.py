@@ -73,12 +73,11 @@ class OutletArrays:
 
     def __init__(self, outlets, model):
         self.names = tuple(o.name for o in outlets)
-        self.faces = tuple(o.region.face for o in outlets if o.region.kind == "face")
+        self.faces = tuple(o.face for o in outlets if o.kind == "face")
         lower, upper = (np.asarray(c, np.float64) for c in model.box)
         origin = np.asarray(model.origin, np.float64)
         rows = []
-        for o in outlets:
-            reg = o.region
+        for reg in outlets:
             if reg.kind == "face":
                 a, upper_face = "xyz".index(reg.face[0]), reg.face[1] == "+"
                 lo, hi = np.full(3, -UNBOUNDED), np.full(3, UNBOUNDED)

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from dem_warp import generate
+from dem_warp.lifecycle import region_box
 from dem_warp.materials import NORMAL_LAWS, critical_time_step
 
 __all__ = [
@@ -192,26 +193,20 @@ class OutputSpec:
 
 
 @dataclass(frozen=True)
-class Region:
-    """An axis-aligned box (lower, upper) or cylinder (center, axis, cylinder_radius, height:
-    centred on center along axis), or for an outlet a domain face (everything past it)."""
+class InsertionSpec:
+    """One [[insertions]] region: particles added during the run (dem_warp.lifecycle). The region
+    is an axis-aligned box (lower, upper) or cylinder (center, axis, cylinder_radius, height:
+    centred on center along axis); keys its kind does not use are None."""
 
-    kind: str  # "box" | "cylinder" | "face"
+    kind: str  # "box" | "cylinder"
+    radius: float | None  # None when size is given
+    size: SizeDistribution | None = None
     lower: tuple[float, float, float] | None = None
     upper: tuple[float, float, float] | None = None
     center: tuple[float, float, float] | None = None
     axis: str | None = None
     cylinder_radius: float | None = None
     height: float | None = None
-    face: str | None = None
-
-
-@dataclass(frozen=True)
-class InsertionSpec:
-    """One [[insertions]] region: particles added during the run (dem_warp.lifecycle)."""
-
-    region: Region
-    radius: float
     rate: float | None = None  # particles per second; exactly one of rate / mass_rate
     mass_rate: float | None = None  # kg per second
     total: int | None = None  # None: no cap on the count
@@ -222,13 +217,26 @@ class InsertionSpec:
     velocity_max: tuple[float, float, float] | None = None  # per component uniform in [velocity, velocity_max]
     seed: int = 0
 
+    @property
+    def radius_range(self) -> tuple[float, float]:
+        """(smallest, largest) radius it inserts."""
+        return generate.radius_bounds(self.size if self.size is not None else self.radius)
+
 
 @dataclass(frozen=True)
 class OutletSpec:
-    """One [[outlets]] entry: particles whose centre enters the region (or passes the face) are removed."""
+    """One [[outlets]] entry: particles whose centre passes the domain face (kind "face") or
+    enters the box / cylinder region (keys as InsertionSpec's) are removed."""
 
+    kind: str  # "face" | "box" | "cylinder"
     name: str
-    region: Region
+    face: str | None = None
+    lower: tuple[float, float, float] | None = None
+    upper: tuple[float, float, float] | None = None
+    center: tuple[float, float, float] | None = None
+    axis: str | None = None
+    cylinder_radius: float | None = None
+    height: float | None = None
 
 
 _SECTIONS = ("simulation", "domain", "material", "particles", "devices", "output", "insertions", "outlets")
@@ -453,6 +461,11 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
             'kind = "box"', choices=INSERTION_KINDS, kinds=INSERTION_KINDS),
         *_region_keys(INSERTION_KINDS),
         Key("radius", "number", "Radius of the inserted spheres.", "radius = 0.003", unit="m", bounds={"gt": 0},
+            default_text="required unless size is given", kinds=INSERTION_KINDS),
+        Key("size", "other", "Radii drawn from a distribution instead of one radius: a table of the keys in "
+            "[particles.size] (inline, or an [insertions.size] table after the entry).",
+            'size = {distribution = "discrete", radii = [0.002, 0.003], fractions = [0.5, 0.5], fraction_of = "mass"}',
+            None, allowed="a table (distribution and its keys)", default_text="absent: every sphere has radius",
             kinds=INSERTION_KINDS),
         Key("rate", "number", "Spheres inserted per second (give rate or mass_rate).", "rate = 2000.0", None,
             "1/s", {"gt": 0}, kinds=INSERTION_KINDS),
@@ -471,7 +484,7 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
             "uniform range per component).", "velocity = [0.0, 0.0, -1.0]", (0.0, 0.0, 0.0), "m/s",
             kinds=INSERTION_KINDS),
         Key("velocity_max", "vector", "Upper end of the velocity range, >= velocity per component.",
-            "velocity_max = [0.1, 0.1, -0.5]", None, "m/s", default_text="velocity exactly", kinds=INSERTION_KINDS),
+            "velocity_max = [0.1, 0.1, 0.0]", None, "m/s", default_text="velocity exactly", kinds=INSERTION_KINDS),
         Key("seed", "integer", "Seed of the placement and velocity draws.", "seed = 3", 0, "", {"ge": 0},
             kinds=INSERTION_KINDS),
     ),
@@ -575,7 +588,7 @@ class Scene:
                 raise SceneError(source, name, _MISSING, f"missing; the [{name}] section is required"
                                  + (" (or [[insertions]] that add spheres)" if name == "particles" else ""))
         blocks = root.data.get("particles", ())
-        if isinstance(blocks, (str, Mapping)) or not isinstance(blocks, Sequence) or not (blocks or "particles" not in root.data):
+        if isinstance(blocks, (str, Mapping)) or not isinstance(blocks, Sequence) or not (blocks or root.data.get("insertions")):
             raise SceneError(source, "particles", blocks, "must be a non-empty array of tables ([[particles]])")
         lifecycle = {name: _array(source, name, root.data.get(name, ())) for name in ("insertions", "outlets")}
         return cls(
@@ -621,7 +634,7 @@ class Scene:
             "particles": [_plain(b) for b in self.particles],
             "devices": _plain(self.devices),
             "output": _plain(self.output),
-            **{name: [_flat(x) for x in getattr(self, name)] for name in ("insertions", "outlets")
+            **{name: [_plain(x) for x in getattr(self, name)] for name in ("insertions", "outlets")
                if getattr(self, name)},
         }
 
@@ -649,12 +662,12 @@ class Scene:
     @property
     def radius_min(self) -> float:
         """The smallest radius, of the initial spheres and the inserted ones (it sets dt)."""
-        return float(min([self._arrays["radius"].min(initial=math.inf), *(s.radius for s in self.insertions)]))
+        return float(min([self._arrays["radius"].min(initial=math.inf), *(s.radius_range[0] for s in self.insertions)]))
 
     @property
     def radius_max(self) -> float:
         """The largest radius, initial or inserted (it sets the voxel)."""
-        return float(max([self._arrays["radius"].max(initial=0.0), *(s.radius for s in self.insertions)]))
+        return float(max([self._arrays["radius"].max(initial=0.0), *(s.radius_range[1] for s in self.insertions)]))
 
     @property
     def voxel_size(self) -> float:
@@ -1109,16 +1122,17 @@ def _kinded(src, key, data, section, kinds, by="kind") -> tuple[_Table, str]:
     return _Table(src, key, data, section, kind), kind
 
 
-def _region(src, key, t: _Table, kind: str) -> Region:
+def _region(src, key, t: _Table, kind: str) -> dict:
+    """The region keys of an insertion or outlet of this kind."""
     if kind == "face":
-        return Region(kind="face", face=t.read("face"))
+        return {"kind": kind, "face": t.read("face")}
     if kind == "box":
         lower, upper = t.read("lower"), t.read("upper")
         if any(u <= l for l, u in zip(lower, upper)):
             raise SceneError(src, f"{key}.upper", t.data["upper"], f"must be > {key}.lower = {_show(lower)} on every axis")
-        return Region(kind="box", lower=lower, upper=upper)
-    return Region(kind="cylinder", center=t.read("center"), axis=t.read("axis"),
-                  cylinder_radius=t.read("cylinder_radius"), height=t.read("height"))
+        return {"kind": kind, "lower": lower, "upper": upper}
+    return {"kind": kind, "center": t.read("center"), "axis": t.read("axis"),
+            "cylinder_radius": t.read("cylinder_radius"), "height": t.read("height")}
 
 
 def _insertion(src, key, data) -> InsertionSpec:
@@ -1134,7 +1148,14 @@ def _insertion(src, key, data) -> InsertionSpec:
     if velocity_max is not None and any(b < a for a, b in zip(velocity, velocity_max)):
         raise SceneError(src, f"{key}.velocity_max", data["velocity_max"],
                          f"must be >= {key}.velocity = {_show(velocity)} on every component")
-    return InsertionSpec(region=_region(src, key, t, kind), radius=t.read("radius"), rate=rate, mass_rate=mass_rate,
+    size, radius = None, None
+    if "size" in data:
+        if "radius" in data:
+            raise SceneError(src, f"{key}.size", data["size"], f"give {key}.radius or {key}.size, not both")
+        size = _size(src, f"{key}.size", data["size"])
+    else:
+        radius = t.read("radius")
+    return InsertionSpec(**_region(src, key, t, kind), radius=radius, size=size, rate=rate, mass_rate=mass_rate,
                          total=t.read("total"), start=start, end=end, interval=t.read("interval"), velocity=velocity,
                          velocity_max=velocity_max, seed=t.read("seed"))
 
@@ -1144,17 +1165,7 @@ def _outlet(src, key, data, index: int) -> OutletSpec:
     name = t.read("name")
     if name is not None and not re.fullmatch(r"[A-Za-z0-9_]+", name):
         raise SceneError(src, f"{key}.name", name, "must be letters, digits and _ (it names observables)")
-    return OutletSpec(name=name or f"outlet{index}", region=_region(src, key, t, kind))
-
-
-def _region_box(region: Region) -> tuple[np.ndarray, np.ndarray]:
-    """Bounding box (lower, upper) of a box or cylinder region."""
-    if region.kind == "box":
-        return np.array(region.lower), np.array(region.upper)
-    a = "xyz".index(region.axis)
-    half = np.full(3, region.cylinder_radius)
-    half[a] = 0.5 * region.height
-    return np.array(region.center) - half, np.array(region.center) + half
+    return OutletSpec(**_region(src, key, t, kind), name=name or f"outlet{index}")
 
 
 def _check_lifecycle(scene: Scene, tol: float):
@@ -1163,9 +1174,10 @@ def _check_lifecycle(scene: Scene, tol: float):
     src, dom = scene.source, scene.domain
     lo, hi = np.array(dom.lower), np.array(dom.upper)
     for j, ins in enumerate(scene.insertions):
-        key, reg, r = f"insertions[{j}]", ins.region, ins.radius
+        key, reg = f"insertions[{j}]", ins
+        r = ins.radius_range[1]  # the largest sphere must fit
         where = f"{key}.lower" if reg.kind == "box" else f"{key}.center"
-        rlo, rhi = _region_box(reg)
+        rlo, rhi = region_box(reg)
         if np.any(rlo < lo - tol) or np.any(rhi > hi + tol):
             raise SceneError(src, where, _rounded(rlo if reg.kind == "box" else reg.center),
                              f"the region {_show(_rounded(rlo))}..{_show(_rounded(rhi))} leaves the domain "
@@ -1175,7 +1187,8 @@ def _check_lifecycle(scene: Scene, tol: float):
         if small:
             size = (f"spans {_show(_rounded(rhi - rlo))}" if reg.kind == "box"
                     else f"has cylinder_radius {reg.cylinder_radius:g} and height {reg.height:g}")
-            raise SceneError(src, f"{key}.radius", r, f"the region {size}, too small for one sphere of this radius "
+            raise SceneError(src, f"{key}.{'radius' if ins.size is None else 'size'}", r, f"the region {size}, too "
+                             "small for one sphere of this (largest) radius "
                              f"(needs >= {2 * r:g} across{'' if reg.kind == 'box' else ', cylinder_radius >= radius'})")
         corners = np.array([[(rlo + r, rhi - r)[(c >> a) & 1][a] for a in range(3)] for c in range(8)])
         for k, plane in enumerate(dom.planes):
@@ -1190,7 +1203,7 @@ def _check_lifecycle(scene: Scene, tol: float):
                                  "no sphere fits in front of it; move the region into the open part of the domain")
     names = set()
     for i, out in enumerate(scene.outlets):
-        key, reg = f"outlets[{i}]", out.region
+        key, reg = f"outlets[{i}]", out
         if out.name in names:
             raise SceneError(src, f"{key}.name", out.name, "must be unique among the outlets")
         names.add(out.name)
@@ -1199,7 +1212,7 @@ def _check_lifecycle(scene: Scene, tol: float):
                 raise SceneError(src, f"{key}.face", reg.face, "is in domain.walls; an outlet face must be open "
                                  f"(remove {reg.face!r} from domain.walls)")
             continue
-        rlo, rhi = _region_box(reg)
+        rlo, rhi = region_box(reg)
         if np.any(rhi <= lo) or np.any(rlo >= hi):
             raise SceneError(src, f"{key}.lower" if reg.kind == "box" else f"{key}.center",
                              _rounded(rlo if reg.kind == "box" else reg.center),
@@ -1227,12 +1240,6 @@ def _plain(spec) -> dict:
         return [plain(x) for x in v] if isinstance(v, tuple) else v
 
     return plain(spec)
-
-
-def _flat(spec) -> dict:
-    """An insertion or outlet as its table in the scene file: the region's keys inline."""
-    d = _plain(spec)
-    return {**d.pop("region"), **d}
 
 
 def _toml_value(v, multiline=False) -> str:

@@ -200,8 +200,7 @@ class Simulation:
         """Spheres the insertions add over the scene's run (sizes the grid's dense-table rule)."""
         ins = Inserter(scene.insertions, scene.material.density, (), scene.dt, 0)
         run = scene.n_steps * scene.dt
-        return sum(int(min(ins.cap(j), ins._owed(j, max(0.0, run - s.start + s.interval))))
-                   for j, s in enumerate(scene.insertions))
+        return sum(ins.count_bound(j, max(0.0, run - s.start + s.interval)) for j, s in enumerate(scene.insertions))
 
     def _initial_particles(self) -> dict:
         p = self.scene.build_particles()
@@ -284,7 +283,7 @@ class Simulation:
             out["removed"][name] = (int(removed[TALLY * k + T_COUNT]),
                                     self.outlets.mass(int(removed[TALLY * k + T_MASS])))
         ins = self.inserter
-        out["inserted"] = (sum(ins.inserted), float(sum(n * ins.mass_of(j) for j, n in enumerate(ins.inserted))))
+        out["inserted"] = (sum(ins.inserted), float(sum(ins.inserted_mass)))
         self._n_present = self._expected_census(self._removed_now())[0]
         out["present"] = self._n_present
         return out

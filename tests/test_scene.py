@@ -522,7 +522,8 @@ from dem_warp import scene as scene_mod  # noqa: E402
 
 SPECS = {"simulation": scene_mod.SimulationSpec, "domain": scene_mod.DomainSpec, "domain.planes": Plane,
          "material": scene_mod.Material, "particles": scene_mod.ParticleBlock, "devices": scene_mod.DeviceSpec,
-         "output": scene_mod.OutputSpec, "particles.size": scene_mod.SizeDistribution}
+         "output": scene_mod.OutputSpec, "particles.size": scene_mod.SizeDistribution,
+         "insertions": scene_mod.InsertionSpec, "outlets": scene_mod.OutletSpec}
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
 
@@ -562,7 +563,17 @@ EXAMPLE_SIZES = {
     "lognormal": {"distribution": "lognormal", "r_min": 0.002, "r_max": 0.004, "mean": 0.003, "std": 0.0005},
     "discrete": {"distribution": "discrete", "radii": [0.002, 0.003], "fractions": [0.5, 0.5], "fraction_of": "mass"},
 }
-REPLACES = {"size": "radius", "packing_fraction": "count"}  # a key given instead of another
+REPLACES = {"size": "radius", "packing_fraction": "count", "mass_rate": "rate"}  # a key given instead of another
+EXAMPLE_LIFECYCLE = {  # issue 13: an insertion / outlet of each kind inside example_scene's domain
+    "insertions": {"box": {"kind": "box", "lower": [0.0, 0.0, 0.1], "upper": [0.1, 0.05, 0.2], "radius": 0.003,
+                           "rate": 100.0},
+                   "cylinder": {"kind": "cylinder", "center": [0.2, 0.03, 0.15], "axis": "z", "cylinder_radius": 0.02,
+                                "height": 0.03, "radius": 0.003, "rate": 100.0}},
+    "outlets": {"face": {"kind": "face", "face": "z-"},
+                "box": {"kind": "box", "lower": [0.0, 0.0, 0.1], "upper": [0.1, 0.1, 0.15]},
+                "cylinder": {"kind": "cylinder", "center": [0.05, 0.05, 0.12], "axis": "z", "cylinder_radius": 0.02,
+                             "height": 0.03}},
+}
 
 
 def example_scene(section, k):
@@ -577,6 +588,10 @@ def example_scene(section, k):
     elif section == "particles":
         d["particles"][0].pop(REPLACES.get(k.name), None)
         d["particles"][0][k.name] = value
+    elif section in ("insertions", "outlets"):  # the kind the key belongs to, with its required keys
+        d[section] = [copy.deepcopy(EXAMPLE_LIFECYCLE[section][k.kinds[0] if k.name != "kind" else value])]
+        d[section][0].pop(REPLACES.get(k.name), None)
+        d[section][0][k.name] = value
     elif section == "particles.size":
         base = EXAMPLE_SIZES[value if k.name == "distribution" else k.kinds[0]]
         d["particles"] = [{**EXAMPLE_BLOCKS["random"], "size": {**base, k.name: value}}]
@@ -599,7 +614,7 @@ def test_each_documented_example_is_accepted_and_each_bound_enforced(section, na
         bad = type(limit)(outside[bound]) if k.type == "integer" else float(outside[bound])
         target = d["domain"]["planes"][0] if section == "domain.planes" else (
             d["particles"][0] if section == "particles" else d["particles"][0]["size"] if section == "particles.size"
-            else d[section])
+            else d[section][0] if section in ("insertions", "outlets") else d[section])
         target[k.name] = bad
         with pytest.raises(SceneError) as info:
             Scene.from_dict(d)
