@@ -286,7 +286,9 @@ class Device:
         self.read_back()
         b = self.host_bounds
         with self.scoped():
-            parts = [self.state.read(int(b[OWNED_START]), int(b[OWNED_END])), self.state.read(int(b[LIVE]), self.n)]
+            spans = [(int(b[OWNED_START]), int(b[OWNED_END])), (int(b[LIVE]), self.n)]  # owned, arrivals
+            # (a Warp slice may not start at the array's end: empty spans are not read)
+            parts = [self.state.read(a, e) for a, e in spans if e > a] or [self.state.read(0, 0)]
         held = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         held["cols"] = self.model.grid.columns_of(held["x"])
         keep = (held["cols"] >= self.window[0]) & (held["cols"] <= self.window[1]) & (held["id"] >= 0)
@@ -299,7 +301,8 @@ class Device:
         b = self.host_bounds
         with self.scoped():
             spans = [(int(b[OWNED_START]), int(b[OWNED_END])), (int(b[LIVE]), self.n)]
-            parts = {name: np.concatenate([getattr(self.state, name)[a:e].numpy() for a, e in spans])
+            parts = {name: np.concatenate([getattr(self.state, name)[a:e].numpy() for a, e in spans if e > a]
+                                          + [np.zeros((0, 3) if name == "x" else 0, np.int32 if name == "id" else np.float32)])
                      for name in ("x", "radius", "id")}
         cols = self.model.grid.columns_of(parts["x"])
         keep = ((cols >= self.slab[0]) & (cols < self.slab[1]) & (parts["id"] >= 0)
