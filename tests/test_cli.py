@@ -19,10 +19,13 @@ import pytest
 from dem_warp import cli, load_scene
 from dem_warp import scene as dw_scene
 from test_io import check_xdmf
+from test_lifecycle import check_lifecycle_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / "scenes"
-SHIPPED = ["two_sphere", "wall_drop", "settle", "dam_break", "hopper"]
+FIXED_COUNT = ["two_sphere", "wall_drop", "settle", "dam_break"]
+VARYING_COUNT = ["hopper", "pour"]  # insertions / outlets (issue 13): the count changes
+SHIPPED = FIXED_COUNT + VARYING_COUNT
 G = 9.81
 
 
@@ -56,7 +59,21 @@ def shipped_runs(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("name", SHIPPED)
+@pytest.mark.parametrize("name", VARYING_COUNT)
+def test_shipped_scene_with_insertion_or_outlets(shipped_runs, name):
+    """hopper and pour: frames of a varying count that balance (test_lifecycle.check_lifecycle_run),
+    and the same files as every scene."""
+    run_dir, proc = shipped_runs[name]
+    scene = load_scene(run_dir / "scene.toml")
+    assert scene.n_steps == 60 and scene.simulation.output_every == 20
+    counts = check_lifecycle_run(run_dir, scene, frames=4)
+    assert counts[-1] > counts[0]  # the insertion's first event (at step 1) has added spheres
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["frames"] == 4 and summary["stats"]["steps"] == 60
+    assert "inserted" in proc.stdout and "present" in proc.stdout
+
+
+@pytest.mark.parametrize("name", FIXED_COUNT)
 def test_shipped_scene_output(shipped_runs, name):
     run_dir, proc = shipped_runs[name]
     scene = load_scene(run_dir / "scene.toml")  # the resolved scene reads back
