@@ -135,7 +135,7 @@ def test_seeded_sweep_every_case_equals_one_device_or_stops_with_the_census():
                 try:
                     many, _ = run(sc, **case)
                 except dw.StabilityError as e:
-                    assert not guard and "the scene has" in str(e) and "missing ids" in str(e), (case, str(e))
+                    assert not guard and "are expected" in str(e) and "missing ids" in str(e), (case, str(e))
                     outcomes["stopped"] += 1
                     continue
             warned = [w for w in caught if "courant_guard off" in str(w.message)]
