@@ -107,7 +107,7 @@ def test_grid_selection_without_the_guard_stops_on_the_lost_particle():
     # plane, so the left device drops it and the right device never receives it. The census
     # (count + id checksum over the devices) catches the loss at the next monitor read.
     unguarded = fast_particle(2, False)
-    with pytest.raises(dw.StabilityError, match=r"step 2: the devices own 35 particles, the scene has 36 \(missing ids \[0\]"), \
+    with pytest.raises(dw.StabilityError, match=r"step 2: the devices own 35 particles, 36 are expected \(missing ids \[0\]"), \
             pytest.warns(RuntimeWarning, match="2.5 voxels with devices.courant_guard off"):
         unguarded.step(3)
     assert unguarded.stats["fallbacks"] == 0
