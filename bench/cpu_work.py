@@ -3,8 +3,8 @@ fall short of 2x.
 
 Thread CPU time per phase (so other processes on the machine matter less than in wall time), with
 the 2-device run done serially in the main thread (its thread pool removed: the same work, no
-threads), repeated `--repeats` times. Then the host cost of a step alone: wall time per step of a
-64-particle scene (the kernels do next to nothing), 1 device and 2 with their thread pool.
+threads), repeated `--repeats` times. Then the host cost of a step alone: process CPU time per step
+of a 64-particle scene (the kernels do next to nothing), 1 device, 2 serially, 2 with the pool.
 `bound_2dev_speedup` = 1-device CPU / (2-device CPU / 2 + its serial part): what 2 devices could
 reach on two free cores with this work.
 
@@ -51,13 +51,21 @@ def phase_work(pos, upper, k: int, steps: int) -> dict:
     return row
 
 
-def host_cost(k: int, steps: int) -> float:
-    """Wall seconds per step of a 64-particle settle scene on k devices (pool on for k > 1)."""
+def host_cost(k: int, pool: bool, steps: int) -> float:
+    """Process CPU seconds per step of a 64-particle settle scene on k devices (the kernels do next
+    to nothing, so this is the host's work), with or without the device thread pool."""
     dims = (4, 4, 4)
     sc = B.scene(B.lattice_box(dims), 64, k)
     sim = dw.Simulation(sc, devices=["cpu"] * k, initial=B.state(B.lattice(dims), True, sc.material.contact_slots))
+    if not pool and sim._pool is not None:
+        sim._pool.shutdown()
+        sim._pool = None
     sim.step(20)
-    best = min(C.timed_steps(sim, steps, "cpu") / steps for _ in range(3))
+    best = float("inf")
+    for _ in range(3):
+        c0 = time.process_time()
+        sim.step(steps)
+        best = min(best, (time.process_time() - c0) / steps)
     sim.close()
     return best
 
@@ -78,7 +86,8 @@ def main():
             row = phase_work(pos, upper, k, steps)
             res.add(row)
             rows.append(row)
-    host = {k: host_cost(k, 10 * steps) for k in (1, 2)}
+    host = {"1": host_cost(1, False, 10 * steps), "2 serial": host_cost(2, False, 10 * steps),
+            "2 pool": host_cost(2, True, 10 * steps)}
     one = min(r["cpu_s_per_step"] for r in rows if r["K"] == 1)
     two = [r for r in rows if r["K"] == 2]
     two_best = min(two, key=lambda r: r["cpu_s_per_step"])
@@ -93,7 +102,8 @@ def main():
     res.doc["table"] = C.table(rows, ["K", "CPU ms/step", *PHASES, "serial", "ghosts"],
                                f"CPU ms per step by phase, settled {len(pos)} bed, K = 2 serial")
     s = res.doc["summary"]
-    print(f"host cost per step (64 particles): 1 device {host[1] * 1e3:.3f} ms, 2 devices {host[2] * 1e3:.3f} ms; "
+    print("host CPU per step (64 particles): " + ", ".join(f"{k} device(s) {v * 1e3:.3f} ms" for k, v in host.items())
+          + f"; "
           f"2 devices do {100 * s['extra_cpu_2dev']:.0f} % more CPU work; bound on two free cores "
           f"{s['bound_2dev_speedup']:.2f}x")
     res.save()
