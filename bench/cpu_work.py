@@ -6,19 +6,29 @@ the 2-device run done serially in the main thread (its thread pool removed: the 
 threads), repeated `--repeats` times. Then the host cost of a step alone: process CPU time per step
 of a 64-particle scene (the kernels do next to nothing), 1 device, 2 serially, 2 with the pool.
 `bound_2dev_speedup` = 1-device CPU / (2-device CPU / 2 + its serial part): what 2 devices could
-reach on two free cores with this work.
+reach on two free cores with this work. Also: the contact slots' gather (state.move_slots_kernel,
+one thread per slot) against one thread per particle looping its slots, on the bed's sort order;
+and candidates per particle: dem_warp's 27 voxels against LIGGGHTS' half neighbour list on the
+same bed (its log's "Ave neighs/atom", when LIGGGHTS is installed).
 
     python bench/cpu_work.py [--steps 200] [--quick]
 """
 
 from __future__ import annotations
 
+import re
+import tempfile
 import time
+from collections import Counter
+from pathlib import Path
 
 import numpy as np
+import warp as wp
 
 import beds as B
 import common as C
+import dense_bed as D
+from dem_warp.state import move_slots_kernel
 
 dw = C.dw
 PHASES = ("build_grid", "compute_forces", "integrate", "read_back", "select", "receive")
@@ -70,6 +80,66 @@ def host_cost(k: int, pool: bool, steps: int) -> float:
     return best
 
 
+@wp.kernel(enable_backward=False)
+def gather_slots_per_particle(index: wp.array[wp.int32], width: int, hist_id: wp.array[wp.int32],
+                              hist_xi: wp.array[wp.vec3], hist_id_out: wp.array[wp.int32],
+                              hist_xi_out: wp.array[wp.vec3]):
+    """The alternative layout of the work: one thread per particle copies its `width` slots."""
+    i = wp.tid()
+    s = index[i] * width
+    d = i * width
+    for k in range(width):
+        hist_id_out[d + k] = hist_id[s + k]
+        hist_xi_out[d + k] = hist_xi[s + k]
+
+
+def slot_gather(pos, slots: int = 12, reps: int = 30) -> dict:
+    """CPU seconds (best of reps) of gathering every particle's slots in the bed's cell order."""
+    n = len(pos)
+    order = np.lexsort(np.floor(pos / (2 * B.RADIUS)).astype(np.int64).T[::-1]).astype(np.int32)
+    rng = np.random.default_rng(0)
+    index = wp.array(order, device="cpu")
+    hid = wp.array(rng.integers(-1, n, n * slots).astype(np.int32), device="cpu")
+    hxi = wp.array(rng.random((n * slots, 3)), dtype=wp.vec3, device="cpu")
+    outs = [(wp.zeros_like(hid), wp.zeros_like(hxi)) for _ in range(2)]
+    calls = {
+        "per_slot": lambda: wp.launch(move_slots_kernel("gather"), dim=n * slots,
+                                      inputs=[index, None, 0, 0, slots, hid, hxi], outputs=list(outs[0]), device="cpu"),
+        "per_particle": lambda: wp.launch(gather_slots_per_particle, dim=n, inputs=[index, slots, hid, hxi],
+                                          outputs=list(outs[1]), device="cpu"),
+    }
+    best = {}
+    for name, fn in calls.items():
+        fn()
+        best[name] = float("inf")
+        for _ in range(reps):
+            c0 = time.thread_time()
+            fn()
+            best[name] = min(best[name], time.thread_time() - c0)
+    assert (outs[0][0].numpy() == outs[1][0].numpy()).all() and (outs[0][1].numpy() == outs[1][1].numpy()).all()
+    return best
+
+
+def candidates(pos, upper) -> dict:
+    """Candidates per particle: dem_warp's 27 voxels (each pair seen from both sides) and, with
+    LIGGGHTS installed, its half neighbour list (skin as in dense_bed.py) on the same bed."""
+    vox = B.scene(upper, len(pos), 1).voxel_size
+    cells = Counter(map(tuple, np.floor(pos / vox).astype(np.int64)))
+    near = sum(cells.get((a + i, b + j, c + k), 0) for (a, b, c), m in cells.items()
+               for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) for _ in range(m))
+    out = {"dem_warp_27_voxels": (near - len(pos)) / len(pos)}
+    binary = D.liggghts_binary()
+    if binary:
+        with tempfile.TemporaryDirectory() as tmp:
+            lig = D.Liggghts(binary, upper, pos, Path(tmp))
+            text = D.LIGGGHTS_SETTLE.format(data=lig.data, steps=1, restart=Path(tmp) / "r", dump=Path(tmp) / "d",
+                                            **lig.model)
+            D.liggghts_call(binary, 1, text, "neighbours", Path(tmp))
+            m = re.search(r"Ave neighs/atom = ([0-9.eE+-]+)", (Path(tmp) / "log.neighbours").read_text())
+            out["liggghts_half_list"] = float(m.group(1))
+    return out
+
+
 def main():
     ap = C.parser(__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=0, help="steps per measurement (default 200)")
@@ -91,7 +161,9 @@ def main():
     one = min(r["cpu_s_per_step"] for r in rows if r["K"] == 1)
     two = [r for r in rows if r["K"] == 2]
     two_best = min(two, key=lambda r: r["cpu_s_per_step"])
+    gather = slot_gather(pos)
     res.doc["summary"] = {
+        "slot_gather_cpu_s": gather, "candidates_per_particle": candidates(pos, upper),
         "host_s_per_step": host, "extra_cpu_2dev": two_best["cpu_s_per_step"] / one - 1.0,
         "bound_2dev_speedup": one / (two_best["cpu_s_per_step"] / 2 + two_best["serial_s"]),
     }
@@ -106,6 +178,9 @@ def main():
           + f"; "
           f"2 devices do {100 * s['extra_cpu_2dev']:.0f} % more CPU work; bound on two free cores "
           f"{s['bound_2dev_speedup']:.2f}x")
+    print(f"slot gather of {len(pos)} x 12 slots: one thread per slot {gather['per_slot'] * 1e3:.3f} ms, "
+          f"one per particle {gather['per_particle'] * 1e3:.3f} ms of CPU; candidates per particle: "
+          + ", ".join(f"{k} {v:.2f}" for k, v in s["candidates_per_particle"].items()))
     res.save()
     print(f"wrote {res.path}")
 

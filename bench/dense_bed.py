@@ -116,11 +116,11 @@ def liggghts_call(binary: str, ranks: int, text: str, name: str, work: Path) -> 
 
 
 class Liggghts:
-    """LIGGGHTS on the same lattice: settles (np 1 and 2) and windows on the np-1 settled bed."""
+    """LIGGGHTS on the same particles in the box [0, upper] with the same five walls: settles (np 1
+    and 2) and windows on the np-1 settled bed."""
 
-    def __init__(self, binary: str, dims, positions: np.ndarray, work: Path):
+    def __init__(self, binary: str, upper, positions: np.ndarray, work: Path):
         self.binary, self.work = binary, work
-        upper = B.lattice_box(dims)
         self.data = work / "lattice.data"
         lines = ["issue 14 lattice (bench/dense_bed.py)", "", f"{len(positions)} atoms", "1 atom types", "",
                  f"0.0 {upper[0]} xlo xhi", f"0.0 {upper[1]} ylo yhi", f"0.0 {upper[2]} zlo zhi", "", "Atoms", ""]
@@ -214,7 +214,7 @@ def main():
     print(f"{n} spheres, settle {settle} steps, window {window} steps, LIGGGHTS: {binary or 'not installed'}")
     rows = {}
     with tempfile.TemporaryDirectory(prefix="dense_bed_") as tmp:
-        lig = Liggghts(binary, dims, positions, Path(tmp)) if binary else None
+        lig = Liggghts(binary, B.lattice_box(dims), positions, Path(tmp)) if binary else None
         if lig:
             for ranks in (1, 2):
                 out = lig.settle(ranks, settle)
