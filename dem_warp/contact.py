@@ -33,7 +33,13 @@ that passed behind a plane during the last step (across its bounded part; see cr
 not let go: it gets the overlap r - h >= r along the plane normal, and the monitor's CROSSED slot
 stops the run naming it, so no particle ends up behind a wall unnoticed.
 The factory compiles only the features a model has: no friction code or spin arrays for
-frictionless models, no wall loop without walls, no slots without history.
+frictionless models, no wall loop without walls, no slots without history, and no material
+tables with one material. With several materials (`tables`) each particle carries a material
+index; its density, and every constant of a contact (k, zeta, ln e, E*, mu, G*, mu_r), come
+from a row of the pair table [m_i * n + m_j] or the wall table [m_i * n_walls + w] that
+materials.ContactTables precomputed on the host. A partner of the same material and radius
+reuses the particle's own row and coefficients, so a pair of identical materials computes
+exactly what one material does.
 """
 
 from __future__ import annotations
@@ -58,6 +64,8 @@ WALL_STEP_LIMIT = 1.0
 #: two steps: the last sample before a contact starts lies within one step of it, and a second
 #: one covers a speed that grew during that step (a collision)
 WALL_REACH_STEPS = 2.0
+#: a row of the material tables (materials.ROW, padded to materials.ROW_WIDTH)
+TableRow = wp.types.vector(length=8, dtype=wp.float32)
 
 
 @wp.func
@@ -201,11 +209,14 @@ def crossed_plane(x: wp.vec3, v: wp.vec3, dt: float, h: float, n: wp.vec3, lo: w
 
 
 @functools.cache
-def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False, dense: bool = False):
+def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False, dense: bool = False,
+                   tables: bool = False):
     """The contact_forces kernel for one feature set (cached: one module per variant).
 
     dense: the grid also has a cell-start table over the device's window (a count per cell and
     an exclusive scan), so a row of three cells is two table reads instead of a search.
+    tables: several materials: the constants come from the pair and wall tables (module doc);
+    the scalar constants are then unused.
     """
     # monitor slots (integrate.py imports this module, so not at the top)
     from .integrate import CROSSED, CROSSED_STEP, CROSSED_WALL, WALL_STEP, WALL_STEP_ID
@@ -252,6 +263,11 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         wall_normal: wp.array[wp.vec3],
         wall_lo: wp.array[wp.vec3],
         wall_hi: wp.array[wp.vec3],
+        material: wp.array[wp.int32],
+        n_materials: int,
+        densities: wp.array[wp.float32],
+        pair_table: wp.array[TableRow],
+        wall_table: wp.array[TableRow],
         hist_id: wp.array[wp.int32],
         hist_xi: wp.array[wp.vec3],
         f: wp.array[wp.vec3],
@@ -267,7 +283,28 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         xi_pos = x[i]
         vi = v[i]
         ri = radius[i]
-        mi = sphere_mass(ri, density)
+        # the particle's own pair constants (tables: its material with itself)
+        k_i = stiffness
+        zeta_i = zeta
+        ln_e_i = ln_e
+        e_pair = modulus_pair
+        mu_i = mu
+        g_pair = shear_pair
+        mu_r_i = mu_r
+        mat_i = int(0)
+        if wp.static(tables):
+            mat_i = material[i]
+            own_row = pair_table[mat_i * n_materials + mat_i]
+            k_i = own_row[0]
+            zeta_i = own_row[1]
+            ln_e_i = own_row[2]
+            e_pair = own_row[3]
+            mu_i = own_row[4]
+            g_pair = own_row[5]
+            mu_r_i = own_row[6]
+            mi = sphere_mass(ri, densities[mat_i])
+        else:
+            mi = sphere_mass(ri, density)
         wi = wp.vec3()
         if wp.static(friction):
             wi = omega[i]
@@ -278,8 +315,8 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         # coefficients once per particle, not once per contact
         m_same = 0.5 * mi
         r_same = 0.5 * ri
-        coef_same = coefficients(m_same, r_same, modulus_pair, stiffness, zeta, ln_e, dt)
-        ct_pair = tangential_constants(shear_pair, modulus_pair, kt_ratio, zeta)
+        coef_same = coefficients(m_same, r_same, e_pair, k_i, zeta_i, ln_e_i, dt)
+        ct_pair = tangential_constants(g_pair, e_pair, kt_ratio, zeta_i)
         base = i * slots
         used = int(0)
         own = SlotIds()
@@ -324,34 +361,55 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                     m_eff = m_same
                                     r_eff = r_same
                                     coef = coef_same
-                                    if rj != ri:
-                                        mj = sphere_mass(rj, density)
-                                        m_eff = mi * mj / (mi + mj)
-                                        r_eff = ri * rj / rsum
-                                        coef = coefficients(m_eff, r_eff, modulus_pair, stiffness, zeta, ln_e, dt)
+                                    k_c = k_i
+                                    zeta_c = zeta_i
+                                    mu_c = mu_i
+                                    mu_r_c = mu_r_i
+                                    ct_c = ct_pair
+                                    if wp.static(tables):
+                                        mat_j = material[j]
+                                        if mat_j != mat_i or rj != ri:
+                                            pair_row = pair_table[mat_i * n_materials + mat_j]
+                                            mj = sphere_mass(rj, densities[mat_j])
+                                            if mj != mi:
+                                                m_eff = mi * mj / (mi + mj)
+                                            if rj != ri:
+                                                r_eff = ri * rj / rsum
+                                            k_c = pair_row[0]
+                                            zeta_c = pair_row[1]
+                                            mu_c = pair_row[4]
+                                            mu_r_c = pair_row[6]
+                                            coef = coefficients(m_eff, r_eff, pair_row[3], k_c, zeta_c, pair_row[2], dt)
+                                            ct_c = tangential_constants(pair_row[5], pair_row[3], kt_ratio, zeta_c)
+                                    else:
+                                        if rj != ri:
+                                            mj = sphere_mass(rj, density)
+                                            m_eff = mi * mj / (mi + mj)
+                                            r_eff = ri * rj / rsum
+                                            coef = coefficients(m_eff, r_eff, modulus_pair, stiffness, zeta, ln_e, dt)
                                     vrel = vi - v[j]
-                                    fk = normal_law(delta, wp.dot(vrel, n), coef, stiffness, zeta)
+                                    fk = normal_law(delta, wp.dot(vrel, n), coef, k_c, zeta_c)
                                     fi = fi + n * fk[0]
                                     if wp.static(friction):
                                         wj = omega[j]
                                         vrel = vrel - wp.cross(wi * ri + wj * rj, n)
                                         ft = wp.vec3()
                                         if wp.static(viscous):
-                                            ft = coulomb_friction(vrel, n, fk[0], fk[2], mu, zeta_t)
+                                            ft = coulomb_friction(vrel, n, fk[0], fk[2], mu_c, zeta_t)
                                         if wp.static(history):
-                                            kg = tangential_spring(fk, ct_pair)
+                                            kg = tangential_spring(fk, ct_c)
                                             partner = pid[j]
                                             xi_old = wp.vec3()
                                             for k in range(slots):  # a constant bound: unrolled, own in registers
                                                 if own[k] == partner:
                                                     xi_old = hist_xi[base + k]
                                             ft = history_contact(xi_old, hist_id_next, hist_xi_next, base, slots,
-                                                                 used, partner, vrel, n, fk[0], kg, mu, dt)
+                                                                 used, partner, vrel, n, fk[0], kg, mu_c, dt)
                                             used += 1
                                         fi = fi + ft
                                         ti = ti + wp.cross(n * (-ri), ft)
                                         if wp.static(rolling):
-                                            ti = ti + rolling_torque(wi - wj, fk[0], r_eff, mu_r)
+                                            ti = ti + rolling_torque(wi - wj, fk[0], r_eff, mu_r_c)
                                     max_overlap = wp.max(max_overlap, delta / wp.min(ri, rj))
                             j += 1
         if wp.static(walls):
@@ -382,27 +440,43 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                         wp.atomic_max(monitor, CROSSED_WALL, float(w) + 1.0)
                         wp.atomic_max(monitor, CROSSED_STEP, wp.length(vi) * dt / ri)
                 if delta > 0.0:
-                    coef = coefficients(mi, ri, modulus_wall, stiffness, zeta, ln_e, dt)
-                    fk = normal_law(delta, wp.dot(vi, nw), coef, stiffness, zeta)
+                    k_w = stiffness
+                    zeta_w = zeta
+                    e_w = modulus_wall
+                    mu_w = mu
+                    g_w = shear_wall
+                    mu_r_w = mu_r
+                    ln_e_w = ln_e
+                    if wp.static(tables):
+                        wall_row = wall_table[mat_i * wall_point.shape[0] + w]
+                        k_w = wall_row[0]
+                        zeta_w = wall_row[1]
+                        ln_e_w = wall_row[2]
+                        e_w = wall_row[3]
+                        mu_w = wall_row[4]
+                        g_w = wall_row[5]
+                        mu_r_w = wall_row[6]
+                    coef = coefficients(mi, ri, e_w, k_w, zeta_w, ln_e_w, dt)
+                    fk = normal_law(delta, wp.dot(vi, nw), coef, k_w, zeta_w)
                     fi = fi + nw * fk[0]
                     if wp.static(friction):
                         vrel = vi - wp.cross(wi * ri, nw)
                         ft = wp.vec3()
                         if wp.static(viscous):
-                            ft = coulomb_friction(vrel, nw, fk[0], fk[2], mu, zeta_t)
+                            ft = coulomb_friction(vrel, nw, fk[0], fk[2], mu_w, zeta_t)
                         if wp.static(history):
-                            kg = tangential_spring(fk, tangential_constants(shear_wall, modulus_wall, kt_ratio, zeta))
+                            kg = tangential_spring(fk, tangential_constants(g_w, e_w, kt_ratio, zeta_w))
                             xi_old = wp.vec3()
                             for k in range(slots):
                                 if own[k] == -2 - w:
                                     xi_old = hist_xi[base + k]
                             ft = history_contact(xi_old, hist_id_next, hist_xi_next, base, slots,
-                                                 used, -2 - w, vrel, nw, fk[0], kg, mu, dt)
+                                                 used, -2 - w, vrel, nw, fk[0], kg, mu_w, dt)
                             used += 1
                         fi = fi + ft
                         ti = ti + wp.cross(nw * (-ri), ft)
                         if wp.static(rolling):
-                            ti = ti + rolling_torque(wi, fk[0], ri, mu_r)
+                            ti = ti + rolling_torque(wi, fk[0], ri, mu_r_w)
                     max_overlap = wp.max(max_overlap, delta / ri)
         f[i] = fi
         if wp.static(friction):

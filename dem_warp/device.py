@@ -20,7 +20,7 @@ import warp as wp
 
 from . import grid as grid_mod
 from .census import CENSUS_SIZE, owned_census
-from .contact import contact_kernel
+from .contact import TableRow, contact_kernel
 from .exchange import PrefixSelector
 from .integrate import MONITOR_SIZE, integrate_kernel
 from .outlets import UNBOUNDED, empty_tallies, remove_in_outlets
@@ -52,9 +52,9 @@ class Device:
         self.cell_start = None
         self.grid_args = model.grid.kernel_args()
         with self.scoped():  # every allocation and fill on this device's own stream
-            self.prefix = PrefixSelector(model.rotation, model.slots, self.device)
+            self.prefix = PrefixSelector(model.rotation, model.slots, self.device, model.tables is not None)
             cap = _capacity_for(n)
-            self.state = State(cap, model.rotation, self.device, model.slots)
+            self.state = State(cap, model.rotation, self.device, model.slots, model.tables is not None)
             self._allocate_scratch(cap)
             self.bounds = wp.array(np.array([0, n, n, 0, 0], np.int32), device=self.device)
             self.queries = wp.zeros(5, dtype=wp.int64, device=self.device)
@@ -77,6 +77,9 @@ class Device:
                     self.pinned_tallies = wp.zeros(len(self.host_tallies), dtype=wp.uint64, device="cpu", pinned=True)
             walls = model.wall_arrays()
             self.walls = [wp.array(walls[c], dtype=wp.vec3, device=self.device) for c in ("point", "normal", "lo", "hi")]
+            self.densities = wp.array(np.array(model.densities, np.float32), dtype=wp.float32, device=self.device)
+            self.tables = [wp.array(model.tables.rows(w) if model.tables else np.zeros((1, 8), np.float32),
+                                    dtype=TableRow, device=self.device) for w in ("pairs", "walls")]
             self.set_slab(slab, window)
             self.state.load(particles)
 
@@ -110,7 +113,7 @@ class Device:
 
     def _allocate_scratch(self, cap: int):
         """The sort's double buffer, keys and permutations for `cap` entries (radix sort needs 2x)."""
-        self.spare = State(cap, self.model.rotation, self.device, self.model.slots)
+        self.spare = State(cap, self.model.rotation, self.device, self.model.slots, self.model.tables is not None)
         self.keys = wp.zeros(2 * cap, dtype=wp.int64, device=self.device)
         self.order = wp.zeros(2 * cap, dtype=wp.int32, device=self.device)
         self.by_id = wp.zeros(cap, dtype=wp.int32, device=self.device)
@@ -158,7 +161,8 @@ class Device:
                     lower, inv_voxel, dims,
                     shift_x, shift_y, id_bits, c.density, c.stiffness, c.damping_ratio, c.log_restitution, m.dt,
                     c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping, c.shear_pair, c.shear_wall,
-                    c.tangential_ratio, c.rolling_friction, *self.walls, s.hist_id, s.hist_xi],
+                    c.tangential_ratio, c.rolling_friction, *self.walls,
+                    s.material, len(m.densities), self.densities, *self.tables, s.hist_id, s.hist_xi],
             outputs=[s.f, s.torque, s.hist_id_next, s.hist_xi_next, self.monitor],
         )
         if m.slots:
@@ -169,10 +173,10 @@ class Device:
         t0 = time.perf_counter()
         m, s = self.model, self.state
         wp.launch(
-            integrate_kernel(m.rotation),
+            integrate_kernel(m.rotation, m.tables is not None),
             dim=self.n,
             inputs=[s.x, s.v, s.omega, s.f, s.torque, s.radius, s.id, self.bounds, wp.vec3(*m.gravity),
-                    m.dt, m.contact.density, m.dt / m.grid.voxel, *self.box],
+                    m.dt, m.contact.density, s.material, self.densities, m.dt / m.grid.voxel, *self.box],
             outputs=[self.monitor],
         )
         self._timed("integrate", t0)

@@ -45,7 +45,9 @@ def note_exit(xi: wp.vec3, box_lo: wp.vec3, box_hi: wp.vec3, pid: wp.array[wp.in
 
 
 @functools.cache
-def integrate_kernel(rotation: bool):
+def integrate_kernel(rotation: bool, materials: bool = False):
+    """materials: several materials, the mass from the density of each particle's material."""
+
     @wp.kernel(enable_backward=False, module="unique")
     def integrate_symplectic(
         x: wp.array[wp.vec3],
@@ -59,6 +61,8 @@ def integrate_kernel(rotation: bool):
         gravity: wp.vec3,
         dt: float,
         density: float,
+        material: wp.array[wp.int32],
+        densities: wp.array[wp.float32],
         dt_over_voxel: float,
         box_lo: wp.vec3,
         box_hi: wp.vec3,
@@ -68,7 +72,10 @@ def integrate_kernel(rotation: bool):
         if i < bounds[0] or i >= bounds[1]:
             return
         r = radius[i]
-        m = sphere_mass(r, density)
+        if wp.static(materials):
+            m = sphere_mass(r, densities[material[i]])
+        else:
+            m = sphere_mass(r, density)
         vi = v[i] + (f[i] / m + gravity) * dt
         xi = x[i] + vi * dt
         v[i] = vi

@@ -6,8 +6,11 @@ here, so every formula that turns E, nu, e, mu, k into a law lives in this one f
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+
+import numpy as np
 
 #: Laws this engine implements (material.model).
 NORMAL_LAWS = ("hooke", "hertz")
@@ -92,8 +95,9 @@ class ContactParameters:
     rolling_friction: float = 0.0  # constant-torque rolling resistance mu_r
 
     @staticmethod
-    def from_material(material, radius_min: float) -> "ContactParameters":
-        """`material` is a scene.Material; radius_min sizes a derived hooke stiffness."""
+    def from_material(material, radius_min: float, rigid_walls: bool = True) -> "ContactParameters":
+        """`material` is a scene.Material; radius_min sizes a derived hooke stiffness. rigid_walls
+        False: the walls are of the same material (E*, G* of two equal half-spaces)."""
         stiffness = 0.0
         if material.model == "hooke":
             stiffness = material.stiffness or hooke_stiffness_from_modulus(
@@ -106,14 +110,14 @@ class ContactParameters:
             damping_ratio=damping_ratio(material.restitution),
             log_restitution=math.log(material.restitution),
             modulus_pair=effective_modulus(modulus, material.poisson_ratio),
-            modulus_wall=effective_modulus(modulus, material.poisson_ratio, wall=True),
+            modulus_wall=effective_modulus(modulus, material.poisson_ratio, wall=rigid_walls),
             friction=float(material.friction),
             friction_damping=float(material.friction_damping),
             density=float(material.density),
             # history and rolling resistance exist only where friction can act
             slots=int(material.contact_slots) if material.tangential == "history" and material.friction > 0 else 0,
             shear_pair=effective_shear_modulus(modulus, material.poisson_ratio),
-            shear_wall=effective_shear_modulus(modulus, material.poisson_ratio, wall=True),
+            shear_wall=effective_shear_modulus(modulus, material.poisson_ratio, wall=rigid_walls),
             tangential_ratio=float(material.tangential_stiffness_ratio),
             rolling_friction=float(material.rolling_friction) if material.friction > 0 else 0.0,
         )
@@ -170,3 +174,176 @@ def critical_time_step(material, radius_min: float) -> float:
     else:
         normal = rayleigh_dt(radius_min, material.density, material.youngs_modulus, material.poisson_ratio)
     return normal * tangential_dt_factor(material)
+
+
+# ---------------------------------------------------------------------------- several materials
+#
+# A scene with [[materials]] has one law (model, tangential law: [contact]) and per material a
+# density, E, nu (hooke: k) and surface values e, mu, mu_r. A pair (i, j) of particle materials,
+# or a particle of material i on a wall of material w, gets:
+#   1/E* = (1 - nu_i^2)/E_i + (1 - nu_j^2)/E_j,  1/G* = (2 - nu_i)/G_i + (2 - nu_j)/G_j  (Hertz / Mindlin)
+#   hooke k_ij = 2 k_i k_j / (k_i + k_j) (two springs k_i/2, k_j/2 in series: k_ii = k_i, and for
+#     stiffnesses derived from E this is exactly the derived stiffness of E*_ij)
+#   e, mu, mu_r: the [[contact.pairs]] entry's values, else the smaller of the two materials'
+# A "rigid" wall (the default) has the particle material's own e, mu, mu_r and k, and E*, G* of a
+# sphere on a rigid half-space (the single-[material] behaviour).
+# Every mix returns its input exactly when the two materials agree, so a pair of identical
+# materials has bit for bit the constants of one material.
+
+RIGID = "rigid"  # the wall material that is no material: a rigid wall
+#: columns of a pair / wall row of the device tables (ContactTables.rows)
+ROW = ("stiffness", "damping_ratio", "log_restitution", "modulus", "friction", "shear", "rolling_friction")
+ROW_WIDTH = 8  # padded: one 32-byte load per row
+
+
+def mixed_modulus(a, b) -> float:
+    """E* of a contact between materials a and b (1/E* = sum (1 - nu^2)/E); 0 without E."""
+    if not a.youngs_modulus or not b.youngs_modulus:
+        return 0.0
+    if (a.youngs_modulus, a.poisson_ratio) == (b.youngs_modulus, b.poisson_ratio):
+        return effective_modulus(a.youngs_modulus, a.poisson_ratio)
+    return 1.0 / ((1.0 - a.poisson_ratio**2) / a.youngs_modulus + (1.0 - b.poisson_ratio**2) / b.youngs_modulus)
+
+
+def mixed_shear_modulus(a, b) -> float:
+    """Mindlin G* of a contact between materials a and b (1/G* = sum (2 - nu)/G); 0 without E."""
+    if not a.youngs_modulus or not b.youngs_modulus:
+        return 0.0
+    if (a.youngs_modulus, a.poisson_ratio) == (b.youngs_modulus, b.poisson_ratio):
+        return effective_shear_modulus(a.youngs_modulus, a.poisson_ratio)
+
+    def compliance(m):
+        return (2.0 - m.poisson_ratio) * 2.0 * (1.0 + m.poisson_ratio) / m.youngs_modulus
+
+    return 1.0 / (compliance(a) + compliance(b))
+
+
+def material_stiffness(material, radius_min: float) -> float:
+    """hooke k_n of a material: its stiffness, or the one derived from E (ContactParameters)."""
+    return float(material.stiffness or hooke_stiffness_from_modulus(
+        material.youngs_modulus, material.poisson_ratio, radius_min))
+
+
+def mixed_stiffness(k_a: float, k_b: float) -> float:
+    return k_a if k_a == k_b else 2.0 * k_a * k_b / (k_a + k_b)
+
+
+@dataclass(frozen=True)
+class PairValues:
+    """The constants of one contact pair (a particle pair or a particle on a wall)."""
+
+    stiffness: float  # hooke k_n (0 for hertz)
+    restitution: float
+    modulus: float  # E*
+    friction: float
+    shear: float  # G*
+    rolling_friction: float
+
+    def row(self) -> tuple:
+        """A device-table row (ROW order, padded to ROW_WIDTH)."""
+        return (self.stiffness, damping_ratio(self.restitution), math.log(self.restitution), self.modulus,
+                self.friction, self.shear, self.rolling_friction, 0.0)
+
+
+def pair_values(law: str, a, b, radius_min: float, surface=None) -> PairValues:
+    """Constants of a contact between materials a and b (b = RIGID: a rigid wall). `surface` is
+    the explicit (restitution, friction, rolling_friction) of the pair, None where not given."""
+    e, mu, mu_r = surface or (None, None, None)
+    if b == RIGID:
+        return PairValues(
+            stiffness=material_stiffness(a, radius_min) if law == "hooke" else 0.0,
+            restitution=a.restitution if e is None else e,
+            modulus=effective_modulus(a.youngs_modulus or 0.0, a.poisson_ratio, wall=True),
+            friction=a.friction if mu is None else mu,
+            shear=effective_shear_modulus(a.youngs_modulus or 0.0, a.poisson_ratio, wall=True),
+            rolling_friction=a.rolling_friction if mu_r is None else mu_r,
+        )
+    k = mixed_stiffness(material_stiffness(a, radius_min), material_stiffness(b, radius_min)) if law == "hooke" else 0.0
+    return PairValues(
+        stiffness=k,
+        restitution=min(a.restitution, b.restitution) if e is None else e,
+        modulus=mixed_modulus(a, b),
+        friction=min(a.friction, b.friction) if mu is None else mu,
+        shear=mixed_shear_modulus(a, b),
+        rolling_friction=min(a.rolling_friction, b.rolling_friction) if mu_r is None else mu_r,
+    )
+
+
+@dataclass(frozen=True)
+class ContactTables:
+    """Per-pair constants of a scene with several materials, as the device tables hold them:
+    `pairs[i * n + j]` for particle materials (i, j), `walls[i * n_walls + w]` for a particle
+    of material i on wall w (walls in Model.walls order), `density[i]`."""
+
+    names: tuple
+    density: tuple
+    pairs: tuple  # PairValues, n * n
+    walls: tuple  # PairValues, n * n_walls
+
+    @staticmethod
+    def build(law: str, materials: tuple, names: tuple, wall_materials: tuple, surfaces: dict,
+              radius_min: float) -> "ContactTables":
+        """materials / names: the scene's (resolved) materials; wall_materials: a name or RIGID per
+        wall; surfaces: {(name_a, name_b): (e, mu, mu_r)} for explicit pairs (either order)."""
+        by_name = dict(zip(names, materials))
+
+        def surface(a, b):
+            return surfaces.get((a, b)) or surfaces.get((b, a))
+
+        pairs = tuple(pair_values(law, by_name[a], by_name[b], radius_min, surface(a, b)) for a in names for b in names)
+        walls = tuple(pair_values(law, by_name[a], RIGID if w == RIGID else by_name[w], radius_min,
+                                  None if w == RIGID else surface(a, w))
+                      for a in names for w in wall_materials)
+        return ContactTables(tuple(names), tuple(float(m.density) for m in materials), pairs, walls)
+
+    @property
+    def n(self) -> int:
+        return len(self.names)
+
+    def pair(self, a: str, b: str) -> PairValues:
+        return self.pairs[self.names.index(a) * self.n + self.names.index(b)]
+
+    def wall(self, a: str, w: int) -> PairValues:
+        return self.walls[self.names.index(a) * (len(self.walls) // self.n) + w]
+
+    @property
+    def friction(self) -> float:
+        """The largest mu of any pair or wall (> 0: the kernels simulate spin and friction)."""
+        return max(p.friction for p in self.pairs + self.walls)
+
+    @property
+    def rolling_friction(self) -> float:
+        return max(p.rolling_friction for p in self.pairs + self.walls)
+
+    def rows(self, which: str):
+        """The float32 device table (rows of ROW_WIDTH) of "pairs" or "walls" (one zero row if empty)."""
+        values = getattr(self, which)
+        return np.array([p.row() for p in values] or [(0.0,) * ROW_WIDTH], np.float64).astype(np.float32)
+
+
+def critical_time_step_tables(material, materials: dict, tables: ContactTables, used: tuple, wall_count: int,
+                              radius_min: float) -> float:
+    """critical_time_step over every pair of the particle materials in `used` (names) and every
+    wall: hooke the symplectic-Euler limit of two of the smallest spheres of materials i, j
+    (m* = m_i m_j / (m_i + m_j)) and of one on a wall (m* = m_i); hertz the Rayleigh step of the
+    smallest sphere of each used material. Each is multiplied by the tangential factor of its
+    pair's restitution and friction (`material` gives the model-wide law keys; materials maps a
+    name to its resolved material)."""
+    limits = []
+    for a in used:
+        i = tables.names.index(a)
+        mat_a = materials[a]
+        m_a = sphere_mass(radius_min, mat_a.density)
+        contacts = [(tables.pairs[i * tables.n + tables.names.index(b)], b) for b in used]
+        contacts += [(tables.walls[i * wall_count + w], None) for w in range(wall_count)]
+        for p, b in contacts:
+            if material.model == "hooke":
+                m_b = m_a if b is None else sphere_mass(radius_min, materials[b].density)
+                m_eff = m_a if b is None else (0.5 * m_a if m_b == m_a else m_a * m_b / (m_a + m_b))
+                normal = hooke_critical_dt(p.stiffness, m_eff, p.restitution)
+            else:
+                normal = rayleigh_dt(radius_min, mat_a.density, mat_a.youngs_modulus, mat_a.poisson_ratio)
+            pair = dataclasses.replace(material, restitution=p.restitution, friction=p.friction,
+                                       poisson_ratio=mat_a.poisson_ratio)
+            limits.append(normal * tangential_dt_factor(pair))
+    return min(limits)

@@ -14,12 +14,13 @@ to resolve its particles.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from .grid import GridSpec
-from .materials import ContactParameters
+from .materials import ContactParameters, ContactTables
 
 BOX_FACES = {
     "x-": (0, 1.0), "x+": (0, -1.0),
@@ -91,6 +92,7 @@ class Model:
     origin: tuple = (0.0, 0.0, 0.0)  # float64 domain centre: device positions are relative to it
     box: tuple = ((-UNBOUNDED,) * 3, (UNBOUNDED,) * 3)  # absolute domain (lower, upper): centres stay inside
     faces: tuple = ()  # domain.walls: the box faces that are walls (the first len(faces) of `walls`)
+    tables: ContactTables | None = None  # several materials: per-pair constants (None: `contact` is all)
 
     @property
     def law(self) -> str:
@@ -113,8 +115,14 @@ class Model:
     @property
     def features(self) -> tuple:
         """The compile-time feature set: (law, friction, walls, history slots, rolling resistance,
-        dense cell table)."""
-        return (self.law, self.rotation, self.has_walls, self.slots, self.contact.rolling_friction > 0, self.grid.dense)
+        dense cell table, per-pair material tables)."""
+        return (self.law, self.rotation, self.has_walls, self.slots, self.contact.rolling_friction > 0, self.grid.dense,
+                self.tables is not None)
+
+    @property
+    def densities(self) -> tuple:
+        """Density per material index."""
+        return self.tables.density if self.tables is not None else (self.contact.density,)
 
     @staticmethod
     def from_scene(scene, n_particles: int | None = None) -> "Model":
@@ -138,13 +146,21 @@ class Model:
                 )
             )
         radius_min = float(scene.radius_min)
+        contact = ContactParameters.from_material(scene.material, radius_min, rigid_walls=scene.rigid_walls)
+        tables = scene.contact_tables
+        if tables is not None:  # the feature flags follow the pairs: spin and slots if any pair has friction
+            m = scene.material
+            contact = dataclasses.replace(
+                contact, friction=tables.friction, rolling_friction=tables.rolling_friction if tables.friction > 0 else 0.0,
+                slots=int(m.contact_slots) if m.tangential == "history" and tables.friction > 0 else 0)
         return Model(
             n_particles=n_particles,
             dt=float(scene.dt),
             gravity=tuple(float(g) for g in scene.simulation.gravity),
             grid=GridSpec.build([lo - o for lo, o in zip(lower, origin)], [hi - o for hi, o in zip(upper, origin)],
                                 scene.voxel_size, n_particles),
-            contact=ContactParameters.from_material(scene.material, radius_min),
+            contact=contact,
+            tables=tables,
             walls=tuple(walls),
             max_overlap=float(scene.simulation.max_overlap),
             origin=origin,

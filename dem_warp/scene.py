@@ -26,13 +26,16 @@ import numpy as np
 
 from dem_warp import generate
 from dem_warp.lifecycle import region_box
-from dem_warp.materials import NORMAL_LAWS, critical_time_step
+from dem_warp.materials import NORMAL_LAWS, RIGID, ContactTables, critical_time_step, critical_time_step_tables
 
 __all__ = [
     "DeviceSpec",
     "DomainSpec",
+    "ContactSpec",
     "Material",
+    "MaterialSpec",
     "OutputSpec",
+    "PairSpec",
     "ParticleBlock",
     "Plane",
     "Scene",
@@ -100,6 +103,7 @@ class Plane:
     normal: tuple[float, float, float]  # unit length
     lower: tuple[float, float, float] | None = None
     upper: tuple[float, float, float] | None = None
+    material: str | None = None  # None: domain.wall_material
 
 
 @dataclass(frozen=True)
@@ -108,6 +112,7 @@ class DomainSpec:
     upper: tuple[float, float, float]
     walls: tuple[str, ...] = ()
     planes: tuple[Plane, ...] = ()
+    wall_material: str | dict | None = None  # a name for every box face, or {face: name}; None: rigid
 
 
 @dataclass(frozen=True)
@@ -127,6 +132,42 @@ class Material:
     contact_slots: int = 12  # history: contacts remembered per particle
     tangential_stiffness_ratio: float = 2.0 / 7.0  # history with hooke: k_t / k_n
     rolling_friction: float = 0.0  # constant-torque rolling resistance coefficient mu_r
+
+
+@dataclass(frozen=True)
+class MaterialSpec:
+    """One [[materials]] entry: the per-material values (the law is [contact]'s)."""
+
+    name: str
+    density: float
+    youngs_modulus: float | None = None
+    poisson_ratio: float = 0.3
+    restitution: float = 0.5
+    friction: float = 0.0
+    rolling_friction: float = 0.0
+    stiffness: float | None = None
+
+
+@dataclass(frozen=True)
+class PairSpec:
+    """One [[contact.pairs]] entry: explicit surface values of a pair of materials (None: mixed)."""
+
+    materials: tuple[str, str]
+    restitution: float | None = None
+    friction: float | None = None
+    rolling_friction: float | None = None
+
+
+@dataclass(frozen=True)
+class ContactSpec:
+    """[contact]: the model-wide law of a scene with [[materials]]."""
+
+    model: str
+    tangential: str = "viscous"
+    friction_damping: float = 0.2
+    contact_slots: int = 12
+    tangential_stiffness_ratio: float = 2.0 / 7.0
+    pairs: tuple[PairSpec, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -161,6 +202,7 @@ class ParticleBlock:
     seed: int | None = None
     positions: tuple[tuple[float, float, float], ...] | None = None
     velocities: tuple[tuple[float, float, float], ...] | None = None
+    material: str | None = None  # None: the first material
 
     @property
     def largest_radius(self) -> float:
@@ -216,6 +258,7 @@ class InsertionSpec:
     velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
     velocity_max: tuple[float, float, float] | None = None  # per component uniform in [velocity, velocity_max]
     seed: int = 0
+    material: str | None = None  # None: the first material
 
     @property
     def radius_range(self) -> tuple[float, float]:
@@ -239,7 +282,8 @@ class OutletSpec:
     height: float | None = None
 
 
-_SECTIONS = ("simulation", "domain", "material", "particles", "devices", "output", "insertions", "outlets")
+_SECTIONS = ("simulation", "domain", "material", "materials", "contact", "particles", "devices", "output", "insertions",
+             "outlets")
 _OPTIONAL_SECTIONS = ("simulation", "devices", "output")
 
 
@@ -297,6 +341,39 @@ def _region_keys(kinds: tuple) -> tuple:
     )
 
 
+#: [material]'s keys; [[materials]] takes the per-material ones, [contact] the model-wide law
+_MATERIAL_KEYS = {k.name: k for k in (
+    Key("model", "choice", "Normal contact law: hooke (linear spring-dashpot) or hertz (Hertz spring, "
+        "Tsuji dashpot).", 'model = "hertz"', choices=NORMAL_LAWS),
+    Key("density", "number", "Particle density.", "density = 2500.0", unit="kg/m^3", bounds={"gt": 0}),
+    Key("youngs_modulus", "number", "Young's modulus E (hertz: sets the spring; hooke without stiffness: "
+        "k is the Hertz secant stiffness at 1 % overlap).", "youngs_modulus = 1.0e7", None, "Pa",
+        {"gt": 0}, default_text="required for hertz, and for hooke without stiffness"),
+    Key("poisson_ratio", "number", "Poisson's ratio nu (E* = E / (2 (1 - nu^2)) between two spheres).",
+        "poisson_ratio = 0.25", 0.3, "", {"gt": -1, "lt": 0.5}),
+    Key("restitution", "number", "Coefficient of restitution e of a normal impact (sets the dashpot).",
+        "restitution = 0.5", 0.5, "", {"gt": 0, "le": 1}),
+    Key("friction", "number", "Coulomb friction coefficient mu (0: frictionless, no spin).", "friction = 0.4",
+        0.0, "", {"ge": 0}),
+    Key("friction_damping", "number", "Viscous tangential law: the tangential damping zeta_t as a fraction "
+        "of critical damping, F_t = -min(2 zeta_t sqrt(k m*) |v_t|, mu |F_n|) (larger: slower creep).", "friction_damping = 0.2",
+        0.2, "", {"gt": 0}),
+    Key("stiffness", "number", "hooke only: the normal spring constant k_n.", "stiffness = 5.0e3", None,
+        "N/m", {"gt": 0}, default_text="derived from youngs_modulus"),
+    Key("tangential", "choice", "Tangential law when friction > 0: viscous (history-free regularised "
+        "Coulomb) or history (a tangential spring per contact: sticks, holds piles).",
+        'tangential = "history"', "viscous", choices=("viscous", "history")),
+    Key("contact_slots", "integer", "history: contacts remembered per particle; a particle with more "
+        "contacts stops the run.", "contact_slots = 16", 12, "", {"ge": 1, "le": 64}),
+    Key("tangential_stiffness_ratio", "number", "history with hooke: k_t / k_n.",
+        "tangential_stiffness_ratio = 0.4", 2.0 / 7.0, "", {"gt": 0, "le": 1}, default_text="2/7 = 0.2857"),
+    Key("rolling_friction", "number", "Constant-torque rolling resistance mu_r (torque mu_r R* |F_n| "
+        "against the relative spin; needs friction > 0).", "rolling_friction = 0.05", 0.0, "", {"ge": 0}),
+)}
+PER_MATERIAL = ("density", "youngs_modulus", "poisson_ratio", "restitution", "friction", "rolling_friction", "stiffness")
+MODEL_WIDE = ("model", "tangential", "friction_damping", "contact_slots", "tangential_stiffness_ratio")
+
+
 SCHEMA: dict[str, tuple[Key, ...]] = {
     "simulation": (
         Key("dt", "number", "Time step. Give dt or dt_fraction (dt wins when both are given).", "dt = 1.0e-5",
@@ -331,7 +408,11 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
             + ", ".join(map(repr, WALLS))),
         Key("planes", "other", "Extra wall planes, each a table of the keys in [domain.planes] below.",
             "planes = [{point = [0.0, 0.0, 0.0], normal = [0.0, 0.0, 1.0]}]", (),
-            allowed="an array of tables (point, normal, lower, upper)"),
+            allowed="an array of tables (point, normal, lower, upper, material)"),
+        Key("wall_material", "other", "Material of the box faces in walls (and the default of the planes): a "
+            "[[materials]] name, or \"rigid\" (a rigid wall with each sphere's own surface values: the single "
+            "[material] behaviour); or a table giving it per face.", 'wall_material = "steel"', None,
+            allowed='a material name or "rigid", or a table {face = name}', default_text='"rigid"'),
     ),
     "domain.planes": (
         Key("point", "vector", "A point on the plane.", "point = [0.0, 0.0, 0.0]", unit="m"),
@@ -341,34 +422,32 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
             "(its edges act as rims).", "lower = [0.0125, -1.0, -1.0]", None, "m", default_text="unbounded"),
         Key("upper", "vector", "Upper corner of that box, >= lower on every axis.", "upper = [-0.0125, 1.0, 1.0]",
             None, "m", default_text="unbounded"),
+        Key("material", "string", "The plane's material: a [[materials]] name, or \"rigid\".", 'material = "steel"',
+            None, default_text="domain.wall_material"),
     ),
-    "material": (
-        Key("model", "choice", "Normal contact law: hooke (linear spring-dashpot) or hertz (Hertz spring, "
-            "Tsuji dashpot).", 'model = "hertz"', choices=NORMAL_LAWS),
-        Key("density", "number", "Particle density.", "density = 2500.0", unit="kg/m^3", bounds={"gt": 0}),
-        Key("youngs_modulus", "number", "Young's modulus E (hertz: sets the spring; hooke without stiffness: "
-            "k is the Hertz secant stiffness at 1 % overlap).", "youngs_modulus = 1.0e7", None, "Pa",
-            {"gt": 0}, default_text="required for hertz, and for hooke without stiffness"),
-        Key("poisson_ratio", "number", "Poisson's ratio nu (E* = E / (2 (1 - nu^2)) between two spheres).",
-            "poisson_ratio = 0.25", 0.3, "", {"gt": -1, "lt": 0.5}),
-        Key("restitution", "number", "Coefficient of restitution e of a normal impact (sets the dashpot).",
-            "restitution = 0.5", 0.5, "", {"gt": 0, "le": 1}),
-        Key("friction", "number", "Coulomb friction coefficient mu (0: frictionless, no spin).", "friction = 0.4",
-            0.0, "", {"ge": 0}),
-        Key("friction_damping", "number", "Viscous tangential law: the tangential damping zeta_t as a fraction "
-            "of critical damping, F_t = -min(2 zeta_t sqrt(k m*) |v_t|, mu |F_n|) (larger: slower creep).", "friction_damping = 0.2",
-            0.2, "", {"gt": 0}),
-        Key("stiffness", "number", "hooke only: the normal spring constant k_n.", "stiffness = 5.0e3", None,
-            "N/m", {"gt": 0}, default_text="derived from youngs_modulus"),
-        Key("tangential", "choice", "Tangential law when friction > 0: viscous (history-free regularised "
-            "Coulomb) or history (a tangential spring per contact: sticks, holds piles).",
-            'tangential = "history"', "viscous", choices=("viscous", "history")),
-        Key("contact_slots", "integer", "history: contacts remembered per particle; a particle with more "
-            "contacts stops the run.", "contact_slots = 16", 12, "", {"ge": 1, "le": 64}),
-        Key("tangential_stiffness_ratio", "number", "history with hooke: k_t / k_n.",
-            "tangential_stiffness_ratio = 0.4", 2.0 / 7.0, "", {"gt": 0, "le": 1}, default_text="2/7 = 0.2857"),
-        Key("rolling_friction", "number", "Constant-torque rolling resistance mu_r (torque mu_r R* |F_n| "
-            "against the relative spin; needs friction > 0).", "rolling_friction = 0.05", 0.0, "", {"ge": 0}),
+    "material": tuple(_MATERIAL_KEYS.values()),
+    "materials": (
+        Key("name", "string", "Name the blocks, insertions and walls use (not \"rigid\").", 'name = "glass"',
+            allowed="letters, digits, _ and -, unique"),
+        *(_MATERIAL_KEYS[name] for name in PER_MATERIAL),
+    ),
+    "contact": (
+        *(_MATERIAL_KEYS[name] for name in MODEL_WIDE),
+        Key("pairs", "other", "Explicit surface values of pairs of materials, each a table of the keys in "
+            "[contact.pairs] below; a pair not listed mixes (each value the smaller of the two materials').",
+            'pairs = [{materials = ["glass", "steel"], restitution = 0.8}]', (),
+            allowed="an array of tables (materials and any of restitution, friction, rolling_friction)"),
+    ),
+    "contact.pairs": (
+        Key("materials", "other", "The two materials of the pair (either order; the same name twice: that "
+            "material with itself).", 'materials = ["glass", "steel"]',
+            allowed="a list of 2 [[materials]] names"),
+        Key("restitution", "number", "Coefficient of restitution of the pair.", "restitution = 0.8", None, "",
+            {"gt": 0, "le": 1}, default_text="the smaller of the two"),
+        Key("friction", "number", "Coulomb friction coefficient of the pair.", "friction = 0.3", None, "",
+            {"ge": 0}, default_text="the smaller of the two"),
+        Key("rolling_friction", "number", "Rolling resistance coefficient of the pair.", "rolling_friction = 0.01",
+            None, "", {"ge": 0}, default_text="the smaller of the two"),
     ),
     "particles": (
         Key("kind", "choice", "How the block places its spheres: lattice (a cubic lattice in a box), random "
@@ -410,6 +489,8 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("velocities", "other", "Initial velocity of each sphere.",
             "velocities = [[0.5, 0.0, 0.0], [-0.5, 0.0, 0.0]]", None, "m/s",
             allowed="a list of [vx, vy, vz], one per position", default_text="at rest", kinds=("list",)),
+        Key("material", "string", "Name of the spheres' material (a [[materials]] entry).", 'material = "glass"',
+            None, default_text="the first material", kinds=BLOCK_KINDS),
     ),
     "particles.size": (
         Key("distribution", "choice", "uniform (in [r_min, r_max]), normal or lognormal (given mean and std of "
@@ -487,6 +568,8 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
             "velocity_max = [0.1, 0.1, 0.0]", None, "m/s", default_text="velocity exactly", kinds=INSERTION_KINDS),
         Key("seed", "integer", "Seed of the placement and velocity draws.", "seed = 3", 0, "", {"ge": 0},
             kinds=INSERTION_KINDS),
+        Key("material", "string", "Name of the spheres' material (a [[materials]] entry).", 'material = "glass"',
+            None, default_text="the first material", kinds=INSERTION_KINDS),
     ),
     "outlets": (
         Key("kind", "choice", "face: an open domain face, a sphere whose centre passes it is removed; box / "
@@ -505,7 +588,15 @@ _SECTION_TEXT = {
     "simulation": "Time stepping and output cadence.",
     "domain": "The box and its walls.",
     "domain.planes": "Each entry of domain.planes (`planes = [{...}, ...]` inside [domain]).",
-    "material": "One material for every particle and wall.",
+    "material": "One material for every particle and wall (named \"default\"); or give [[materials]] and "
+                "[contact] instead.",
+    "materials": "Several named materials (instead of [material]), each with its own density, stiffness and "
+                 "surface values; every particle block, insertion and wall names one (default: the first). "
+                 "A pair mixes them: 1/E* = sum (1 - nu^2)/E, 1/G* = sum (2 - nu)/G, hooke k = 2 k_i k_j / "
+                 "(k_i + k_j), restitution, friction and rolling friction the smaller of the two, unless "
+                 "[[contact.pairs]] gives them.",
+    "contact": "The contact law every material shares, with [[materials]] (required with it).",
+    "contact.pairs": "Each entry of contact.pairs (`[[contact.pairs]]`).",
     "particles": "One or more blocks (`[[particles]]`); each places spheres in one way (`kind`). Blocks must "
                  "not overlap. The kinds column says which kinds use a key; any other key is refused.",
     "particles.size": "The `size` table of a lattice or random block: the distribution its radii are drawn "
@@ -520,7 +611,7 @@ _SECTION_TEXT = {
                "face or enters a region; the count and mass each removes per frame are observables in traj.h5.",
 }
 
-_ARRAYS_OF_TABLES = ("particles", "insertions", "outlets")
+_ARRAYS_OF_TABLES = ("materials", "particles", "insertions", "outlets")
 
 
 def _keys_of(section: str, kind: str | None = None) -> tuple[str, ...]:
@@ -558,8 +649,10 @@ class Scene:
     particles, which random blocks need anyway to prove they fit)."""
 
     domain: DomainSpec
-    material: Material
+    material: Material  # [material], or the first of [[materials]] resolved with [contact]'s law
     particles: tuple[ParticleBlock, ...]
+    materials: tuple[MaterialSpec, ...] = ()  # [[materials]] (empty: the one [material])
+    contact: ContactSpec | None = None  # [contact], with [[materials]]
     simulation: SimulationSpec = SimulationSpec()
     devices: DeviceSpec = DeviceSpec()
     output: OutputSpec = OutputSpec()
@@ -583,7 +676,20 @@ class Scene:
             except SceneError as e:
                 raise _with_origin(e, overrides) from None
         root = _Table(source, "", mapping, None, what="section")
-        for name in ("domain", "material") + (() if root.data.get("insertions") else ("particles",)):
+        materials, contact = (), None
+        if "materials" in root.data:
+            if "material" in root.data:
+                raise SceneError(source, "materials", _MISSING, "give [material] (one material) or [[materials]] "
+                                 "with [contact] (several), not both")
+            if "contact" not in root.data:
+                raise SceneError(source, "contact", _MISSING, "missing; [[materials]] needs a [contact] section "
+                                 "with the model (and tangential law) every material shares")
+            materials = _materials(source, root.data["materials"])
+            contact = _contact(source, root.data["contact"], materials)
+        elif "contact" in root.data:
+            raise SceneError(source, "contact", _MISSING, "only with [[materials]]; the single [material] holds its law")
+        first = _resolved(materials[0], contact) if materials else None
+        for name in ("domain",) + (() if first else ("material",)) + (() if root.data.get("insertions") else ("particles",)):
             if name not in root.data:
                 raise SceneError(source, name, _MISSING, f"missing; the [{name}] section is required"
                                  + (" (or [[insertions]] that add spheres)" if name == "particles" else ""))
@@ -594,7 +700,9 @@ class Scene:
         return cls(
             simulation=_simulation(source, root.data.get("simulation", {})),
             domain=_domain(source, root.data["domain"]),
-            material=_material(source, root.data["material"]),
+            material=first or _material(source, root.data["material"]),
+            materials=materials,
+            contact=contact,
             particles=tuple(_block(source, f"particles[{i}]", b) for i, b in enumerate(blocks)),
             devices=_devices(source, root.data.get("devices", {})),
             output=_output(source, root.data.get("output", {})),
@@ -630,7 +738,8 @@ class Scene:
         return {
             "simulation": _plain(self.simulation),
             "domain": _plain(self.domain),
-            "material": _plain(self.material),
+            **({"contact": _plain(self.contact), "materials": [_plain(m) for m in self.materials]} if self.materials
+               else {"material": _plain(self.material)}),
             "particles": [_plain(b) for b in self.particles],
             "devices": _plain(self.devices),
             "output": _plain(self.output),
@@ -674,9 +783,64 @@ class Scene:
         return 2.0 * self.radius_max
 
     @property
+    def material_names(self) -> tuple[str, ...]:
+        return tuple(m.name for m in self.materials) or ("default",)
+
+    @cached_property
+    def resolved_materials(self) -> tuple[Material, ...]:
+        """Every material with the model-wide law keys filled in (what dem_warp.materials reads)."""
+        return tuple(_resolved(m, self.contact) for m in self.materials) or (self.material,)
+
+    @property
+    def particle_materials(self) -> np.ndarray:
+        """Material index (into material_names) of every initial sphere, in id order."""
+        off = self._arrays["offsets"]
+        names = self.material_names
+        return np.repeat(np.array([names.index(b.material or names[0]) for b in self.particles], np.int32),
+                         np.diff(off)).astype(np.int32)
+
+    def insertion_materials(self) -> tuple[int, ...]:
+        return tuple(self.material_names.index(s.material or self.material_names[0]) for s in self.insertions)
+
+    @property
+    def wall_materials(self) -> tuple[str, ...]:
+        """A material name or "rigid" per wall, box faces (domain.walls order) then planes."""
+        dom = self.domain
+        default = dom.wall_material if isinstance(dom.wall_material, str) else RIGID
+        faces = dict.fromkeys(dom.walls, default)
+        if isinstance(dom.wall_material, Mapping):
+            faces.update(dom.wall_material)
+        return tuple(faces[f] for f in dom.walls) + tuple(p.material or default for p in dom.planes)
+
+    @cached_property
+    def contact_tables(self) -> ContactTables | None:
+        """The per-pair tables when the kernels need them: several materials, or one material
+        with walls both rigid and of that material. None: the one-material kernels."""
+        walls = set(self.wall_materials)
+        if len(self.material_names) == 1 and len(walls) <= 1:
+            return None
+        surfaces = {p.materials: (p.restitution, p.friction, p.rolling_friction)
+                    for p in (self.contact.pairs if self.contact else ())}
+        return ContactTables.build(self.material.model, self.resolved_materials, self.material_names,
+                                   self.wall_materials, surfaces, self.radius_min)
+
+    @property
+    def rigid_walls(self) -> bool:
+        """One material: whether its walls are rigid (else they are of the material)."""
+        return all(w == RIGID for w in self.wall_materials)
+
+    @property
     def critical_dt(self) -> float:
-        """The stability limit of `dem_warp.materials.critical_time_step` (dt_fraction = 1)."""
-        return critical_time_step(self.material, self.radius_min)
+        """The stability limit of `dem_warp.materials.critical_time_step` (dt_fraction = 1); with
+        several materials, over every pair and wall (critical_time_step_tables)."""
+        tables = self.contact_tables
+        if tables is None:
+            return critical_time_step(self.material, self.radius_min)
+        names = self.material_names
+        used = sorted({names[i] for i in self.particle_materials} | {names[i] for i in self.insertion_materials()},
+                      key=names.index)
+        return critical_time_step_tables(self.material, dict(zip(names, self.resolved_materials)), tables,
+                                         tuple(used), len(self.wall_materials), self.radius_min)
 
     @property
     def dt(self) -> float:
@@ -729,6 +893,7 @@ class Scene:
                                      f"the bounding box of this block's spheres overlaps that of particles[{i}] "
                                      f"{_show([_rounded(lo_i), _rounded(hi_i)])}; "
                                      "blocks must not overlap (touching is fine)")
+        _check_material_names(self)
         sim = self.simulation
         limit = self.critical_dt
         if self.dt > limit * (1.0 + _TOL) and not sim.force_dt:
@@ -941,7 +1106,17 @@ def _domain(src, data) -> DomainSpec:
         raise SceneError(src, "domain.walls", data["walls"], f"duplicate wall; each of {', '.join(WALLS)} at most once")
     planes = tuple(_plane(src, f"domain.planes[{i}]", p)
                    for i, p in enumerate(_array(src, "domain.planes", data.get("planes", ()))))
-    return DomainSpec(lower=lower, upper=upper, walls=walls, planes=planes)
+    wall_material = data.get("wall_material")
+    if isinstance(wall_material, Mapping):
+        for face, name in wall_material.items():
+            _choice(src, f"domain.wall_material.{face}", face, walls or ("(no walls)",))
+            if not isinstance(name, str):
+                raise SceneError(src, f"domain.wall_material.{face}", name, "must be a material name (a string)")
+        wall_material = dict(wall_material)
+    elif wall_material is not None and not isinstance(wall_material, str):
+        raise SceneError(src, "domain.wall_material", wall_material,
+                         'must be a material name or "rigid", or a table {face = name}')
+    return DomainSpec(lower=lower, upper=upper, walls=walls, planes=planes, wall_material=wall_material)
 
 
 def _plane(src, key, data) -> Plane:
@@ -955,7 +1130,7 @@ def _plane(src, key, data) -> Plane:
     lower, upper = t.read("lower"), t.read("upper")
     if lower is not None and upper is not None and any(u < l for l, u in zip(lower, upper)):
         raise SceneError(src, f"{key}.upper", data["upper"], f"must be >= {key}.lower = {_show(lower)} on every axis")
-    return Plane(point=point, normal=normal, lower=lower, upper=upper)
+    return Plane(point=point, normal=normal, lower=lower, upper=upper, material=t.read("material"))
 
 
 def _material(src, data) -> Material:
@@ -982,6 +1157,62 @@ def _material(src, data) -> Material:
         tangential_stiffness_ratio=t.read("tangential_stiffness_ratio"),
         rolling_friction=t.read("rolling_friction"),
     )
+
+
+def _materials(src, data) -> tuple[MaterialSpec, ...]:
+    """[[materials]]: named entries, each valid alone as a [material] of its law would be."""
+    out = []
+    for i, entry in enumerate(_array(src, "materials", data)):
+        key = f"materials[{i}]"
+        t = _Table(src, key, entry, "materials")
+        name = t.read("name")
+        if not re.fullmatch(r"[A-Za-z0-9_-]+", name) or name == RIGID:
+            raise SceneError(src, f"{key}.name", name, f"must be letters, digits, _ and - (and not {RIGID!r})")
+        if name in (m.name for m in out):
+            raise SceneError(src, f"{key}.name", name, "must be unique among the materials")
+        out.append(MaterialSpec(**{k: t.read(k) for k in _keys_of("materials")}))
+    if not out:
+        raise SceneError(src, "materials", data, "must hold at least one material ([[materials]] with a name)")
+    return tuple(out)
+
+
+def _contact(src, data, materials: tuple[MaterialSpec, ...]) -> ContactSpec:
+    t = _Table(src, "contact", data, "contact")
+    model = t.read("model")
+    names = tuple(m.name for m in materials)
+    for i, m in enumerate(materials):  # the [material] rules of stiffness and E, per material
+        if model == "hertz" and m.stiffness is not None:
+            raise SceneError(src, f"materials[{i}].stiffness", m.stiffness,
+                             "only allowed for contact.model 'hooke' (hertz derives its stiffness from youngs_modulus)")
+        if m.youngs_modulus is None and m.stiffness is None:
+            raise SceneError(src, f"materials[{i}].youngs_modulus", _MISSING, "missing; required (a number > 0) for "
+                             "hertz, and for hooke without a stiffness")
+    pairs = []
+    for j, entry in enumerate(_array(src, "contact.pairs", data.get("pairs", ()))):
+        key = f"contact.pairs[{j}]"
+        p = _Table(src, key, entry, "contact.pairs")
+        raw = p.data.get("materials", _MISSING)
+        if raw is _MISSING:
+            raise SceneError(src, f"{key}.materials", raw, "missing; required: a list of 2 material names")
+        if isinstance(raw, str) or not isinstance(raw, Sequence) or len(raw) != 2:
+            raise SceneError(src, f"{key}.materials", raw, "must be a list of 2 material names")
+        for name in raw:
+            _material_name(src, f"{key}.materials", name, names)
+        if {tuple(raw), tuple(raw[::-1])} & {q.materials for q in pairs}:
+            raise SceneError(src, f"{key}.materials", list(raw), "this pair is already given; each pair at most once")
+        pairs.append(PairSpec(materials=tuple(raw), **{k: p.read(k) for k in ("restitution", "friction",
+                                                                              "rolling_friction")}))
+    return ContactSpec(model=model, pairs=tuple(pairs), **{k: t.read(k) for k in MODEL_WIDE if k != "model"})
+
+
+def _material_name(src, key, name, names, rigid: bool = False) -> str:
+    """A material name that the scene defines (or "rigid", where walls are meant)."""
+    allowed = names + ((RIGID,) if rigid else ())
+    if not isinstance(name, str) or name not in allowed:
+        hint = difflib.get_close_matches(str(name), allowed, n=1)
+        raise SceneError(src, key, name, f"unknown material; the scene's are {', '.join(map(repr, allowed))}"
+                         + (f"; did you mean {hint[0]!r}?" if hint else ""))
+    return name
 
 
 def _block(src, key, data) -> ParticleBlock:
@@ -1019,7 +1250,7 @@ def _block(src, key, data) -> ParticleBlock:
             raise SceneError(src, f"{key}.count", raw, "must be an integer >= 1 or a list of 3 integers >= 1")
         count = tuple(_integer(src, f"{key}.count[{a}]", n, ge=1) for a, n in enumerate(raw))
     block = ParticleBlock(kind=kind, radius=radius, size=size, packing_fraction=packing, lower=lower, upper=upper,
-                          count=count, velocity=t.read("velocity"), seed=t.read("seed"))
+                          count=count, velocity=t.read("velocity"), seed=t.read("seed"), material=t.read("material"))
     if kind == "random":
         return block
     jitter = t.read("jitter")
@@ -1090,7 +1321,8 @@ def _list_block(src, key, t: _Table) -> ParticleBlock:
             raise SceneError(src, f"{key}.velocities", raw,
                              f"must hold {len(positions)} [vx, vy, vz] (one per position)")
         velocities = tuple(_vector(src, f"{key}.velocities[{j}]", v) for j, v in enumerate(raw))
-    return ParticleBlock(kind="list", radius=radius, positions=positions, velocities=velocities)
+    return ParticleBlock(kind="list", radius=radius, positions=positions, velocities=velocities,
+                         material=t.read("material"))
 
 
 def _devices(src, data) -> DeviceSpec:
@@ -1157,7 +1389,7 @@ def _insertion(src, key, data) -> InsertionSpec:
         radius = t.read("radius")
     return InsertionSpec(**_region(src, key, t, kind), radius=radius, size=size, rate=rate, mass_rate=mass_rate,
                          total=t.read("total"), start=start, end=end, interval=t.read("interval"), velocity=velocity,
-                         velocity_max=velocity_max, seed=t.read("seed"))
+                         velocity_max=velocity_max, seed=t.read("seed"), material=t.read("material"))
 
 
 def _outlet(src, key, data, index: int) -> OutletSpec:
@@ -1166,6 +1398,29 @@ def _outlet(src, key, data, index: int) -> OutletSpec:
     if name is not None and not re.fullmatch(r"[A-Za-z0-9_]+", name):
         raise SceneError(src, f"{key}.name", name, "must be letters, digits and _ (it names observables)")
     return OutletSpec(**_region(src, key, t, kind), name=name or f"outlet{index}")
+
+
+def _resolved(m: MaterialSpec, contact: ContactSpec) -> Material:
+    """A [[materials]] entry as a full Material with [contact]'s law."""
+    return Material(model=contact.model, **{k: getattr(m, k) for k in PER_MATERIAL},
+                    **{k: getattr(contact, k) for k in MODEL_WIDE if k != "model"})
+
+
+def _check_material_names(scene: Scene):
+    """Every block, insertion and wall names a material the scene defines."""
+    src, names = scene.source, scene.material_names
+    for i, b in enumerate(scene.particles):
+        if b.material is not None:
+            _material_name(src, f"particles[{i}].material", b.material, names)
+    for i, s in enumerate(scene.insertions):
+        if s.material is not None:
+            _material_name(src, f"insertions[{i}].material", s.material, names)
+    wm = scene.domain.wall_material
+    for face, name in (wm.items() if isinstance(wm, Mapping) else [(None, wm)] if wm is not None else []):
+        _material_name(src, "domain.wall_material" + (f".{face}" if face else ""), name, names, rigid=True)
+    for i, p in enumerate(scene.domain.planes):
+        if p.material is not None:
+            _material_name(src, f"domain.planes[{i}].material", p.material, names, rigid=True)
 
 
 def _check_lifecycle(scene: Scene, tol: float):

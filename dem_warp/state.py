@@ -1,8 +1,9 @@
 """State: what changes each step, for the particles one device holds (owned + ghosts).
 
 Carried fields travel with a particle through sorting, exchange and migration: position x,
-velocity v, global id, radius; spin omega only when the model rotates (has friction); and,
-with tangential history, `slots` contact slots per particle (partner id, tangential spring
+velocity v, global id, radius; spin omega only when the model rotates (has friction); the
+material index only when the scene has several materials (model.tables); and, with tangential
+history, `slots` contact slots per particle (partner id, tangential spring
 displacement) laid out as entry i's slots at [i * slots, (i + 1) * slots). Scratch fields
 (force, torque, the next step's slots) are recomputed each step and never travel.
 """
@@ -19,25 +20,26 @@ EMPTY_SLOT = -1  # partner id of an unused slot; walls are -2 - wall index
 
 #: carried field -> its name in Simulation.gather(); renamed back, gathered arrays restart a run
 GATHERED = {"x": "position", "v": "velocity", "id": "id", "radius": "radius", "omega": "angular_velocity",
-            "hist_id": "contact_partner", "hist_xi": "contact_displacement"}
+            "material": "material", "hist_id": "contact_partner", "hist_xi": "contact_displacement"}
 
 
 class State:
     """Particle arrays of one device, with room for `capacity` entries."""
 
-    def __init__(self, capacity: int, rotation: bool, device, slots: int = 0):
+    def __init__(self, capacity: int, rotation: bool, device, slots: int = 0, materials: bool = False):
         self.rotation = rotation
         self.slots = slots
+        self.materials = materials
         self.device = device
         self.capacity = 0
         self.carried = ("x", "v", "id", "radius") + (("omega",) if rotation else ()) + (
-            ("hist_id", "hist_xi") if slots else ())
-        self.omega = self.torque = self.hist_id = self.hist_xi = self.hist_id_next = self.hist_xi_next = None
+            ("material",) if materials else ()) + (("hist_id", "hist_xi") if slots else ())
+        self.omega = self.material = self.torque = self.hist_id = self.hist_xi = self.hist_id_next = self.hist_xi_next = None
         self.grow(capacity, keep=0)
 
     @staticmethod
     def _dtype(name):
-        return {"id": wp.int32, "radius": wp.float32, "hist_id": wp.int32}.get(name, wp.vec3)
+        return {"id": wp.int32, "radius": wp.float32, "hist_id": wp.int32, "material": wp.int32}.get(name, wp.vec3)
 
     def width(self, name) -> int:
         """Array elements per particle entry."""
@@ -86,7 +88,7 @@ class State:
 
 
 @functools.cache
-def move_kernel(rotation: bool, mode: str):
+def move_kernel(rotation: bool, mode: str, materials: bool = False):
     """dst[d] = src[s] for every carried field but the slots; the pair (s, d) by mode:
     "gather" s = index[i], d = i (the grid's sort permutation); "scatter" flagged i only,
     s = i, d = index[i] - 1 (an inclusive scan of the flags); "copy" s = begin + i, d = offset + i."""
@@ -102,11 +104,13 @@ def move_kernel(rotation: bool, mode: str):
         pid: wp.array[wp.int32],
         radius: wp.array[wp.float32],
         omega: wp.array[wp.vec3],
+        material: wp.array[wp.int32],
         x_out: wp.array[wp.vec3],
         v_out: wp.array[wp.vec3],
         pid_out: wp.array[wp.int32],
         radius_out: wp.array[wp.float32],
         omega_out: wp.array[wp.vec3],
+        material_out: wp.array[wp.int32],
     ):
         i = wp.tid()
         s = begin + i
@@ -123,6 +127,8 @@ def move_kernel(rotation: bool, mode: str):
         radius_out[d] = radius[s]
         if wp.static(rotation):
             omega_out[d] = omega[s]
+        if wp.static(materials):
+            material_out[d] = material[s]
 
     return move_particles
 
@@ -162,8 +168,9 @@ def move_slots_kernel(mode: str):
 def move(src: State, dst: State, count: int, mode: str, index=None, flags=None, begin: int = 0, offset: int = 0):
     """Move `count` particles (all carried fields) from src to dst on their device; see move_kernel."""
     args = [index, flags, begin, offset]
-    wp.launch(move_kernel(src.rotation, mode), dim=count, inputs=args + [src.x, src.v, src.id, src.radius, src.omega],
-              outputs=[dst.x, dst.v, dst.id, dst.radius, dst.omega], device=dst.device)
+    wp.launch(move_kernel(src.rotation, mode, src.materials), dim=count,
+              inputs=args + [src.x, src.v, src.id, src.radius, src.omega, src.material],
+              outputs=[dst.x, dst.v, dst.id, dst.radius, dst.omega, dst.material], device=dst.device)
     if src.slots:
         wp.launch(move_slots_kernel(mode), dim=count * src.slots, inputs=args + [src.slots, src.hist_id, src.hist_xi],
                   outputs=[dst.hist_id, dst.hist_xi], device=dst.device)

@@ -120,12 +120,12 @@ class MpiTransport:
             req = self.comm.irecv(source=self.owner(src), tag=2 * tag)
             count = self._wait_value(req)
             dev = devices[dst]
-            staged = State(max(count, 1), dev.model.rotation, dev.device, dev.model.slots)
+            staged = State(max(count, 1), dev.model.rotation, dev.device, dev.model.slots, dev.model.tables is not None)
             host, reqs = {}, []
             for name in staged.carried:
                 w = staged.width(name)
                 shape = (count,) + ((w,) if w > 1 else ()) + ((3,) if name in ("x", "v", "omega", "hist_xi") else ())
-                host[name] = np.empty(shape, dtype=np.int32 if name in ("id", "hist_id") else np.float32)
+                host[name] = np.empty(shape, dtype=np.int32 if name in ("id", "hist_id", "material") else np.float32)
                 reqs.append(self.comm.Irecv(host[name], source=self.owner(src), tag=2 * tag + 1))
             self._wait(reqs)
             if count:

@@ -523,7 +523,8 @@ from dem_warp import scene as scene_mod  # noqa: E402
 SPECS = {"simulation": scene_mod.SimulationSpec, "domain": scene_mod.DomainSpec, "domain.planes": Plane,
          "material": scene_mod.Material, "particles": scene_mod.ParticleBlock, "devices": scene_mod.DeviceSpec,
          "output": scene_mod.OutputSpec, "particles.size": scene_mod.SizeDistribution,
-         "insertions": scene_mod.InsertionSpec, "outlets": scene_mod.OutletSpec}
+         "insertions": scene_mod.InsertionSpec, "outlets": scene_mod.OutletSpec,
+         "materials": scene_mod.MaterialSpec, "contact": scene_mod.ContactSpec, "contact.pairs": scene_mod.PairSpec}
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
 
@@ -583,6 +584,13 @@ def example_scene(section, k):
     d = {"domain": {"lower": [-0.05, -0.05, -0.05], "upper": [0.45, 0.1, 0.25]},
          "material": {"model": "hooke", "density": 2500.0, "youngs_modulus": 1e6},
          "particles": [copy.deepcopy(EXAMPLE_BLOCKS[kind])]}
+    if section in ("materials", "contact", "contact.pairs") or k.name in ("material", "wall_material"):
+        del d["material"]  # issue 13: two materials, glass and steel, named by the example values
+        d["contact"] = {"model": "hooke"}
+        d["materials"] = [{"name": "glass", "density": 2500.0, "youngs_modulus": 1e6},
+                          {"name": "steel", "density": 7800.0, "youngs_modulus": 2e6}]
+        if k.name == "wall_material":
+            d["domain"]["walls"] = ["z-"]
     if section == "domain.planes":
         d["domain"]["planes"] = [{"point": [0, 0, 0], "normal": [0, 0, 1], k.name: value}]
     elif section == "particles":
@@ -592,6 +600,13 @@ def example_scene(section, k):
         d[section] = [copy.deepcopy(EXAMPLE_LIFECYCLE[section][k.kinds[0] if k.name != "kind" else value])]
         d[section][0].pop(REPLACES.get(k.name), None)
         d[section][0][k.name] = value
+    elif section in ("materials", "contact", "contact.pairs"):
+        if section == "contact":
+            d["contact"][k.name] = value
+        elif section == "materials":
+            d["materials"][0][k.name] = value
+        else:
+            d["contact"]["pairs"] = [{"materials": ["glass", "steel"], k.name: value}]
     elif section == "particles.size":
         base = EXAMPLE_SIZES[value if k.name == "distribution" else k.kinds[0]]
         d["particles"] = [{**EXAMPLE_BLOCKS["random"], "size": {**base, k.name: value}}]
@@ -612,7 +627,8 @@ def test_each_documented_example_is_accepted_and_each_bound_enforced(section, na
         step = 1 if k.type == "integer" else 0.0
         outside = {"gt": limit, "ge": limit - (step or 1e-9 * max(1.0, abs(limit))), "lt": limit, "le": limit + (step or 1e-3)}
         bad = type(limit)(outside[bound]) if k.type == "integer" else float(outside[bound])
-        target = d["domain"]["planes"][0] if section == "domain.planes" else (
+        target = d["domain"]["planes"][0] if section == "domain.planes" else d["materials"][0] if (
+            section == "materials") else d["contact"]["pairs"][0] if section == "contact.pairs" else (
             d["particles"][0] if section == "particles" else d["particles"][0]["size"] if section == "particles.size"
             else d[section][0] if section in ("insertions", "outlets") else d[section])
         target[k.name] = bad
