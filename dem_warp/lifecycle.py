@@ -82,7 +82,9 @@ class Inserter:
 
     def __init__(self, specs, density: float, walls, dt: float, next_id: int, state: dict | None = None):
         self.specs = tuple(specs)
-        self.density = float(density)
+        # one density for every region, or one per region (several materials)
+        self.densities = [float(d) for d in density] if isinstance(density, (list, tuple)) else \
+            [float(density)] * len(self.specs)
         self.walls = tuple(walls)
         self.dt = float(dt)
         self.next_id = int(next_id)
@@ -126,7 +128,7 @@ class Inserter:
         spheres of its smallest radius)."""
         count, mass = self.owed(j, elapsed)
         if math.isfinite(mass):
-            count = min(count, math.ceil(mass / float(sphere_mass(self.specs[j].radius_range[0], self.density))) + 1)
+            count = min(count, math.ceil(mass / float(sphere_mass(self.specs[j].radius_range[0], self.densities[j]))) + 1)
         return int(count)
 
     def _due(self, j: int, time: float) -> bool:
@@ -150,10 +152,11 @@ class Inserter:
         return np.min([b[0] for b in boxes], axis=0) - reach, np.max([b[1] for b in boxes], axis=0) + reach
 
     def insert(self, time: float, present_x: np.ndarray, present_r: np.ndarray) -> dict:
-        """New spheres of every region due at `time`: {position (absolute), velocity, radius, id}.
+        """New spheres of every region due at `time`: {position (absolute), velocity, radius, id,
+        region (the index of the insertion each came from)}.
 
         present_x / present_r: the spheres that exist now near the regions (absolute, any order)."""
-        xs, vs, rs = [], [], []
+        xs, vs, rs, js = [], [], [], []
         near_x = np.asarray(present_x, np.float64).reshape(-1, 3)
         near_r = np.asarray(present_r, np.float64)
         for j, s in enumerate(self.specs):
@@ -172,17 +175,18 @@ class Inserter:
             xs.append(x)
             rs.append(r)
             vs.append(self._velocities(j, len(r)))
+            js.append(np.full(len(r), j, np.int32))
             self.inserted[j] += len(r)
-            self.inserted_mass[j] += float(np.sum(sphere_mass(r.astype(np.float32), self.density)))
+            self.inserted_mass[j] += float(np.sum(sphere_mass(r.astype(np.float32), self.densities[j])))
             near_x, near_r = np.concatenate([near_x, x]), np.concatenate([near_r, r])
         k = sum(len(r) for r in rs)
         ids = np.arange(self.next_id, self.next_id + k, dtype=np.int32)
         self.next_id += k
         if not k:
             return {"position": np.zeros((0, 3)), "velocity": np.zeros((0, 3), np.float32),
-                    "radius": np.zeros(0, np.float32), "id": ids}
+                    "radius": np.zeros(0, np.float32), "id": ids, "region": np.zeros(0, np.int32)}
         return {"position": np.concatenate(xs), "velocity": np.concatenate(vs).astype(np.float32),
-                "radius": np.concatenate(rs).astype(np.float32), "id": ids}
+                "radius": np.concatenate(rs).astype(np.float32), "id": ids, "region": np.concatenate(js)}
 
     def _velocities(self, j: int, k: int) -> np.ndarray:
         s = self.specs[j]
@@ -200,7 +204,7 @@ class Inserter:
         reach = r_big + (float(near_r.max()) if len(near_r) else r_big)
         inside = np.all((near_x > lo - reach) & (near_x < hi + reach), axis=1)
         ox, orad = near_x[inside], near_r[inside]
-        want = count if math.isfinite(count) else mass / float(sphere_mass(s.radius_range[0], self.density)) + 1
+        want = count if math.isfinite(count) else mass / float(sphere_mass(s.radius_range[0], self.densities[j])) + 1
         batch = int(min(max(2 * want, 16), 100000))
         px, pr, placed_mass = [], [], 0.0
         for _ in range(ROUNDS):
@@ -215,7 +219,7 @@ class Inserter:
                     continue
                 px.append(p)
                 pr.append(rp)
-                placed_mass += float(sphere_mass(np.float32(rp), self.density))
+                placed_mass += float(sphere_mass(np.float32(rp), self.densities[j]))
                 if len(px) >= count or placed_mass >= mass:
                     return np.asarray(px), np.asarray(pr)
         return np.asarray(px).reshape(-1, 3), np.asarray(pr)

@@ -109,7 +109,7 @@ class Simulation:
         grid_n = lifecycle.get("grid_particles") or max(n_ids, scene.n_particles + self._expected_inserts(scene))
         self.model = Model.from_scene(scene, int(grid_n))
         self.outlets = OutletArrays(scene.outlets, self.model) if scene.outlets else None
-        self.inserter = Inserter(scene.insertions, scene.material.density, self.model.walls, self.model.dt,
+        self.inserter = Inserter(scene.insertions, self._insertion_densities(scene), self.model.walls, self.model.dt,
                                  n_ids, lifecycle.get("insertion"))
         # outlet totals (count, checksum, mass per outlet) before this Simulation: a restart's
         self._removed_before = np.asarray(lifecycle.get("removed", [0] * (TALLY * len(scene.outlets))), np.uint64)
@@ -198,9 +198,14 @@ class Simulation:
     @staticmethod
     def _expected_inserts(scene) -> int:
         """Spheres the insertions add over the scene's run (sizes the grid's dense-table rule)."""
-        ins = Inserter(scene.insertions, scene.material.density, (), scene.dt, 0)
+        ins = Inserter(scene.insertions, Simulation._insertion_densities(scene), (), scene.dt, 0)
         run = scene.n_steps * scene.dt
         return sum(ins.count_bound(j, max(0.0, run - s.start + s.interval)) for j, s in enumerate(scene.insertions))
+
+    @staticmethod
+    def _insertion_densities(scene) -> list:
+        """The density of each insertion's material."""
+        return [scene.resolved_materials[m].density for m in scene.insertion_materials()]
 
     def _initial_particles(self) -> dict:
         p = self.scene.build_particles()
@@ -213,6 +218,8 @@ class Simulation:
         }
         if self.model.rotation:
             out["omega"] = np.zeros((n, 3), np.float32)
+        if self.model.tables is not None:
+            out["material"] = self.scene.particle_materials
         if self.model.slots:
             out["hist_id"] = np.full((n, self.model.slots), EMPTY_SLOT, np.int32)
             out["hist_xi"] = np.zeros((n, self.model.slots, 3), np.float32)
@@ -313,6 +320,8 @@ class Simulation:
                 "radius": new["radius"]}
         if self.model.rotation:
             part["omega"] = np.zeros((k, 3), np.float32)
+        if self.model.tables is not None:
+            part["material"] = np.asarray(self.scene.insertion_materials(), np.int32)[new["region"]]
         if self.model.slots:
             part["hist_id"] = np.full((k, self.model.slots), EMPTY_SLOT, np.int32)
             part["hist_xi"] = np.zeros((k, self.model.slots, 3), np.float32)
