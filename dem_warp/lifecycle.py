@@ -206,7 +206,8 @@ class Inserter:
         ox, orad = near_x[inside], near_r[inside]
         want = count if math.isfinite(count) else mass / float(sphere_mass(s.radius_range[0], self.densities[j])) + 1
         batch = int(min(max(2 * want, 16), 100000))
-        px, pr, placed_mass = [], [], 0.0
+        px, pr = np.empty((batch * ROUNDS, 3)), np.empty(batch * ROUNDS)
+        m, placed_mass = 0, 0.0
         for _ in range(ROUNDS):
             r = generate.sample_radii(self._size(j), batch, self.rngs[j])
             cand = sample_in_region(s, r, self.rngs[j])
@@ -215,11 +216,11 @@ class Inserter:
                 d = np.linalg.norm(cand[:, None, :] - ox[None, c0:c0 + 4096], axis=2)
                 ok &= np.all(d >= (r[:, None] + orad[None, c0:c0 + 4096]) * (1.0 + TOUCH), axis=1)
             for p, rp in zip(cand[ok], r[ok]):
-                if px and np.any(np.linalg.norm(np.asarray(px) - p, axis=1) < (np.asarray(pr) + rp) * (1.0 + TOUCH)):
+                if m and np.any(np.linalg.norm(px[:m] - p, axis=1) < (pr[:m] + rp) * (1.0 + TOUCH)):
                     continue
-                px.append(p)
-                pr.append(rp)
+                px[m], pr[m] = p, rp
+                m += 1
                 placed_mass += float(sphere_mass(np.float32(rp), self.densities[j]))
-                if len(px) >= count or placed_mass >= mass:
-                    return np.asarray(px), np.asarray(pr)
-        return np.asarray(px).reshape(-1, 3), np.asarray(pr)
+                if m >= count or placed_mass >= mass:
+                    return px[:m], pr[:m]
+        return px[:m], pr[:m]

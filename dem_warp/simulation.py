@@ -106,7 +106,7 @@ class Simulation:
         self.scene = scene
         lifecycle = lifecycle or {}
         n_ids = scene.n_particles if initial is None or not len(initial["id"]) else int(np.max(initial["id"])) + 1
-        grid_n = lifecycle.get("grid_particles") or max(n_ids, scene.n_particles + self._expected_inserts(scene))
+        grid_n = lifecycle.get("grid_particles") or max(n_ids, self._expected_particles(scene))
         self.model = Model.from_scene(scene, int(grid_n))
         self.outlets = OutletArrays(scene.outlets, self.model) if scene.outlets else None
         self.inserter = Inserter(scene.insertions, self._insertion_densities(scene), self.model.walls, self.model.dt,
@@ -196,11 +196,19 @@ class Simulation:
         return max([fall, *inserted] + ([float(np.max(np.linalg.norm(v, axis=1)))] if len(v) else []))
 
     @staticmethod
-    def _expected_inserts(scene) -> int:
-        """Spheres the insertions add over the scene's run (sizes the grid's dense-table rule)."""
+    def _expected_particles(scene) -> int:
+        """The particles to size the grid's dense-table rule for: the initial ones plus what the
+        insertions add (with total or end), at most a domain full of the smallest spheres at a
+        packing of 0.64; an insertion without either may fill it. Not the run's length, so
+        --steps changes no kernel."""
+        if not scene.insertions:
+            return scene.n_particles
         ins = Inserter(scene.insertions, Simulation._insertion_densities(scene), (), scene.dt, 0)
-        run = scene.n_steps * scene.dt
-        return sum(ins.count_bound(j, max(0.0, run - s.start + s.interval)) for j, s in enumerate(scene.insertions))
+        volume = float(np.prod(np.subtract(scene.domain.upper, scene.domain.lower)))
+        full = int(0.64 * volume / (4.0 / 3.0 * math.pi * scene.radius_min ** 3))
+        added = sum(ins.count_bound(j, s.end - s.start) if s.end is not None else s.total if s.total is not None
+                    else full for j, s in enumerate(scene.insertions))
+        return max(scene.n_particles, min(scene.n_particles + added, full))
 
     @staticmethod
     def _insertion_densities(scene) -> list:

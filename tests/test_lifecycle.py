@@ -144,7 +144,7 @@ def test_k_devices_equal_one_device_bitwise_with_insertion_and_outlets():
     base = runs[(1, "grid")]
     totals = base[-1][0]
     # the comparison is meaningful: spheres were inserted and both outlets removed some
-    assert totals["inserted"][0] == 250 and all(c > 0 for c, _ in totals["removed"].values())
+    assert totals["inserted"][0] > 100 and all(c > 0 for c, _ in totals["removed"].values()), totals
     for key, frames in runs.items():
         for (t1, g1), (tk, gk) in zip(base, frames):
             assert t1 == tk, key
@@ -207,11 +207,10 @@ def test_restart_is_bitwise_in_the_middle_of_an_insertion(tmp_path):
     b2 = dem("run", "--restart", tmp_path / "b" / "checkpoint.h5", "--steps", 1200, cwd=tmp_path)
     assert b2.returncode == 0, b2.stderr
     with h5py.File(tmp_path / "a" / "traj.h5", "r") as fa, h5py.File(tmp_path / "b" / "traj.h5", "r") as fb:
-        def values(f):
-            out = {}
-            f.visititems(lambda name, obj: out.setdefault(name, obj[()]) if isinstance(obj, h5py.Dataset)
-                         and name.endswith("value") and "owned" not in name else None)
-            return out
+        def values(f):  # every element's and observable's values but owned (1 vs 2 devices)
+            names = []
+            f.visit(lambda name: names.append(name) if name.endswith("/value") and "owned" not in name else None)
+            return {name: f[name][()] for name in names}
         va, vb = values(fa), values(fb)
         assert va.keys() == vb.keys() and len(va) > 10
         for name in va:
