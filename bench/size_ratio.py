@@ -2,15 +2,16 @@
 
 For size ratios R = 2, 3, 5 and two mixtures (bimodal: radii r and R r, half the mass each;
 uniform: radii uniform in [r_max / R, r_max]) against monodisperse spheres (R = 1) at the same
-particle count N in the same run: a dense random fill (packing 0.5, the scene's `packing`-free
-`count` form: N spheres in a walled box sized for that packing, dem_warp.generate's fill) falls
-under gravity with friction; the first steps are warm-up, then `steps` steps are timed.
-Reported per case: seconds per particle-step (whole step, and the force and grid phases) and
-their ratio to monodisperse, the candidates each sphere scans (others in its 27 voxels) and its
-near neighbours (gap below a tenth of the smallest radius), both counted in NumPy; and, for
-the question of a second grid level, the candidates a two-level grid would scan (spheres above
-a split radius in voxels of 2 r_max, the others in voxels of 2 r_split, each pair looked at
-from both sides as the force loop does now): a count, not a timing.
+particle count N in the same run: a dense random fill (N spheres, `count`, in a walled cube
+sized for packing 0.5: dem_warp.generate's fill) falls under gravity with friction. After
+warm-up steps, BLOCKS timed blocks of the case alternate with blocks of the monodisperse run,
+so that the shared machine's changing load hits both. Reported per case: seconds per
+particle-step (whole step; grid, force and integrate phases), the ratio to monodisperse (median
+over the blocks, and its range), the candidates each sphere scans (the others in its 27 voxels)
+and its near neighbours (gap below a tenth of the smallest radius), both counted in NumPy; and,
+for the question of a second grid level, the candidates a two-level grid would scan (spheres
+above a split radius in voxels of 2 r_max, the others in voxels of 2 r_split, each pair looked
+at from both sides as the force loop does now): a count, not a timing.
 
     python bench/size_ratio.py [--device cpu] [--quick]
 """
@@ -29,6 +30,11 @@ dw = C.dw
 
 PACKING = 0.5
 R_MAX = 0.004
+#: Timed blocks per case, each followed by a block of the monodisperse run.
+BLOCKS = 3
+#: A uniform mixture this narrow has monodisperse candidates, but no two radii are equal: it
+#: isolates what a contact of unequal radii costs (the contact law's per-pair coefficients).
+NEAR_MONO = 1.01
 
 
 def size_table(mixture: str, ratio: float):
@@ -54,8 +60,23 @@ def mean_volume(size) -> float:
 
 
 def scene(n: int, size, seed: int = 1):
-    side = (n * mean_volume(size) / PACKING) ** (1 / 3)
-    block = {"kind": "random", "lower": [0.0, 0.0, 0.0], "upper": [side] * 3, "count": n, "seed": seed}
+    return scene_in(n, size, (n * mean_volume(size) / PACKING) ** (1 / 3), seed)
+
+
+def sampled_volume(size) -> float:
+    """Mean sphere volume of a size table over 10^5 draws (any distribution)."""
+    spec = R_MAX if size is None else dw.Scene.from_dict({
+        "domain": {"lower": [0, 0, 0], "upper": [1, 1, 1]},
+        "material": {"model": "hooke", "density": 1.0, "youngs_modulus": 1e7},
+        "particles": [{"kind": "random", "lower": [0, 0, 0], "upper": [1, 1, 1], "count": 1, "size": size}]},
+    ).particles[0].size
+    return float(np.mean(4 / 3 * math.pi * generate.sample_radii(spec, 100_000, np.random.default_rng(0)) ** 3))
+
+
+def scene_in(n: int | None, size, side: float, seed: int = 1, packing: float | None = None):
+    """n spheres of `size` (or as many as fill `packing` of the box) at random in a walled cube of edge `side`."""
+    block = {"kind": "random", "lower": [0.0, 0.0, 0.0], "upper": [side] * 3, "seed": seed,
+             **({"count": n} if packing is None else {"packing_fraction": packing})}
     block.update({"radius": R_MAX} if size is None else {"size": size})
     return dw.Scene.from_dict({
         "simulation": {"dt_fraction": 0.1, "steps": 1, "gravity": [0.0, 0.0, -9.81]},
@@ -107,53 +128,113 @@ def candidates(pos, rad) -> dict:
     return out
 
 
-def run_case(n, mixture, ratio, device, warm, steps) -> dict:
+def build(n, mixture, ratio, device, warm):
+    """The case's row (fill, packing, candidates) and its warmed-up simulation."""
     size = size_table(mixture, ratio)
     t0 = time.perf_counter()
     s = scene(n, size)
     p = s.build_particles()
     fill_s = time.perf_counter() - t0
-    row = {"mixture": mixture if ratio != 1 else "mono", "ratio": ratio, "N": s.n_particles, "steps": steps,
-           "fill_s": fill_s, "packing": float(np.sum(4 / 3 * math.pi * p["radius"] ** 3)) / s.domain.upper[0] ** 3,
+    row = {"mixture": mixture if ratio != 1 else "mono", "ratio": ratio, "N": s.n_particles, "fill_s": fill_s,
+           "packing": float(np.sum(4 / 3 * math.pi * p["radius"] ** 3)) / s.domain.upper[0] ** 3,
            "radius_min": s.radius_min, "radius_max": s.radius_max, "dt": s.dt, **candidates(p["position"], p["radius"])}
     sim = dw.Simulation(s, devices=[device])
     sim.step(warm)
+    return row, sim
+
+
+def time_block(sim, steps, device) -> dict:
+    """Seconds per particle-step of `steps` steps: the whole step and its grid / force / integrate phases."""
     before = dict(sim.devices[0].times)
     wall = C.timed_steps(sim, steps, device)
     after = sim.devices[0].times
-    ps = n * steps
-    row.update(step_s_per_particle_step=wall / ps,
-               **{f"{k}_s_per_particle_step": (after[k] - before.get(k, 0.0)) / ps for k in ("grid", "force", "integrate")})
-    sim.close()
-    return row
+    ps = sim.scene.n_particles * steps
+    return {"step": wall / ps, **{k: (after[k] - before.get(k, 0.0)) / ps for k in ("grid", "force", "integrate")}}
+
+
+#: --fills: the packing fractions tried, in order, until the first that the fill refuses.
+LADDER = (0.50, 0.55, 0.58, 0.60, 0.62, 0.64, 0.66, 0.68, 0.70)
+FILL_SIZES = {
+    "mono": None,
+    "bimodal R=2": size_table("bimodal", 2), "bimodal R=5": size_table("bimodal", 5),
+    "uniform R=2": size_table("uniform", 2),
+    "lognormal": {"distribution": "lognormal", "mean": 0.003, "std": 0.001, "r_min": 0.0015, "r_max": 0.006},
+}
+
+
+def fills(args):
+    """The densest packing fraction the random fill reaches (LADDER steps) for each of FILL_SIZES:
+    packing_fraction given, in a walled cube sized for about N spheres at that fraction."""
+    n = 300 if args.quick else 4000
+    res = C.Results(args, "fill_packing", N=n, ladder=LADDER)
+    for name, size in FILL_SIZES.items():
+        reached, tried = None, []
+        for phi in LADDER[: 2 if args.quick else None]:
+            side = (n * sampled_volume(size) / phi) ** (1 / 3)
+            t0 = time.perf_counter()
+            try:
+                p = scene_in(None, size, side, packing=phi).build_particles()
+                ok = True
+            except dw.SceneError as e:
+                ok, p = False, None
+                tried.append({"packing_fraction": phi, "ok": False, "fill_s": time.perf_counter() - t0,
+                              "error": str(e)})
+                break
+            got = float(np.sum(4 / 3 * math.pi * p["radius"] ** 3)) / side**3
+            tried.append({"packing_fraction": phi, "ok": ok, "reached": got, "N": len(p["radius"]),
+                          "fill_s": time.perf_counter() - t0,
+                          "box_over_largest_diameter": side / (2 * float(p["radius"].max()))})
+            reached = got
+        res.add({"size": name, "N": n, "densest_reached": reached, "tries": tried})
+        print(f"{name}: densest {reached}, " + ", ".join(f"{t['packing_fraction']}: {'ok' if t['ok'] else 'refused'} "
+                                                          f"{t['fill_s']:.1f} s" for t in tried), flush=True)
+    print(f"wrote {res.path}")
 
 
 def main():
     ap = C.parser(__doc__.splitlines()[0])
+    ap.add_argument("--fills", action="store_true", help="measure the densest random fill instead")
     args = ap.parse_args()
+    if args.fills:
+        return fills(args)
     if args.quick:
-        n, ratios, mixtures, warm, steps = 1500, [1, 2], ["bimodal"], 1, 2
+        n, ratios, mixtures, warm, steps = 1500, [1, 2], ["bimodal"], 1, 1
     else:
-        n, ratios, mixtures, warm, steps = 20_000, [1, 2, 3, 5], ["bimodal", "uniform"], 3, 20
-    res = C.Results(args, "size_ratio", N=n, ratios=ratios, mixtures=mixtures, packing=PACKING)
-    rows = []
+        n, ratios, mixtures, warm, steps = 20_000, [1, 2, 3, 5], ["bimodal", "uniform"], 3, 7
+    res = C.Results(args, "size_ratio", N=n, ratios=ratios, mixtures=mixtures, packing=PACKING, blocks=BLOCKS,
+                    steps_per_block=steps)
+    mono, mono_sim = build(n, "mono", 1, args.device, warm)
+    rows = [mono]
     for mixture in mixtures:
-        for ratio in ratios:
-            if ratio == 1 and rows:
-                continue  # one monodisperse baseline serves both mixtures
+        for ratio in [r for r in ratios if r != 1] + ([NEAR_MONO] if mixture == "uniform" and not args.quick else []):
             if res.over_budget():
                 print("budget reached: skipping the rest")
                 break
-            row = run_case(n, mixture, ratio, args.device, warm, steps)
-            rows.append(row)
-            mono = rows[0]
+            row, sim = build(n, mixture, ratio, args.device, warm)
+            # alternate blocks of the case and of monodisperse, so that a change of the machine's load
+            # hits both; the ratio is the median over the blocks, its spread the min and max
+            pairs = [(time_block(sim, steps, args.device), time_block(mono_sim, steps, args.device))
+                     for _ in range(BLOCKS)]
+            sim.close()
+            for k in ("step", "grid", "force", "integrate"):
+                row[f"{k}_s_per_particle_step"] = float(np.median([c[k] for c, _ in pairs]))
+                mono.setdefault(f"{k}_samples", []).extend(m[k] for _, m in pairs)
             for k in ("step", "force"):
-                row[f"{k}_ratio_vs_mono"] = row[f"{k}_s_per_particle_step"] / mono[f"{k}_s_per_particle_step"]
+                ratios_k = [c[k] / m[k] for c, m in pairs]
+                row[f"{k}_ratio_vs_mono"] = float(np.median(ratios_k))
+                row[f"{k}_ratio_range"] = [float(min(ratios_k)), float(max(ratios_k))]
             row["candidates_ratio_vs_mono"] = row["candidates_per_particle"] / mono["candidates_per_particle"]
-            res.add(row)
+            row["steps"] = steps * BLOCKS
+            rows.append(row)
+            for k in ("step", "grid", "force", "integrate"):
+                mono[f"{k}_s_per_particle_step"] = float(np.median(mono[f"{k}_samples"]))
+            mono.update(step_ratio_vs_mono=1.0, force_ratio_vs_mono=1.0, candidates_ratio_vs_mono=1.0)
+            res.doc["rows"] = rows
+            res.save()
             print(f"{row['mixture']} R={ratio}: {row['step_s_per_particle_step'] * 1e9:.0f} ns per particle-step "
-                  f"(x{row['step_ratio_vs_mono']:.2f} mono), {row['candidates_per_particle']:.1f} candidates, "
-                  f"fill {row['fill_s']:.1f} s", flush=True)
+                  f"(x{row['step_ratio_vs_mono']:.2f} mono, {row['step_ratio_range']}), "
+                  f"{row['candidates_per_particle']:.1f} candidates, fill {row['fill_s']:.1f} s", flush=True)
+    mono_sim.close()
     for r in rows:
         r["step ns"] = r["step_s_per_particle_step"] * 1e9
         r["force ns"] = r["force_s_per_particle_step"] * 1e9
