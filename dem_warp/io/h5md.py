@@ -120,7 +120,8 @@ class TrajectoryWriter:
     def __init__(self, path: str | Path, scene, n_devices: int, rotation: bool, version: str,
                  append_after_step: int | None = None, walls=()):
         self.path = Path(path)
-        self.density = float(scene.material.density)
+        self.density = float(scene.material.density) if scene.contact_tables is None else \
+            [m.density for m in scene.resolved_materials]  # per material index
         self.n_devices = n_devices
         self.walls = walls
         self.elements = [e for e in PARTICLE_ELEMENTS if e != "angular_velocity" or rotation]

@@ -16,10 +16,12 @@ import math
 
 import numpy as np
 
-def kinetic_energy(frame: dict, density: float) -> float:
-    """Translational + rotational kinetic energy [J] of a gathered frame (float64 sums)."""
+def kinetic_energy(frame: dict, density) -> float:
+    """Translational + rotational kinetic energy [J] of a gathered frame (float64 sums); density
+    is one number, or one per material (indexed by the frame's "material")."""
     r = frame["radius"].astype(np.float64)
-    m = density * 4.0 / 3.0 * math.pi * r**3
+    rho = np.asarray(density, np.float64)
+    m = (rho[frame["material"]] if rho.ndim else rho) * 4.0 / 3.0 * math.pi * r**3
     v = frame["velocity"].astype(np.float64)
     energy = 0.5 * np.sum(m * np.einsum("ij,ij->i", v, v))
     if "angular_velocity" in frame:
