@@ -186,7 +186,7 @@ class Device:
         t0 = time.perf_counter()
         wp.launch(remove_in_outlets, dim=self.n,
                   inputs=[self.state.x, self.state.id, self.state.radius, self.bounds, *self.outlet_arrays,
-                          1.0 / self.outlets.radius_max],
+                          1.0 / self.outlets.radius_max, self.state.material],
                   outputs=[self.tallies])
         self._timed("integrate", t0)
 

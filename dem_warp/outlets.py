@@ -51,7 +51,9 @@ def remove_in_outlets(
     hi: wp.array[wp.vec3],
     axis: wp.array[wp.int32],
     cyl_radius: wp.array[wp.float32],
+    mass_scale: wp.array[wp.float32],
     inv_radius_max: float,
+    material: wp.array[wp.int32],
     tallies: wp.array[wp.uint64],
 ):
     i = wp.tid()
@@ -61,9 +63,12 @@ def remove_in_outlets(
     for k in range(kind.shape[0]):
         if in_region(xi, kind[k], lo[k], hi[k], axis[k], cyl_radius[k]):
             s = wp.float64(radius[i] * inv_radius_max)
+            s3 = s * s * s
+            if material.shape[0] > 0:  # several materials: density / the largest density (<= 1)
+                s3 = s3 * wp.float64(mass_scale[material[i]])
             wp.atomic_add(tallies, TALLY * k + COUNT, wp.uint64(1))
             wp.atomic_add(tallies, TALLY * k + CHECKSUM, mix_id(pid[i]))
-            wp.atomic_add(tallies, TALLY * k + MASS, wp.uint64(s * s * s * wp.float64(MASS_SCALE) + wp.float64(0.5)))
+            wp.atomic_add(tallies, TALLY * k + MASS, wp.uint64(s3 * wp.float64(MASS_SCALE) + wp.float64(0.5)))
             pid[i] = -1
             return
 
@@ -100,7 +105,8 @@ class OutletArrays:
             "cyl_radius": np.array([r[4] for r in rows], np.float32),
         }
         self.radius_max = float(np.float32(0.5 * model.grid.voxel))
-        self.density = float(model.contact.density)
+        self.density = float(max(model.densities))  # a MASS tally counts r^3 rho / (r_max^3 rho_max)
+        self.host["mass_scale"] = np.array(model.densities, np.float64) / self.density
 
     def __len__(self):
         return len(self.names)
@@ -110,7 +116,8 @@ class OutletArrays:
         h = self.host
         return [wp.array(h["kind"], dtype=wp.int32, device=device), wp.array(h["lo"], dtype=wp.vec3, device=device),
                 wp.array(h["hi"], dtype=wp.vec3, device=device), wp.array(h["axis"], dtype=wp.int32, device=device),
-                wp.array(h["cyl_radius"], dtype=wp.float32, device=device)]
+                wp.array(h["cyl_radius"], dtype=wp.float32, device=device),
+                wp.array(h["mass_scale"].astype(np.float32), dtype=wp.float32, device=device)]
 
     def mass(self, fixed: int) -> float:
         """Mass [kg] of a MASS tally."""

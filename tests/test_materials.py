@@ -332,3 +332,21 @@ def test_bad_material_values_are_one_line(change, key, problem):
     text = str(info.value)
     assert "\n" not in text and text.startswith(f"m.toml: {key}"), text
     assert problem in text, text
+
+
+def test_outlet_mass_counts_each_material_density():
+    """Spheres of densities 2500 and 7800 leave through an open face: the outlet's mass is the sum
+    of m = rho 4/3 pi r^3 by NumPy, within 1e-6 (the tally's float32 density ratio, 6e-8 relative,
+    and its fixed point, 2^-40 of a largest sphere each)."""
+    radii = [R, 0.6 * R, 0.8 * R]
+    blocks = [{"kind": "list", "radius": radii, "positions": [[-0.5 + 0.1 * j, 0, -0.9] for j in range(3)],
+               "velocities": [[0, 0, -1.0]] * 3, "material": "a"},
+              {"kind": "list", "radius": radii, "positions": [[0.2 + 0.1 * j, 0, -0.9] for j in range(3)],
+               "velocities": [[0, 0, -1.0]] * 3, "material": "b"}]
+    d = two_material_dict([A, B], particles=blocks, simulation={"dt": 1e-4, "steps": 2000},
+                          outlets=[{"kind": "face", "face": "z-", "name": "floor"}])
+    sim = dw.Simulation(Scene.from_dict(d))
+    sim.step(2000)
+    count, mass = sim.lifecycle_totals()["removed"]["floor"]
+    expected = sum(rho * 4 / 3 * math.pi * np.sum(np.float32(radii).astype(np.float64) ** 3) for rho in (2500.0, 7800.0))
+    assert count == 6 and mass == pytest.approx(expected, rel=1e-6)
