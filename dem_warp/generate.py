@@ -6,11 +6,11 @@ sampler calls `sample_radii`. Errors are `GenerateError`s naming the block key; 
 the file name.
 
 Dense fills (`random_fill`) run in two stages: random sequential addition (RSA) of the spheres,
-largest first, on a hash grid, which alone reaches about 0.3 of the box; when it stalls, the
-spheres it could not place are put at random and every overlap is removed by relaxation
-(each overlapping pair pushed apart along its line of centres, the smaller sphere moving more),
-which reaches about 0.6 monodisperse and more for wide size ranges (measured in
-docs/scene-reference.md's [[particles]] section and bench/README.md).
+largest first, on a hash grid, which stalls at about 0.25 of the box (monodisperse: a round of n
+candidates then places under 1 %); the spheres it could not place are put at random and every
+overlap is removed by relaxation (each overlapping pair pushed apart along its line of centres,
+the smaller sphere moving more). Measured with about 4,000 spheres in a walled cube
+(bench/size_ratio.py --fills): 0.60 monodisperse, 0.62 bimodal at size ratio 2, 0.64 at 5.
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ from collections import defaultdict
 
 import numpy as np
 
-__all__ = ["GenerateError", "acceptance", "build_block", "radius_bounds", "sample_radii", "number_weights"]
+__all__ = ["GenerateError", "SphereGrid", "acceptance", "build_block", "candidate_pairs", "number_weights",
+           "radius_bounds", "random_fill", "sample_radii"]
 
 #: Relative slack of geometric comparisons (scene.py's), so exactly touching spheres pass.
 TOL = 1e-9
@@ -146,30 +147,40 @@ def _radii_for_volume(spec, volume: float, rng) -> np.ndarray:
 
 
 class SphereGrid:
-    """Spheres hashed into cubic cells at least one largest diameter wide, so an overlap test
-    only visits the 27 cells around a centre."""
+    """Spheres hashed into cubic cells by size: level k has cells of 2 r_max / 2^k and holds the
+    spheres that fit one (a single level of one largest diameter when the radii are within a
+    factor 2), so a small sphere's test visits 27 cells per level, not the crowd of small spheres
+    in 27 cells of the largest diameter."""
 
-    def __init__(self, cell: float):
-        self.cell = cell
-        self.cells = defaultdict(list)
+    def __init__(self, largest: float):
+        self.top = 2.0 * largest  # cell of level 0: the largest diameter that will be added
+        self.levels = {}  # k -> {cell index: [(i, centre, radius)]}
 
-    def _cell(self, p):
-        return tuple(math.floor(c / self.cell) for c in p)
+    def _level(self, r) -> int:
+        k = 0
+        while self.top / 2 ** (k + 1) >= 2.0 * r:
+            k += 1
+        return k
 
     def find_overlap(self, p, r) -> int | None:
         """Index of a stored sphere that overlaps (touching is fine), or None."""
-        cx, cy, cz = self._cell(p)
-        for dx in (-1, 0, 1):
-            for dy in (-1, 0, 1):
-                for dz in (-1, 0, 1):
-                    for i, q, rq in self.cells.get((cx + dx, cy + dy, cz + dz), ()):
-                        d2 = (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2
-                        if d2 < ((r + rq) * (1.0 - TOL)) ** 2:
-                            return i
+        for k, cells in self.levels.items():
+            cell = self.top / 2**k
+            m = math.ceil((r + 0.5 * cell) / cell)  # level k's radii are <= cell / 2
+            cx, cy, cz = (math.floor(c / cell) for c in p)
+            for dx in range(-m, m + 1):
+                for dy in range(-m, m + 1):
+                    for dz in range(-m, m + 1):
+                        for i, q, rq in cells.get((cx + dx, cy + dy, cz + dz), ()):
+                            d2 = (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2
+                            if d2 < ((r + rq) * (1.0 - TOL)) ** 2:
+                                return i
         return None
 
     def add(self, i, p, r):
-        self.cells[self._cell(p)].append((i, tuple(p), r))
+        k = self._level(r)
+        cell = self.top / 2**k
+        self.levels.setdefault(k, defaultdict(list))[tuple(math.floor(c / cell) for c in p)].append((i, tuple(p), r))
 
 
 def build_block(key: str, block) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -206,7 +217,7 @@ def build_block(key: str, block) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def check_list(key, positions, rad):
     """Given centres must not overlap (touching is fine)."""
-    grid = SphereGrid(2.0 * rad.max())
+    grid = SphereGrid(float(rad.max()))
     for j, (p, r) in enumerate(zip(positions, rad.tolist())):
         other = grid.find_overlap(p, r)
         if other is not None:
@@ -278,7 +289,7 @@ def _rsa(lo, span, rad, rng):
     n = len(rad)
     order = np.argsort(-rad, kind="stable").tolist()
     lo_l, span_l, rad_l = lo.tolist(), span.tolist(), rad.tolist()
-    grid, pos, done = SphereGrid(2.0 * float(rad.max())), np.zeros((n, 3)), 0
+    grid, pos, done = SphereGrid(float(rad.max())), np.zeros((n, 3)), 0
     for _ in range(ATTEMPTS_PER_PARTICLE):
         before = done
         for u in rng.random((n, 3)).tolist():
@@ -298,30 +309,41 @@ def _rsa(lo, span, rad, rng):
     return pos, placed
 
 
-_OFFSETS = np.array([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)])
-
-
 def candidate_pairs(pos, rad, reach: float) -> tuple[np.ndarray, np.ndarray]:
-    """Every pair (i < j) with |x_i - x_j| < r_i + r_j + reach, from a cell list of cells
-    2 r_max + reach wide (vectorised: per centre, a sorted-key range per neighbour cell)."""
-    cell = 2.0 * float(rad.max()) + reach
-    ijk = np.floor((pos - pos.min(axis=0)) / cell).astype(np.int64) + 1
-    dims = ijk.max(axis=0) + 2
-    keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-    order = np.argsort(keys, kind="stable")
-    sorted_keys = keys[order]
-    near = ((ijk[:, None, 0] + _OFFSETS[:, 0]) * dims[1] + ijk[:, None, 1] + _OFFSETS[:, 1]) * dims[2] \
-        + ijk[:, None, 2] + _OFFSETS[:, 2]
-    start = np.searchsorted(sorted_keys, near, side="left").ravel()
-    count = np.searchsorted(sorted_keys, near, side="right").ravel() - start
-    total = int(count.sum())
-    i = np.repeat(np.repeat(np.arange(len(pos)), len(_OFFSETS)), count)
-    j = order[np.repeat(start, count) + np.arange(total) - np.repeat(np.cumsum(count) - count, count)]
-    keep = i < j
-    i, j = i[keep], j[keep]
-    d2 = np.sum((pos[j] - pos[i]) ** 2, axis=1)
-    keep = d2 < (rad[i] + rad[j] + reach) ** 2
-    return i[keep], j[keep]
+    """Every pair (i < j) with |x_i - x_j| < r_i + r_j + reach. Vectorised cell lists by size
+    (as SphereGrid: level k has cells of (2 r_max + reach) / 2^k and the spheres that fit one),
+    each level queried by every level over the cells its partners can reach."""
+    top = 2.0 * float(rad.max()) + reach
+    level = np.maximum(np.floor(np.log2(top / (2.0 * rad + reach))), 0).astype(np.int64)  # any level is correct
+    origin = pos.min(axis=0)
+    groups = {k: np.flatnonzero(level == k) for k in np.unique(level).tolist()}
+    found_i, found_j = [], []
+    for b, members in groups.items():
+        cell = top / 2**b
+        spans = {a: math.ceil((rad[q].max() + rad[members].max() + reach) / cell) for a, q in groups.items()}
+        shift = max(spans.values()) + 1  # keeps every neighbour index >= 0
+        ijk = np.floor((pos - origin) / cell).astype(np.int64) + shift
+        dims = ijk.max(axis=0) + shift + 1
+        keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+        order = members[np.argsort(keys[members], kind="stable")]
+        sorted_keys = keys[order]
+        for a, query in groups.items():
+            m = spans[a]
+            r = np.arange(-m, m + 1)
+            off = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+            near = ((ijk[query, None, 0] + off[:, 0]) * dims[1] + ijk[query, None, 1] + off[:, 1]) * dims[2] \
+                + ijk[query, None, 2] + off[:, 2]
+            start = np.searchsorted(sorted_keys, near, side="left").ravel()
+            count = np.searchsorted(sorted_keys, near, side="right").ravel() - start
+            total = int(count.sum())
+            i = np.repeat(np.repeat(query, len(off)), count)
+            j = order[np.repeat(start, count) + np.arange(total) - np.repeat(np.cumsum(count) - count, count)]
+            keep = i < j
+            i, j = i[keep], j[keep]
+            keep = np.sum((pos[j] - pos[i]) ** 2, axis=1) < (rad[i] + rad[j] + reach) ** 2
+            found_i.append(i[keep])
+            found_j.append(j[keep])
+    return np.concatenate(found_i), np.concatenate(found_j)
 
 
 def _relax(pos, rad, lo, hi):

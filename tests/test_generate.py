@@ -260,3 +260,32 @@ def test_radius_and_size_or_count_and_packing_fraction_not_both():
     d = fill_scene(radius=0.003, packing_fraction=0.2)
     d["particles"][0]["kind"] = "lattice"
     assert "particles[0].packing_fraction = 0.2: not used by kind 'lattice'" in error(d)
+
+
+@pytest.mark.parametrize("reach", [0.0, 0.02])
+def test_candidate_pairs_equal_a_brute_force(reach):
+    """The fill's vectorised pair search (cell levels by size) against all pairs: radii from 0.002
+    to 0.05 (several levels), centres clustered so that cells are crowded and empty."""
+    rng = np.random.default_rng(9)
+    rad = np.concatenate([rng.uniform(0.002, 0.006, 700), rng.uniform(0.03, 0.05, 30)])
+    pos = np.concatenate([rng.normal(0.0, 0.05, (400, 3)), rng.uniform(-0.3, 0.3, (330, 3))])
+    i, j = generate.candidate_pairs(pos, rad, reach)
+    d = np.sqrt(np.sum((pos[:, None] - pos[None]) ** 2, axis=-1))
+    bi, bj = np.nonzero(np.triu(d < rad[:, None] + rad[None] + reach, k=1))
+    assert len(bi) > 100 and np.all(i < j)
+    assert sorted(zip(i.tolist(), j.tolist())) == sorted(zip(bi.tolist(), bj.tolist()))
+
+
+def test_sphere_grid_finds_every_overlap_across_size_levels():
+    """SphereGrid (RSA and list checks) against a brute force: each query sphere, small or large,
+    reports an overlap exactly when one exists."""
+    rng = np.random.default_rng(2)
+    rad = rng.choice([0.002, 0.005, 0.02], 400)
+    pos = rng.uniform(0, 0.3, (400, 3))
+    grid = generate.SphereGrid(0.02)
+    for k in range(300):
+        grid.add(k, pos[k].tolist(), float(rad[k]))
+    for k in range(300, 400):
+        d = np.sqrt(np.sum((pos[:300] - pos[k]) ** 2, axis=1))
+        expected = np.any(d < (rad[:300] + rad[k]) * (1 - generate.TOL))
+        assert (grid.find_overlap(pos[k].tolist(), float(rad[k])) is not None) == expected
