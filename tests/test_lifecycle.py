@@ -449,3 +449,25 @@ def test_paraview_reads_each_frame_with_its_own_count(flow_run, tmp_path):
     with h5py.File(run_dir / "traj.h5", "r") as f:
         expected = f["observables/particle_count/value"][()].tolist()
     assert [int(v) for v in line.split()[1:]] == expected
+
+
+MPIRUN = __import__("shutil").which("mpirun", path=str(Path(sys.executable).parent)) or \
+    __import__("shutil").which("mpirun")
+
+
+@pytest.mark.skipif(MPIRUN is None, reason="no mpirun")
+def test_mpi_ranks_insert_and_remove_as_one_process(flow_run, tmp_path):
+    """FLOW on 2 MPI ranks (a slab each) writes the same traj.h5 values, bit for bit, as on 2
+    slabs in one process: every rank draws the same spheres from the gathered state."""
+    pytest.importorskip("mpi4py")
+    run_dir, _ = flow_run
+    done = subprocess.run([MPIRUN, "-n", "2", str(Path(sys.executable).parent / "dem-warp"), "run",
+                           str(run_dir / "scene.toml"), "--devices", "1", "--out", str(tmp_path / "mpi"), "--quiet"],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    with h5py.File(run_dir / "traj.h5", "r") as fa, h5py.File(tmp_path / "mpi" / "traj.h5", "r") as fb:
+        names = []
+        fa.visit(lambda name: names.append(name) if name.endswith("/value") else None)
+        assert len(names) > 10
+        for name in names:
+            assert np.array_equal(fa[name][()], fb[name][()], equal_nan=True), name
