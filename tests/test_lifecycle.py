@@ -92,7 +92,7 @@ def check_lifecycle_run(run_dir, scene, frames: int) -> np.ndarray:
             gone = set(previous["id"].tolist()) - set(ids.tolist())
             new = set(ids.tolist()) - set(previous["id"].tolist())
             assert not (new & seen), "an id came back"
-            assert not new or min(new) > max(seen), "a new id is not above every id before it"
+            assert not new or not seen or min(new) > max(seen), "a new id is not above every id before it"
             # mass removed in this frame: the gone spheres' masses (nothing inserted since the previous
             # frame can leave before this one here, the outlets being far from the regions), to float64
             # rounding of sums of a few hundred terms plus the tallies' 2^-40 fixed point: 1e-9 relative
