@@ -23,7 +23,7 @@ from test_lifecycle import check_lifecycle_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / "scenes"
-FIXED_COUNT = ["two_sphere", "wall_drop", "settle", "dam_break"]
+FIXED_COUNT = ["two_sphere", "wall_drop", "settle", "dam_break", "beads_on_plate"]
 VARYING_COUNT = ["hopper", "pour"]  # insertions / outlets (issue 13): the count changes
 SHIPPED = FIXED_COUNT + VARYING_COUNT
 G = 9.81
@@ -104,7 +104,8 @@ def test_shipped_scene_output(shipped_runs, name):
     # Energy plausibility: kinetic + gravitational potential energy may only fall (contacts
     # store or dissipate energy), within 1 % of the energy scale for the integrator.
     r = scene.build_particles()["radius"]
-    m = scene.material.density * 4 / 3 * np.pi * r**3
+    density = np.array([mat.density for mat in scene.resolved_materials])[scene.particle_materials]  # per sphere
+    m = density * 4 / 3 * np.pi * r**3
     g = np.array(scene.simulation.gravity)
     potential = -(m[None, :, None] * g * x.astype(np.float64)).sum(axis=(1, 2))
     change = (ke - ke[0]) + (potential - potential[0])
