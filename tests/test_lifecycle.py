@@ -140,6 +140,7 @@ def test_k_devices_equal_one_device_bitwise_with_insertion_and_outlets():
             runs[(k, selection)].append((sim.lifecycle_totals(), sim.gather()))
         if k > 1:
             assert sim.counters["rebalances"] >= 10
+        assert sum(d["grows"] for d in sim.stats["devices"]) > 0  # the arrays grew as spheres arrived
         sim.close()
     base = runs[(1, "grid")]
     totals = base[-1][0]
