@@ -13,8 +13,15 @@ bypassed and every slab sends its whole owned run to every slab within ceil(C) +
 as rebalancing does; the receivers' keep windows sort out the rest. Slabs one column wide
 (only given explicitly: balancing makes them at least MIN_SLAB_COLUMNS wide) are served the
 same way on every step, since a particle entering one can be a ghost of the slab beyond it. The census (census.py)
-then proves it: owned counts and an id checksum over all devices must equal the scene's at
-every monitor read, or the run stops.
+then proves it: owned counts and an id checksum over all devices must equal the expected ones
+at every monitor read, or the run stops.
+
+Particles come and go: after integration each device's outlets (outlets.py) mark the owned
+particles in an outlet region dead and tally them; on an insertion event, after the exchange,
+the particles near the regions are gathered from every device (and rank), lifecycle.Inserter
+draws the new ones in one global order, and each slab appends those in its keep window, as it
+does arrivals. The expected census is the initial particles plus those inserted minus the
+outlets' tallies, so it stays exact while the count changes.
 """
 
 from __future__ import annotations
