@@ -116,10 +116,13 @@ def main():
 
     ap = C.parser(__doc__.splitlines()[0])
     ap.add_argument("--before", default="", help="a folder holding an older dem_warp package to time as 'before'")
+    ap.add_argument("--cases", default="one,two_halves,two_layers", help="comma-separated (before is added with --before)")
+    ap.add_argument("--blocks", type=int, default=BLOCKS, help="rounds of one block per case")
     args = ap.parse_args()
-    dims, warm, steps, blocks = ((12, 6, 6), 2, 2, 2) if args.quick else ((40, 15, 20), 20, 100, BLOCKS)
-    cases = ["one", "two_halves", "two_layers"] + (["before"] if args.before else [])
-    res = C.Results(args, "materials", lattice=dims, dt=DT, spacing_over_diameter=SPACING / (2 * R), blocks=blocks,
+    dims, warm, steps, blocks = ((12, 6, 6), 2, 2, 2) if args.quick else ((40, 15, 20), 20, 100, args.blocks)
+    cases = args.cases.split(",") + (["before"] if args.before else [])
+    res = C.Results(args, "materials" + ("" if args.cases == "one,two_halves,two_layers" else "_" + "_".join(cases)),
+                    lattice=dims, dt=DT, spacing_over_diameter=SPACING / (2 * R), blocks=blocks,
                     warm_steps=warm, steps_per_block=steps, before=args.before or None)
     root = Path(__file__).resolve().parent.parent
     times = {c: [] for c in cases}

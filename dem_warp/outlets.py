@@ -64,7 +64,7 @@ def remove_in_outlets(
         if in_region(xi, kind[k], lo[k], hi[k], axis[k], cyl_radius[k]):
             s = wp.float64(radius[i] * inv_radius_max)
             s3 = s * s * s
-            if material.shape[0] > 0:  # several materials: density / the largest density (<= 1)
+            if mass_scale.shape[0] > 1:  # several materials: density / the largest density (<= 1)
                 s3 = s3 * wp.float64(mass_scale[material[i]])
             wp.atomic_add(tallies, TALLY * k + COUNT, wp.uint64(1))
             wp.atomic_add(tallies, TALLY * k + CHECKSUM, mix_id(pid[i]))

@@ -204,7 +204,8 @@ def _physics(scene: Scene) -> dict:
     d = scene.to_dict()
     sim = {k: v for k, v in d["simulation"].items() if k not in ("steps", "duration", "output_every")}
     return {"simulation": sim, "dt": scene.dt, "domain": d["domain"], "material": d.get("material"),
-            "materials": d.get("materials"), "contact": d.get("contact"), "n_particles": scene.n_particles, "insertions": d.get("insertions"), "outlets": d.get("outlets")}
+            "materials": d.get("materials"), "contact": d.get("contact"), "n_particles": scene.n_particles,
+            "insertions": d.get("insertions"), "outlets": d.get("outlets")}
 
 
 def _default_dir(scene: Scene, scene_path: str | None) -> Path:

@@ -36,6 +36,9 @@ class State:
             ("material",) if materials else ()) + (("hist_id", "hist_xi") if slots else ())
         self.omega = self.material = self.torque = self.hist_id = self.hist_xi = self.hist_id_next = self.hist_xi_next = None
         self.grow(capacity, keep=0)
+        if not materials:  # one element, never read: an array passed as None turns off the fast
+            # (contiguous) indexing of every array of a Warp CPU kernel, 15 % of the integrate kernel
+            self.material = wp.zeros(1, dtype=wp.int32, device=device)
 
     @staticmethod
     def _dtype(name):

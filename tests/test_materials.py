@@ -350,3 +350,21 @@ def test_outlet_mass_counts_each_material_density():
     count, mass = sim.lifecycle_totals()["removed"]["floor"]
     expected = sum(rho * 4 / 3 * math.pi * np.sum(np.float32(radii).astype(np.float64) ** 3) for rho in (2500.0, 7800.0))
     assert count == 6 and mass == pytest.approx(expected, rel=1e-6)
+
+
+def test_insertion_of_a_material():
+    """An insertion of material b (mass rate) adds spheres that carry b's index, and its mass is
+    counted with b's density (by NumPy from the inserted radii, to float32 radius rounding)."""
+    blocks = [{"kind": "list", "radius": R, "positions": [[-0.5, 0, 0]], "material": "a"}]
+    d = two_material_dict([A, B], particles=blocks, simulation={"dt": 1e-4, "steps": 10},
+                          insertions=[{"kind": "box", "lower": [0.0, 0.0, 0.0], "upper": [0.2, 0.2, 0.2], "radius": R,
+                                       "mass_rate": 100.0, "interval": 0.0005, "material": "b", "seed": 4}])
+    sim = dw.Simulation(Scene.from_dict(d))
+    sim.step(10)
+    g = sim.gather()
+    new = g["id"] >= 1
+    assert new.sum() > 1 and np.all(g["material"][new] == 1) and g["material"][~new].tolist() == [0]
+    count, mass = sim.lifecycle_totals()["inserted"]
+    assert count == new.sum()
+    expected = 7800.0 * 4 / 3 * math.pi * np.sum(g["radius"][new].astype(np.float64) ** 3)
+    assert mass == pytest.approx(expected, rel=1e-6)
