@@ -29,8 +29,9 @@ TOL = 1e-9
 ATTEMPTS_PER_PARTICLE = 100
 #: RSA hands over to relaxation after a round of n candidates placed fewer than this share of n.
 RSA_STALL = 0.01
-#: Relaxation sweeps at most, and sweeps without a 1 % smaller total overlap before giving up.
-RELAX_SWEEPS = 4000
+#: Relaxation sweeps at most (the fills of bench/size_ratio.py --fills that succeeded took up to
+#: 1,800), and sweeps without a 1 % smaller total overlap before giving up.
+RELAX_SWEEPS = 2500
 RELAX_PATIENCE = 100
 #: Each sweep moves a sphere by RELAX_OVERSHOOT x its share of every overlap (over-relaxation:
 #: 1.8 converged 2-5x faster than 1 on dense fills, 2 oscillates), to a gap of RELAX_GAP x the
