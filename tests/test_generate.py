@@ -206,6 +206,31 @@ def test_a_size_table_round_trips_through_toml(tmp_path):
     np.testing.assert_array_equal(t.build_particles()["position"], s.build_particles()["position"])
 
 
+def test_a_size_sub_table_after_the_block_reads_like_the_inline_table(tmp_path):
+    """TOML's [particles.size] after a [[particles]] block is that block's size table."""
+    path = tmp_path / "s.toml"
+    path.write_text("""
+[domain]
+lower = [0.0, 0.0, 0.0]
+upper = [0.1, 0.1, 0.1]
+[material]
+model = "hooke"
+density = 2500.0
+youngs_modulus = 1e7
+[[particles]]
+kind = "random"
+lower = [0.0, 0.0, 0.0]
+upper = [0.1, 0.1, 0.1]
+count = 200
+[particles.size]
+distribution = "discrete"
+radii = [0.003, 0.006]
+fractions = [0.5, 0.5]
+fraction_of = "mass"
+""")
+    assert Scene.from_toml(path).particles == Scene.from_dict(fill_scene(size=BIMODAL, count=200)).particles
+
+
 def error(d) -> str:
     with pytest.raises(SceneError) as info:
         Scene.from_dict(d, source="s.toml")
