@@ -232,6 +232,7 @@ class OutputSpec:
     dir: str | None = None  # None: runs/<scene file stem>
     checkpoint_every: int = 0  # frames between checkpoints; 0: at the end only
     overwrite: bool = False  # replace an existing run folder instead of refusing
+    author: str | None = None  # H5MD author name; None: $DEM_WARP_AUTHOR or "unknown"
 
 
 @dataclass(frozen=True)
@@ -536,6 +537,9 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
             "checkpoint_every = 10", 0, "", {"ge": 0}),
         Key("overwrite", "boolean", "Replace an existing run in the run folder instead of refusing.",
             "overwrite = true", False),
+        Key("author", "string", "The author's name written to traj.h5 (H5MD h5md/author/name); "
+            "$DEM_WARP_AUTHOR wins.", 'author = "Ada Lovelace"', None, default_text='"unknown"',
+            allowed="a non-empty string"),
     ),
     "insertions": (
         Key("kind", "choice", "Region the new spheres are placed in: box or cylinder (axis-aligned).",
@@ -1335,7 +1339,11 @@ def _output(src, data) -> OutputSpec:
     directory = t.read("dir")
     if directory is not None and not directory.strip():
         raise SceneError(src, "output.dir", directory, "must be a non-empty path")
-    return OutputSpec(dir=directory, checkpoint_every=t.read("checkpoint_every"), overwrite=t.read("overwrite"))
+    author = t.read("author")
+    if author is not None and not author.strip():
+        raise SceneError(src, "output.author", author, "must be a non-empty string")
+    return OutputSpec(dir=directory, checkpoint_every=t.read("checkpoint_every"), overwrite=t.read("overwrite"),
+                      author=author)
 
 
 def _kinded(src, key, data, section, kinds, by="kind") -> tuple[_Table, str]:

@@ -147,6 +147,16 @@ def test_author_default_is_not_the_login_name(tmp_path, monkeypatch):
         assert login is None or login == "unknown" or text(f["h5md/author"], "name") != login
 
 
+def test_author_from_the_scene(tmp_path, monkeypatch):
+    """output.author names the author when DEM_WARP_AUTHOR is unset (the variable wins)."""
+    monkeypatch.delenv(AUTHOR_ENV, raising=False)
+    scene = SCENE.with_overrides(['output.author="Grace Hopper"'])
+    w = TrajectoryWriter(tmp_path / "traj.h5", scene, n_devices=1, rotation=False, version="0")
+    w.close()
+    with h5py.File(tmp_path / "traj.h5", "r") as f:
+        assert text(f["h5md/author"], "name") == "Grace Hopper"
+
+
 def test_units_module(traj):
     """h5md/modules/units: version Integer[2] (the module is 1.0.0), system a fixed-length
     scalar string naming the SI system."""

@@ -13,7 +13,7 @@
 Every element of a group shares one step and one time dataset (HDF5 hard links, which H5MD
 allows). String attributes are fixed-length and scalar (boundary: rank 1, size 3) as the spec
 asks; a `unit` sits on each dimensional `value` and `time` dataset. The author is
-$DEM_WARP_AUTHOR, else the scene's output.author if it has one, else "unknown" (H5MD asks for
+$DEM_WARP_AUTHOR, else the scene's output.author, else "unknown" (H5MD asks for
 the real name, which a login name is not).
 Datasets are chunked with maxshape None along frames and the file is flushed after every frame,
 so an interrupted run leaves a readable file with every frame written so far.
@@ -73,7 +73,7 @@ def _set_string(obj, name: str, text: str):
 
 
 def author_name(scene=None) -> str:
-    """$DEM_WARP_AUTHOR, else the scene's output.author where its schema has one, else "unknown"."""
+    """$DEM_WARP_AUTHOR, else the scene's output.author, else "unknown"."""
     output = getattr(scene, "output", None)
     return (os.environ.get(AUTHOR_ENV, "").strip() or str(getattr(output, "author", "") or "").strip()
             or "unknown")
