@@ -121,7 +121,7 @@ def sample_radii(spec, n: int, rng: np.random.Generator) -> np.ndarray:
     else:
         raise ValueError(f"unknown distribution {kind!r}")
     out, have = np.empty(n), 0
-    batch = max(16, math.ceil(1.2 * n / acceptance(spec)))
+    batch = min(max(16, math.ceil(1.2 * n / acceptance(spec))), 1 << 20)  # at most 8 MB of draws at once
     while have < n:
         x = draw(batch)
         x = x[(x >= spec.r_min) & (x <= spec.r_max)][: n - have]
