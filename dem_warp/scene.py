@@ -474,8 +474,8 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
             kinds=("lattice", "random")),
         Key("packing_fraction", "number", "random, instead of count: draw radii until the spheres' volume "
             "reaches this fraction of the box's, and place them without overlap (random sequential addition, "
-            "then relaxation; measured in a large box, it reaches 0.60 monodisperse, more for wide "
-            "distributions: bench/README.md).", "packing_fraction = 0.3", None, "", {"gt": 0, "lt": 1},
+            "then relaxation; measured with about 4,000 spheres in a walled cube, it reaches 0.60 "
+            "monodisperse, 0.62 and 0.64 for bimodal mixtures of size ratio 2 and 5: bench/README.md, size_ratio).", "packing_fraction = 0.3", None, "", {"gt": 0, "lt": 1},
             kinds=("random",)),
         Key("spacing", "number", "Lattice pitch between centres, >= 2 radius (1 + jitter).", "spacing = 0.0066",
             None, "m", {"gt": 0}, default_text="2 radius (1 + jitter)", kinds=("lattice",)),
@@ -603,8 +603,8 @@ _SECTION_TEXT = {
     "contact.pairs": "Each entry of contact.pairs (`[[contact.pairs]]`).",
     "particles": "One or more blocks (`[[particles]]`); each places spheres in one way (`kind`). Blocks must "
                  "not overlap. The kinds column says which kinds use a key; any other key is refused.",
-    "particles.size": "The `size` table of a lattice or random block: the distribution its radii are drawn "
-                      "from (seeded by the block's seed). The kinds column names the distributions that use a "
+    "particles.size": "The `size` table of a lattice or random block (or of an insertion): the distribution "
+                      "its radii are drawn from (seeded by the block's seed). The kinds column names the distributions that use a "
                       "key; any other key is refused.",
     "devices": "How the domain is split and where the slabs run.",
     "output": "The run folder (see README: what a run writes).",
