@@ -475,8 +475,8 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("packing_fraction", "number", "random, instead of count: draw radii until the spheres' volume "
             "reaches this fraction of the box's, and place them without overlap (random sequential addition, "
             "then relaxation; measured with about 4,000 spheres in a walled cube, it reaches 0.60 "
-            "monodisperse, 0.62 and 0.64 for bimodal mixtures of size ratio 2 and 5: bench/README.md, size_ratio).", "packing_fraction = 0.3", None, "", {"gt": 0, "lt": 1},
-            kinds=("random",)),
+            "monodisperse, 0.62 and 0.64 for bimodal mixtures of size ratio 2 and 5: bench/README.md, "
+            "size_ratio).", "packing_fraction = 0.3", None, "", {"gt": 0, "lt": 1}, kinds=("random",)),
         Key("spacing", "number", "Lattice pitch between centres, >= 2 radius (1 + jitter).", "spacing = 0.0066",
             None, "m", {"gt": 0}, default_text="2 radius (1 + jitter)", kinds=("lattice",)),
         Key("jitter", "number", "Random displacement of each lattice centre, up to jitter x radius per axis.",
@@ -604,8 +604,8 @@ _SECTION_TEXT = {
     "particles": "One or more blocks (`[[particles]]`); each places spheres in one way (`kind`). Blocks must "
                  "not overlap. The kinds column says which kinds use a key; any other key is refused.",
     "particles.size": "The `size` table of a lattice or random block (or of an insertion): the distribution "
-                      "its radii are drawn from (seeded by the block's seed). The kinds column names the distributions that use a "
-                      "key; any other key is refused.",
+                      "its radii are drawn from (seeded by the block's seed). The kinds column names the "
+                      "distributions that use a key; any other key is refused.",
     "devices": "How the domain is split and where the slabs run.",
     "output": "The run folder (see README: what a run writes).",
     "insertions": "Zero or more regions (`[[insertions]]`) that add spheres during the run at a rate, never "
