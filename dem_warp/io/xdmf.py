@@ -3,7 +3,8 @@
 One Grid per frame: Polyvertex topology, XYZ geometry and the velocity / radius / id attributes
 (plus angular_velocity when present), each a HyperSlab DataItem selecting that frame's rows
 of the /particles/all/<element>/value dataset (with a varying particle count, only the
-frame's first observables/particle_count rows: its particles). The file is rewritten (to a temporary name,
+frame's first observables/particle_count rows: its particles; a frame without particles has an
+empty inline geometry). The file is rewritten (to a temporary name,
 then renamed) after every frame, so it always describes exactly the frames traj.h5 holds; so is
 the ParaView state beside it (traj.pvsm, paraview.py) that shows them.
 """
@@ -59,6 +60,11 @@ def write_xdmf(xdmf_path: str | Path, h5: h5py.File, h5name: str = "traj.h5"):
         out.append(f'        <Time Value="{float(times[k])!r}"/>\n')
         out.append(f'        <Topology TopologyType="Polyvertex" NumberOfElements="{n}" NodesPerElement="1"/>\n')
         out.append('        <Geometry GeometryType="XYZ">\n')
+        if not n:  # no particles yet (a pour's first frame): an empty inline item, which ParaView
+            # reads quietly (an empty hyperslab makes it print allocation errors)
+            out.append('          <DataItem Dimensions="0 3" NumberType="Float" Precision="8" Format="XML"></DataItem>\n')
+            out.append("        </Geometry>\n      </Grid>\n")
+            continue
         out.append(_hyperslab(h5name, position, k, n, "          "))
         out.append("        </Geometry>\n")
         for name in attrs:
