@@ -36,9 +36,15 @@ class State:
             ("material",) if materials else ()) + (("hist_id", "hist_xi") if slots else ())
         self.omega = self.material = self.torque = self.hist_id = self.hist_xi = self.hist_id_next = self.hist_xi_next = None
         self.grow(capacity, keep=0)
-        if not materials:  # one element, never read: an array passed as None turns off the fast
-            # (contiguous) indexing of every array of a Warp CPU kernel, 15 % of the integrate kernel
-            self.material = wp.zeros(1, dtype=wp.int32, device=device)
+        # The fields a model does not use are one element, never read, rather than None: an array
+        # passed as None turns off the fast (contiguous) indexing of every array of a Warp CPU
+        # kernel (the integrate kernel ran 15 % slower with one None array).
+        for name, used, dtype in (("omega", rotation, wp.vec3), ("torque", rotation, wp.vec3),
+                                  ("material", materials, wp.int32), ("hist_id", slots, wp.int32),
+                                  ("hist_xi", slots, wp.vec3), ("hist_id_next", slots, wp.int32),
+                                  ("hist_xi_next", slots, wp.vec3)):
+            if not used:
+                setattr(self, name, wp.zeros(1, dtype=dtype, device=device))
 
     @staticmethod
     def _dtype(name):

@@ -112,8 +112,11 @@ def generated_body(kernel):
 def test_model_no_more_than_the_scene_needs():
     frictionless = dw.Simulation(gas_scene(friction=0.0))
     frictional = dw.Simulation(gas_scene(friction=0.5))
-    assert frictionless.devices[0].state.omega is None and frictionless.devices[0].state.torque is None
-    assert frictional.devices[0].state.omega is not None
+    # without friction no spin per particle: omega and torque are one element, never read (not
+    # None, which would slow every CPU kernel that takes them: state.py)
+    assert frictionless.devices[0].state.omega.shape == frictionless.devices[0].state.torque.shape == (1,)
+    assert "omega" not in frictionless.devices[0].state.carried
+    assert frictional.devices[0].state.omega.shape[0] == frictional.devices[0].state.capacity
     assert "angular_velocity" not in frictionless.gather() and "angular_velocity" in frictional.gather()
     plain = generated_body(contact_kernel("hooke", False, False))
     walls = generated_body(contact_kernel("hooke", False, True))

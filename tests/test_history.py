@@ -144,10 +144,12 @@ def test_slot_overflow_is_reported():
 
 
 def test_no_history_no_slots():
-    assert dw.Simulation(dam_break(1)).devices[0].state.hist_id is None
-    frictionless = dam_break(1, tangential="history").with_overrides(["material.friction=0.0"])
-    assert dw.Simulation(frictionless).devices[0].state.hist_id is None
-    assert dw.Simulation(dam_break(1, tangential="history")).devices[0].state.hist_id is not None
+    # no slots: hist_id is one element, never read (not None: state.py), and does not travel
+    for scene in (dam_break(1), dam_break(1, tangential="history").with_overrides(["material.friction=0.0"])):
+        state = dw.Simulation(scene).devices[0].state
+        assert state.slots == 0 and state.hist_id.shape == (1,) and "hist_id" not in state.carried
+    state = dw.Simulation(dam_break(1, tangential="history")).devices[0].state
+    assert state.hist_id.shape[0] == state.slots * state.capacity > 0
 
 
 def pile_angles(tangential):
