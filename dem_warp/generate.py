@@ -30,9 +30,10 @@ ATTEMPTS_PER_PARTICLE = 100
 #: RSA hands over to relaxation after a round of n candidates placed fewer than this share of n.
 RSA_STALL = 0.01
 #: Relaxation sweeps at most (the fills of bench/size_ratio.py --fills that succeeded took up to
-#: 1,800), and sweeps without a 1 % smaller total overlap before giving up.
+#: 1,800); and it gives up when the total overlap did not halve over the last RELAX_WINDOW sweeps
+#: (converging fills cut it 3.5-8x per 300 sweeps, fills beyond their reach 1.4-1.7x).
 RELAX_SWEEPS = 2500
-RELAX_PATIENCE = 100
+RELAX_WINDOW = 300
 #: Each sweep moves a sphere by RELAX_OVERSHOOT x its share of every overlap (over-relaxation:
 #: 1.8 converged 2-5x faster than 1 on dense fills, 2 oscillates), to a gap of RELAX_GAP x the
 #: contact distance, which leaves room for the next sweep's pushes (1e-6 converged slower at 0.6).
@@ -354,7 +355,7 @@ def _relax(pos, rad, lo, hi):
     n = len(rad)
     skin = 0.5 * float(rad.min())
     vol = rad**3
-    best, stale, sweeps = math.inf, 0, 0
+    totals, sweeps = [], 0
     i = j = ref = None
     for sweeps in range(1, RELAX_SWEEPS + 1):
         if ref is None or np.max(np.sum((pos - ref) ** 2, axis=1)) > (0.5 * skin) ** 2:
@@ -367,13 +368,9 @@ def _relax(pos, rad, lo, hi):
         over = dist < contact
         if not over.any():
             return pos, 0, 0.0, sweeps
-        total = float(np.sum(contact[over] - dist[over]))
-        if total < 0.99 * best:
-            best, stale = total, 0
-        else:
-            stale += 1
-            if stale > RELAX_PATIENCE:
-                break
+        totals.append(float(np.sum(contact[over] - dist[over])))
+        if len(totals) > RELAX_WINDOW and totals[-1] > 0.5 * totals[-1 - RELAX_WINDOW]:
+            break
         ii, jj, dd, dist_o = i[over], j[over], d[over], dist[over]
         push = (contact[over] * (1.0 + RELAX_GAP) - dist_o) * RELAX_OVERSHOOT
         unit = np.where(dist_o[:, None] > 0.0, dd / np.maximum(dist_o, 1e-300)[:, None], [1.0, 0.0, 0.0])
