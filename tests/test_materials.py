@@ -263,27 +263,66 @@ def test_two_materials_k_devices_equal_one_device(selection):
     assert np.array_equal(two["material"], (two["id"] >= len(two["id"]) // 2).astype(np.int32))
 
 
-def test_two_materials_restart_is_bitwise(tmp_path):
+@pytest.fixture(scope="module")
+def two_material_run(tmp_path_factory):
+    """column_pair with steel-like b as a scene file, and its 200-step CLI run (1 device)."""
+    from test_cli import dem
+
+    base = tmp_path_factory.mktemp("two")
+    scene = Scene.from_dict(column_pair(7800.0))
+    path = base / "two.toml"
+    path.write_text(scene.to_toml())
+    r = dem("run", path, "--steps", 200, "--out", base / "full", *COMMON, cwd=base)
+    assert r.returncode == 0, r.stderr
+    return scene, path, base / "full"
+
+
+COMMON = ["--set", "simulation.output_every=50", "--quiet"]
+ELEMENTS = ("position", "velocity", "angular_velocity", "id", "radius")
+
+
+def same_frames(a, b):
+    from test_cli import frames_of
+
+    for k in ELEMENTS:
+        steps, full = frames_of(a, k)
+        got_steps, got = frames_of(b, k)
+        assert list(got_steps) == list(steps) == [0, 50, 100, 150, 200]
+        np.testing.assert_array_equal(got, full, err_msg=k)
+
+
+def test_two_materials_restart_is_bitwise(two_material_run, tmp_path):
     """CLI: 200 steps straight against 100 + a restart from the checkpoint; the checkpoint keeps
     every sphere's material."""
-    from test_cli import dem, frames_of
+    from test_cli import dem
 
-    scene = Scene.from_dict(column_pair(7800.0))
-    path = tmp_path / "two.toml"
-    path.write_text(scene.to_toml())
-    common = ["--set", "simulation.output_every=50", "--quiet"]
-    assert dem("run", path, "--steps", 200, "--out", tmp_path / "full", *common, cwd=tmp_path).returncode == 0
-    r = dem("run", path, "--steps", 100, "--out", tmp_path / "half", *common, cwd=tmp_path)
+    scene, path, full = two_material_run
+    r = dem("run", path, "--steps", 100, "--out", tmp_path / "half", *COMMON, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     with h5py.File(tmp_path / "half" / "checkpoint.h5") as f:
         np.testing.assert_array_equal(f["material"][()], scene.particle_materials[f["id"][()]])
     r = dem("run", "--restart", tmp_path / "half" / "checkpoint.h5", "--steps", 200, "--quiet", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    for k in ("position", "velocity", "angular_velocity"):
-        steps, full = frames_of(tmp_path / "full", k)
-        got_steps, got = frames_of(tmp_path / "half", k)
-        assert list(got_steps) == list(steps) == [0, 50, 100, 150, 200]
-        np.testing.assert_array_equal(got, full, err_msg=k)
+    same_frames(full, tmp_path / "half")
+
+
+MPIRUN = __import__("shutil").which("mpirun", path=str(Path(sys.executable).parent)) or \
+    __import__("shutil").which("mpirun")
+
+
+@pytest.mark.skipif(MPIRUN is None, reason="no mpirun")
+def test_two_materials_on_mpi_ranks_equal_one_device(two_material_run, tmp_path):
+    """2 MPI ranks (a slab each; the material index travels in the host buffers) against the
+    1-device run: the same frames, bit for bit."""
+    pytest.importorskip("mpi4py")
+    import subprocess
+
+    _, path, full = two_material_run
+    done = subprocess.run([MPIRUN, "-n", "2", str(Path(sys.executable).parent / "dem-warp"), "run", str(path),
+                           "--devices", "1", "--steps", "200", "--out", str(tmp_path / "mpi"), *COMMON],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    same_frames(full, tmp_path / "mpi")
 
 
 # --------------------------------------------------------------------------- bad values
