@@ -696,7 +696,8 @@ class Scene:
         for name in ("domain",) + (() if first else ("material",)) + (() if root.data.get("insertions") else ("particles",)):
             if name not in root.data:
                 raise SceneError(source, name, _MISSING, f"missing; the [{name}] section is required"
-                                 + (" (or [[insertions]] that add spheres)" if name == "particles" else ""))
+                                 + (" (or [[insertions]] that add spheres)" if name == "particles" else "")
+                                 + (" (or [[materials]] with [contact])" if name == "material" else ""))
         blocks = root.data.get("particles", ())
         if isinstance(blocks, (str, Mapping)) or not isinstance(blocks, Sequence) or not (blocks or root.data.get("insertions")):
             raise SceneError(source, "particles", blocks, "must be a non-empty array of tables ([[particles]])")

@@ -357,6 +357,12 @@ BAD = [
      "give [material] (one material) or [[materials]]"),
     (lambda d: d.pop("contact"), "contact", "missing; [[materials]] needs a [contact] section"),
     (lambda d: d["insertions"][0].update(material="sand"), "insertions[0].material = \"sand\"", "unknown material"),
+    (lambda d: d["domain"].update(walls=["z-"], wall_material={"x+": "steel"}), "domain.wall_material.x+ = \"x+\"",
+     "must be one of 'z-'"),
+    (lambda d: d["domain"].update(walls=["z-"], wall_material=3), "domain.wall_material = 3",
+     'must be a material name or "rigid", or a table {face = name}'),
+    (lambda d: d.pop("materials") and d.pop("contact"), "material", "missing; the [material] section is required "
+     "(or [[materials]] with [contact])"),
 ]
 
 
