@@ -126,7 +126,7 @@ def test_critical_dt_is_the_stiffest_pair():
 A = {"name": "a", "density": 2500.0, "stiffness": 1e4, "restitution": 0.9}
 B = {"name": "b", "density": 7800.0, "stiffness": 3e4, "restitution": 0.5}
 E_AB = 0.7  # explicit in [[contact.pairs]]
-WALL_X = 0.9
+WALL_X = 0.2
 
 
 def pair_constants():
@@ -142,37 +142,31 @@ def contact_time(k, m_eff, e):
     return math.pi / (math.sqrt(k / m_eff) * math.sqrt(1 - zeta**2))
 
 
-def test_two_material_impacts_restitution_and_contact_time():
-    """Head-on A-A, A-B, B-B pairs and A spheres on a wall of material b, PHASES entry phases each
-    (the approach of test_contact.py): the mean restitution of each group within 1 % of its
-    pair's e and every contact time within 1 % of pi / w_d of its pair's (k, m*, zeta): the
-    hooke law is matched to dt, exact in the mean over entry phases (test_contact's tolerances at
-    >= 19 steps per contact; every pair here has at least that, the stiffest exactly 19.37)."""
-    consts = pair_constants()
-    t_c = {g: contact_time(*c) for g, c in consts.items()}
-    dt = min(t_c.values()) / 19.37
-    blocks, groups = [], {}
-    for row, (group, left, right) in enumerate((("aa", "a", "a"), ("ab", "a", "b"), ("bb", "b", "b"))):
+def impacts(materials, contact, dt, duration):
+    """Head-on A-A, A-B, B-B pairs and A spheres on a plane of material b, PHASES entry phases
+    each (test_contact.py's approach: a contact starts after 1 + phase steps). Returns per group
+    (restitution per collision, contact time per collision, largest overlap per collision)."""
+    blocks = []
+    for row, (left, right) in enumerate((("a", "a"), ("a", "b"), ("b", "b"))):
         lpos, rpos = [], []
         for p in range(PHASES):
             half_gap = V * dt * (1.0 + (p + 0.5) / PHASES)
-            y, z = -0.8 + 0.2 * p, -0.6 + 0.4 * row
+            y, z = -0.2 + 0.05 * p, -0.15 + 0.1 * row
             lpos.append([-R - half_gap, y, z])
             rpos.append([R + half_gap, y, z])
         if left == right:
             pos = [q for pair in zip(lpos, rpos) for q in pair]
-            vel = [[V, 0, 0], [-V, 0, 0]] * PHASES
-            blocks.append({"kind": "list", "radius": R, "positions": pos, "velocities": vel, "material": left})
+            blocks.append({"kind": "list", "radius": R, "positions": pos, "velocities": [[V, 0, 0], [-V, 0, 0]] * PHASES,
+                           "material": left})
         else:
             blocks.append({"kind": "list", "radius": R, "positions": lpos, "velocities": [[V, 0, 0]] * PHASES,
                            "material": left})
             blocks.append({"kind": "list", "radius": R, "positions": rpos, "velocities": [[-V, 0, 0]] * PHASES,
                            "material": right})
-        groups[group] = len(blocks)
-    wpos = [[WALL_X - R - V * dt * (1.0 + (p + 0.5) / PHASES), -0.8 + 0.2 * p, 0.6] for p in range(PHASES)]
+    wpos = [[WALL_X - R - V * dt * (1.0 + (p + 0.5) / PHASES), -0.2 + 0.05 * p, 0.15] for p in range(PHASES)]
     blocks.append({"kind": "list", "radius": R, "positions": wpos, "velocities": [[V, 0, 0]] * PHASES, "material": "a"})
-    d = two_material_dict([A, B], {"pairs": [{"materials": ["a", "b"], "restitution": E_AB}]},
-                          domain={"lower": [-1, -1, -1], "upper": [1, 1, 1],
+    d = two_material_dict(materials, contact,
+                          domain={"lower": [-0.25, -0.25, -0.25], "upper": [0.25, 0.25, 0.25],
                                   "planes": [{"point": [WALL_X, 0, 0], "normal": [-1, 0, 0], "material": "b"}]},
                           particles=blocks, simulation={"dt": dt})
     sim = dw.Simulation(Scene.from_dict(d))
@@ -182,9 +176,8 @@ def test_two_material_impacts_restitution_and_contact_time():
     left = {"aa": np.arange(0, 2 * n, 2), "ab": np.arange(2 * n, 3 * n), "bb": np.arange(4 * n, 6 * n, 2)}
     right = {"aa": left["aa"] + 1, "ab": left["ab"] + n, "bb": left["bb"] + 1}
     wall = np.arange(6 * n, 7 * n)
-    gaps = {g: [] for g in consts}
-    steps = int(2.5 * max(t_c.values()) / dt)
-    for _ in range(steps):
+    gaps = {g: [] for g in ("aa", "ab", "bb", "a-wall")}
+    for _ in range(int(duration / dt)):
         sim.step(1)
         x = sim.gather()["position"].astype(np.float64)
         for g in left:
@@ -193,16 +186,69 @@ def test_two_material_impacts_restitution_and_contact_time():
     v = sim.gather()["velocity"].astype(np.float64)
     rest = {g: (v[right[g], 0] - v[left[g], 0]) / (2 * V) for g in left}
     rest["a-wall"] = -v[wall, 0] / V
-    for g, (k, m_eff, e) in consts.items():
-        assert abs(rest[g].mean() - e) / e < 0.01, (g, rest[g])
+    out = {}
+    for g, gap_steps in gaps.items():
         times = []
-        for gap in np.array(gaps[g]).T:
+        for gap in np.array(gap_steps).T:
             inside = np.flatnonzero(gap < 0)
             a, b = inside[0], inside[-1]
-            t_in = (a - 1) + gap[a - 1] / (gap[a - 1] - gap[a])
+            assert b + 1 < len(gap), f"{g}: the contact outlasts the run"
+            t_in = (a - 1) + gap[a - 1] / (gap[a - 1] - gap[a])  # linear interpolation of the crossings
             t_out = b + gap[b] / (gap[b] - gap[b + 1])
             times.append((t_out - t_in) * dt)
-        assert np.all(np.abs(np.array(times) - t_c[g]) / t_c[g] < 0.01), (g, np.array(times) / t_c[g])
+        out[g] = (rest[g], np.array(times), -np.array(gap_steps).min(axis=0))
+    return out
+
+
+def test_two_material_impacts_restitution_and_contact_time():
+    """hooke: the mean restitution of each group within 1 % of its pair's e and every contact
+    time within 1 % of pi / w_d of its pair's (k, m*, zeta), the constants by hand from the
+    mixing rules (pair_constants): the law is matched to dt, exact in the mean over entry phases
+    (test_contact's tolerances at >= 19 steps per contact; the stiffest pair here has 19.37)."""
+    consts = pair_constants()
+    t_c = {g: contact_time(*c) for g, c in consts.items()}
+    dt = min(t_c.values()) / 19.37
+    got = impacts([A, B], {"pairs": [{"materials": ["a", "b"], "restitution": E_AB}]}, dt, 2.5 * max(t_c.values()))
+    for g, (k, m_eff, e) in consts.items():
+        rest, times, _ = got[g]
+        assert abs(rest.mean() - e) / e < 0.01, (g, rest)
+        assert np.all(np.abs(times - t_c[g]) / t_c[g] < 0.01), (g, times / t_c[g])
+
+
+def test_two_material_hertz_impacts_follow_the_mixed_modulus():
+    """hertz, elastic (e = 1), glass-like a and steel-like b (E 6.3e7 / 2e8 Pa, nu 0.23 / 0.3):
+    each group's contact time and largest overlap against Hertz's analytic impact with its pair's
+    E* = 1 / sum (1 - nu^2)/E (by hand), m* and R* (R/2 for pairs, R on the wall):
+    delta_max = (15 m* v^2 / (16 E* sqrt(R*)))^(2/5), t_c = c delta_max / v with
+    c = 2 int_0^1 dx / sqrt(1 - x^(5/2)) = 2.9432 (NumPy quadrature here). At >= 150 steps per
+    contact both are within 0.5 % (the crossing interpolation and the step's sampling of the
+    overlap peak are O((pi / steps)^2) and O(1 / steps)); e within 1e-3 in the mean over the
+    entry phases and 3e-3 per collision (the force is sampled at step ends: an entry-phase error
+    of O(1 / steps) = 7e-3 at most, zero-mean over phases; symplectic Euler keeps the elastic
+    energy to O(dt^2))."""
+    a = {"name": "a", "density": 2500.0, "youngs_modulus": 6.3e7, "poisson_ratio": 0.23, "restitution": 1.0}
+    b = {"name": "b", "density": 7800.0, "youngs_modulus": 2.0e8, "poisson_ratio": 0.3, "restitution": 1.0}
+    u = (np.arange(100_000) + 0.5) / 100_000  # x = 1 - u^2 removes the end singularity; midpoint rule
+    c = 2.0 * np.mean(2.0 * u / np.sqrt(1.0 - (1.0 - u**2) ** 2.5))
+    assert abs(c - 2.9432) < 1e-4
+    m = {n: mat["density"] * 4 / 3 * math.pi * R**3 for n, mat in (("a", a), ("b", b))}
+
+    def e_star(p, q):
+        return 1.0 / ((1 - p["poisson_ratio"] ** 2) / p["youngs_modulus"] + (1 - q["poisson_ratio"] ** 2) / q["youngs_modulus"])
+
+    groups = {"aa": (m["a"] / 2, e_star(a, a), R / 2, 2 * V), "ab": (m["a"] * m["b"] / (m["a"] + m["b"]), e_star(a, b),
+              R / 2, 2 * V), "bb": (m["b"] / 2, e_star(b, b), R / 2, 2 * V), "a-wall": (m["a"], e_star(a, b), R, V)}
+    expect = {}
+    for g, (m_eff, es, r_eff, v) in groups.items():
+        delta = (15 * m_eff * v**2 / (16 * es * math.sqrt(r_eff))) ** 0.4
+        expect[g] = (delta, c * delta / v)
+    dt = min(t for _, t in expect.values()) / 150.37
+    got = impacts([a, b], {"model": "hertz"}, dt, 1.2 * max(t for _, t in expect.values()) + 4 * dt)
+    for g, (delta, t_c) in expect.items():
+        rest, times, overlap = got[g]
+        assert abs(rest.mean() - 1.0) < 1e-3 and np.all(np.abs(rest - 1.0) < 3e-3), (g, rest)
+        assert np.all(np.abs(times - t_c) / t_c < 0.005), (g, times / t_c)
+        assert np.all(np.abs(overlap - delta) / delta < 0.005), (g, overlap / delta)
 
 
 # --------------------------------------------------------------------------- exactness
