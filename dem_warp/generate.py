@@ -10,7 +10,7 @@ largest first, on a hash grid, which stalls at about 0.25 of the box (monodisper
 candidates then places under 1 %); the spheres it could not place are put at random and every
 overlap is removed by relaxation (each overlapping pair pushed apart along its line of centres,
 the smaller sphere moving more). Measured with about 4,000 spheres in a walled cube
-(bench/size_ratio.py --fills): 0.60 monodisperse, 0.62 bimodal at size ratio 2, 0.64 at 5.
+(bench/size_ratio.py --fills): 0.60 monodisperse, 0.62 bimodal at size ratio 2, 0.66 at 5.
 """
 
 from __future__ import annotations

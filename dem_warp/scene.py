@@ -475,7 +475,7 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("packing_fraction", "number", "random, instead of count: draw radii until the spheres' volume "
             "reaches this fraction of the box's, and place them without overlap (random sequential addition, "
             "then relaxation; measured with about 4,000 spheres in a walled cube, it reaches 0.60 "
-            "monodisperse, 0.62 and 0.64 for bimodal mixtures of size ratio 2 and 5: bench/README.md, "
+            "monodisperse, 0.62 and 0.66 for bimodal mixtures of size ratio 2 and 5: bench/README.md, "
             "size_ratio).", "packing_fraction = 0.3", None, "", {"gt": 0, "lt": 1}, kinds=("random",)),
         Key("spacing", "number", "Lattice pitch between centres, >= 2 radius (1 + jitter).", "spacing = 0.0066",
             None, "m", {"gt": 0}, default_text="2 radius (1 + jitter)", kinds=("lattice",)),
