@@ -256,15 +256,16 @@ def test_two_material_hertz_impacts_follow_the_mixed_modulus():
 FRICTIONAL = {"density": 2500.0, "stiffness": 500.0, "restitution": 0.5, "friction": 0.3}
 
 
-def column_pair(b_density=2500.0, devices=1, selection="grid", rebalance_every=0):
+def column_pair(b_density=2500.0, devices=1, selection="grid", rebalance_every=0, tangential="viscous"):
     """dam_break's two frictional columns (conftest), the left of material a, the right of b,
     moved to meet at the middle of the box (x = 0.2, the split plane of 2 devices) and thrown
     at each other at 0.5 m/s: a-b contacts across the plane, ghosts of both materials."""
     d = dam_break(twin=True, devices=devices, selection=selection, rebalance_every=rebalance_every).to_dict()
     d.pop("material")
     d["simulation"] = {"dt": 2e-5, "gravity": [0, 0, -9.81], "steps": 100}
-    d["contact"] = {"model": "hooke"}
-    d["materials"] = [{"name": "a", **FRICTIONAL}, {"name": "b", **FRICTIONAL, "density": b_density}]
+    d["contact"] = {"model": "hooke", "tangential": tangential}
+    surface = {**FRICTIONAL, **({"rolling_friction": 0.02} if tangential == "history" else {})}
+    d["materials"] = [{"name": "a", **surface}, {"name": "b", **surface, "density": b_density}]
     left, right = d["particles"]
     left = dict(left, lower=[0.12, 0, 0], upper=[0.2, 0.032, left["upper"][2]], velocity=[0.5, 0, 0], material="a")
     right = dict(right, lower=[0.2, 0, 0], upper=[0.28, 0.032, right["upper"][2]], velocity=[-0.5, 0, 0], material="b")
@@ -279,19 +280,21 @@ def gathered(d, steps, **kw):
     return sim, sim.gather()
 
 
-def test_identical_materials_through_the_tables_equal_one_material_bitwise():
+@pytest.mark.parametrize("tangential", ["viscous", "history"])
+def test_identical_materials_through_the_tables_equal_one_material_bitwise(tangential):
     """Two materials with the same values (so the tables kernel, since there are two) give
     exactly the one-material run: every mix returns its input for identical materials, and a
     partner of the same material and radius reuses the particle's own coefficients. The box
     walls are of material b: one material whose walls are of that material (not rigid) is the
-    one-material kernel with the pair's E*."""
-    one = column_pair()
+    one-material kernel with the pair's E*. With history (and rolling resistance) the contact
+    slots follow the same constants."""
+    one = column_pair(tangential=tangential)
     one["materials"] = one["materials"][:1]
     one["domain"]["wall_material"] = "a"
     for block in one["particles"]:
         block["material"] = "a"
     sim1, g1 = gathered(one, 300)
-    sim2, g2 = gathered(column_pair(), 300)
+    sim2, g2 = gathered(column_pair(tangential=tangential), 300)
     assert sim1.model.tables is None and sim2.model.tables is not None
     assert g1["velocity"].any() and set(g2["material"]) == {0, 1}
     for k in g1:
