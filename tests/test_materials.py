@@ -327,7 +327,7 @@ def two_material_run(tmp_path_factory):
 
 
 COMMON = ["--set", "simulation.output_every=50", "--quiet"]
-ELEMENTS = ("position", "velocity", "angular_velocity", "id", "radius")
+ELEMENTS = ("position", "velocity", "angular_velocity", "id", "radius", "material")
 
 
 def same_frames(a, b):
@@ -344,8 +344,15 @@ def test_two_materials_restart_is_bitwise(two_material_run, tmp_path):
     """CLI: 200 steps straight against 100 + a restart from the checkpoint; the checkpoint keeps
     every sphere's material."""
     from test_cli import dem
+    from test_io import check_xdmf
 
     scene, path, full = two_material_run
+    with h5py.File(full / "traj.h5") as f:  # traj.h5 names each sphere's material
+        assert list(f["parameters"].attrs["material_names"]) == ["a", "b"]
+        ids = f["particles/all/id/value"][()]
+        np.testing.assert_array_equal(f["particles/all/material/value"][()], scene.particle_materials[ids])
+    check_xdmf(full / "traj.xdmf", full / "traj.h5", 5)
+    assert 'Attribute Name="material"' in (full / "traj.xdmf").read_text()
     r = dem("run", path, "--steps", 100, "--out", tmp_path / "half", *COMMON, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     with h5py.File(tmp_path / "half" / "checkpoint.h5") as f:

@@ -4,7 +4,8 @@
                                modules/units (version = [1, 0], system = "SI")
     /particles/all/box         dimension = 3, boundary = ["none"] * 3; edges = upper - lower [m]
     /particles/all/<element>   position [m] (float64), velocity [m s-1], id, radius [m]
-                               [, angular_velocity [rad s-1]]: step (F,), time (F,) [s],
+                               [, angular_velocity [rad s-1]][, material (index into
+                               parameters' material_names; several materials only)]: step (F,), time (F,) [s],
                                value (F, N, 3) or (F, N); rows sorted by id
     /observables/<name>        OBSERVABLES below (F,), owned (F, K): step, time, value
                                [, LIFECYCLE_OBSERVABLES and per outlet outlet_<name>_count / _mass]
@@ -42,6 +43,7 @@ PARTICLE_ELEMENTS = {  # gathered name -> (dtype, trailing shape: 3 for vectors,
     "id": (np.int32, (), None),
     "radius": (np.float32, (), "m"),
     "angular_velocity": (np.float32, (3,), "rad s-1"),
+    "material": (np.int32, (), None),  # several materials: the index into parameters/material_names
 }
 OBSERVABLES = {  # name -> (dtype, unit or None for dimensionless counts and ratios, description)
     "kinetic_energy": (np.float64, "J", "translational + rotational kinetic energy at the frame"),
@@ -124,7 +126,8 @@ class TrajectoryWriter:
             [m.density for m in scene.resolved_materials]  # per material index
         self.n_devices = n_devices
         self.walls = walls
-        self.elements = [e for e in PARTICLE_ELEMENTS if e != "angular_velocity" or rotation]
+        self.elements = [e for e in PARTICLE_ELEMENTS if (e != "angular_velocity" or rotation)
+                         and (e != "material" or scene.contact_tables is not None)]
         self.varying = bool(getattr(scene, "insertions", ()) or getattr(scene, "outlets", ()))
         self.observables = dict(OBSERVABLES)
         if self.varying:
@@ -173,6 +176,7 @@ class TrajectoryWriter:
         params = f.create_group("parameters")
         params.attrs["program"] = "dem_warp"
         params.attrs.create("scene_toml", scene.to_toml(), dtype=STRINGS)
+        params.attrs.create("material_names", list(scene.material_names), dtype=STRINGS)
         params.create_dataset("domain_lower", data=lo)
         params.create_dataset("domain_upper", data=hi)
 

@@ -1,7 +1,7 @@
 """traj.xdmf: an XDMF 3 temporal collection over traj.h5, so ParaView opens the trajectory.
 
 One Grid per frame: Polyvertex topology, XYZ geometry and the velocity / radius / id attributes
-(plus angular_velocity when present), each a HyperSlab DataItem selecting that frame's rows
+(plus angular_velocity and material when present), each a HyperSlab DataItem selecting that frame's rows
 of the /particles/all/<element>/value dataset (with a varying particle count, only the
 frame's first observables/particle_count rows: its particles; a frame without particles has an
 empty inline geometry). The file is rewritten (to a temporary name,
@@ -51,7 +51,7 @@ def write_xdmf(xdmf_path: str | Path, h5: h5py.File, h5name: str = "traj.h5"):
     frames = position.shape[0]
     counts = (h5["observables/particle_count/value"][()] if "observables/particle_count" in h5
               else [position.shape[1]] * frames)
-    attrs = [name for name in ("velocity", "angular_velocity", "radius", "id") if name in part]
+    attrs = [name for name in ("velocity", "angular_velocity", "radius", "id", "material") if name in part]
     out = ['<?xml version="1.0" ?>\n', '<Xdmf Version="3.0">\n', "  <Domain>\n",
            '    <Grid Name="trajectory" GridType="Collection" CollectionType="Temporal">\n']
     for k in range(frames):
