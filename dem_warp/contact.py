@@ -208,16 +208,32 @@ def crossed_plane(x: wp.vec3, v: wp.vec3, dt: float, h: float, n: wp.vec3, lo: w
     return crossed
 
 
+@wp.func
+def minimum_image(d: float, length: float):
+    """The nearest periodic image of a coordinate difference |d| < length (wrapped positions)."""
+    if d > 0.5 * length:
+        return d - length
+    if d < -0.5 * length:
+        return d + length
+    return d
+
+
 @functools.cache
 def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False, dense: bool = False,
-                   tables: bool = False):
+                   tables: bool = False, periodic: tuple = ()):
     """The contact_forces kernel for one feature set (cached: one module per variant).
 
     dense: the grid also has a cell-start table over the device's window (a count per cell and
     an exclusive scan), so a row of three cells is two table reads instead of a search.
     tables: several materials: the constants come from the pair and wall tables (module doc);
     the scalar constants are then unused.
+    periodic: the axes ("y", "z") that wrap (grid.GridSpec.build): neighbour rows and cells wrap
+    and pair distances use the minimum image. A wrapped y row is searched afresh (rows are then
+    out of key order); periodic z adds, per row, one run for the cell across the z faces.
     """
+    wrap_y = "y" in periodic
+    wrap_z = "z" in periodic
+    parts = 2 if wrap_z else 1  # runs per (x, y) row: the z window, and the cell across the z faces
     # monitor slots (integrate.py imports this module, so not at the top)
     from .integrate import CROSSED, CROSSED_STEP, CROSSED_WALL, WALL_STEP, WALL_STEP_ID
 
@@ -268,6 +284,7 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         densities: wp.array[wp.float32],
         pair_table: wp.array[TableRow],
         wall_table: wp.array[TableRow],
+        period: wp.vec3,
         hist_id: wp.array[wp.int32],
         hist_xi: wp.array[wp.vec3],
         f: wp.array[wp.vec3],
@@ -330,17 +347,34 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
             cx = c[0] + dx
             if cx >= 0 and cx < dims[0]:
                 j = int(-1)  # the three (x, y) rows of a column are searched in key order
-                for dy in range(-1, 2):
-                    cy = c[1] + dy
-                    if cy >= 0 and cy < dims[1]:
+                for run in range(3 * parts):
+                    cy = c[1] + run // parts - 1
+                    za = z0
+                    zb = z1
+                    if wp.static(wrap_z):
+                        if run % 2 == 1:  # the cell across the z faces (none for an inner cell)
+                            za = 1
+                            zb = 0
+                            if c[2] == 0:
+                                za = dims[2] - 1
+                                zb = za
+                                j = int(-1)
+                            elif c[2] == dims[2] - 1:
+                                za = 0
+                                zb = 0
+                                j = int(-1)
+                    if wp.static(wrap_y):
+                        cy = (cy + dims[1]) % dims[1]
+                        j = int(-1)
+                    if cy >= 0 and cy < dims[1] and za <= zb:
                         j_end = live
-                        key_end = cell_key(cx, cy, z1, shift_x, shift_y, id_bits) + (wp.int64(1) << wp.int64(id_bits))
+                        key_end = cell_key(cx, cy, zb, shift_x, shift_y, id_bits) + (wp.int64(1) << wp.int64(id_bits))
                         if wp.static(dense):
                             row = ((cx - window_lo) * dims[1] + cy) * dims[2]
-                            j = cell_start[row + z0]
-                            j_end = cell_start[row + z1 + 1]
+                            j = cell_start[row + za]
+                            j_end = cell_start[row + zb + 1]
                         else:
-                            key_begin = cell_key(cx, cy, z0, shift_x, shift_y, id_bits)
+                            key_begin = cell_key(cx, cy, za, shift_x, shift_y, id_bits)
                             if j < 0:
                                 j = lower_bound(keys, 0, live, key_begin)
                             else:
@@ -351,6 +385,10 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                     break
                             if j != i:
                                 d = xi_pos - x[j]
+                                if wp.static(wrap_y):
+                                    d = wp.vec3(d[0], minimum_image(d[1], period[1]), d[2])
+                                if wp.static(wrap_z):
+                                    d = wp.vec3(d[0], d[1], minimum_image(d[2], period[2]))
                                 rj = radius[j]
                                 rsum = ri + rj
                                 dist2 = wp.dot(d, d)

@@ -69,7 +69,10 @@ class Device:
             box = [np.array(corner, np.float32) for corner in model.local_box()]  # the integrate kernel's exit check
             for face in outlets.faces if outlets else ():  # an outlet face is no exit: outlets.py removes
                 box[face[1] == "+"]["xyz".index(face[0])] = UNBOUNDED if face[1] == "+" else -UNBOUNDED
+            for axis in model.periodic:  # a periodic face is no exit: the kernel wraps
+                box[0]["xyz".index(axis)], box[1]["xyz".index(axis)] = -UNBOUNDED, UNBOUNDED
             self.box = [wp.vec3(*corner) for corner in box]
+            self.period = [wp.vec3(*v) for v in model.period()]  # (lower, length) of the wrap
             if outlets:
                 self.outlet_arrays = outlets.to_device(self.device)
                 self.tallies = wp.zeros(len(self.host_tallies), dtype=wp.uint64, device=self.device)
@@ -162,7 +165,7 @@ class Device:
                     shift_x, shift_y, id_bits, c.density, c.stiffness, c.damping_ratio, c.log_restitution, m.dt,
                     c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping, c.shear_pair, c.shear_wall,
                     c.tangential_ratio, c.rolling_friction, *self.walls,
-                    s.material, len(m.densities), self.densities, *self.tables, s.hist_id, s.hist_xi],
+                    s.material, len(m.densities), self.densities, *self.tables, self.period[1], s.hist_id, s.hist_xi],
             outputs=[s.f, s.torque, s.hist_id_next, s.hist_xi_next, self.monitor],
         )
         if m.slots:
@@ -173,10 +176,10 @@ class Device:
         t0 = time.perf_counter()
         m, s = self.model, self.state
         wp.launch(
-            integrate_kernel(m.rotation, m.tables is not None),
+            integrate_kernel(m.rotation, m.tables is not None, m.periodic),
             dim=self.n,
             inputs=[s.x, s.v, s.omega, s.f, s.torque, s.radius, s.id, self.bounds, wp.vec3(*m.gravity),
-                    m.dt, m.contact.density, s.material, self.densities, m.dt / m.grid.voxel, *self.box],
+                    m.dt, m.contact.density, s.material, self.densities, m.dt / m.grid.voxel, *self.box, *self.period],
             outputs=[self.monitor],
         )
         self._timed("integrate", t0)

@@ -37,8 +37,22 @@ class GridSpec:
     n_particles: int
 
     @staticmethod
-    def build(lower, upper, voxel: float, n_particles: int) -> "GridSpec":
-        dims = tuple(max(1, math.ceil((hi - lo) / voxel)) for lo, hi in zip(lower, upper))
+    def build(lower, upper, voxel: float, n_particles: int, periodic: tuple = ()) -> "GridSpec":
+        """periodic: axes ("y", "z") that wrap. Such an axis gets floor(L / d) cells, the last one
+        wider than d (cell_of clamps into it), so the cells next to a face across the wrap still
+        hold every partner within d; it needs at least 3, so that the 3 neighbour rows differ."""
+        dims = []
+        for a, (lo, hi) in enumerate(zip(lower, upper)):
+            if "xyz"[a] in periodic:
+                n = math.floor((hi - lo) / voxel)
+                if n < 3:
+                    raise ValueError(
+                        f"domain.periodic: the periodic axis {'xyz'[a]!r} is {hi - lo:g} m long, less than 3 voxels of "
+                        f"side {voxel:g} (the largest diameter); lengthen it to at least {3 * voxel:g} m")
+                dims.append(n)
+            else:
+                dims.append(max(1, math.ceil((hi - lo) / voxel)))
+        dims = tuple(dims)
         bits = tuple(max(1, math.ceil(math.log2(n))) if n > 1 else 1 for n in dims)
         id_bits = 0
         if sum(bits) > 62:

@@ -44,9 +44,24 @@ def note_exit(xi: wp.vec3, box_lo: wp.vec3, box_hi: wp.vec3, pid: wp.array[wp.in
             wp.atomic_max(monitor, EXIT + 2 * a + 1, float(pid[i]) + 1.0)
 
 
+@wp.func
+def wrap_coordinate(x: float, lower: float, length: float):
+    """A coordinate of a periodic axis moved back into [lower, lower + length) (one step moves
+    a particle less than a voxel, so one shift suffices)."""
+    if x < lower:
+        return x + length
+    if x >= lower + length:
+        return x - length
+    return x
+
+
 @functools.cache
-def integrate_kernel(rotation: bool, materials: bool = False):
-    """materials: several materials, the mass from the density of each particle's material."""
+def integrate_kernel(rotation: bool, materials: bool = False, periodic: tuple = ()):
+    """materials: several materials, the mass from the density of each particle's material.
+    periodic: the axes ("y", "z") whose coordinates are wrapped into the box after the move (the
+    exit check's box is unbounded on them: device.py)."""
+    wrap_y = "y" in periodic
+    wrap_z = "z" in periodic
 
     @wp.kernel(enable_backward=False, module="unique")
     def integrate_symplectic(
@@ -66,6 +81,8 @@ def integrate_kernel(rotation: bool, materials: bool = False):
         dt_over_voxel: float,
         box_lo: wp.vec3,
         box_hi: wp.vec3,
+        wrap_lo: wp.vec3,
+        period: wp.vec3,
         monitor: wp.array[wp.float32],
     ):
         i = wp.tid()
@@ -78,6 +95,10 @@ def integrate_kernel(rotation: bool, materials: bool = False):
             m = sphere_mass(r, density)
         vi = v[i] + (f[i] / m + gravity) * dt
         xi = x[i] + vi * dt
+        if wp.static(wrap_y):
+            xi = wp.vec3(xi[0], wrap_coordinate(xi[1], wrap_lo[1], period[1]), xi[2])
+        if wp.static(wrap_z):
+            xi = wp.vec3(xi[0], xi[1], wrap_coordinate(xi[2], wrap_lo[2], period[2]))
         v[i] = vi
         x[i] = xi
         finite = wp.isfinite(xi) and wp.isfinite(vi)

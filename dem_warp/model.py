@@ -93,6 +93,7 @@ class Model:
     box: tuple = ((-UNBOUNDED,) * 3, (UNBOUNDED,) * 3)  # absolute domain (lower, upper): centres stay inside
     faces: tuple = ()  # domain.walls: the box faces that are walls (the first len(faces) of `walls`)
     tables: ContactTables | None = None  # several materials: per-pair constants (None: `contact` is all)
+    periodic: tuple = ()  # domain.periodic: the axes ("y", "z") that wrap around
 
     @property
     def law(self) -> str:
@@ -115,9 +116,9 @@ class Model:
     @property
     def features(self) -> tuple:
         """The compile-time feature set: (law, friction, walls, history slots, rolling resistance,
-        dense cell table, per-pair material tables)."""
+        dense cell table, per-pair material tables, periodic axes)."""
         return (self.law, self.rotation, self.has_walls, self.slots, self.contact.rolling_friction > 0, self.grid.dense,
-                self.tables is not None)
+                self.tables is not None, self.periodic)
 
     @property
     def densities(self) -> tuple:
@@ -158,7 +159,7 @@ class Model:
             dt=float(scene.dt),
             gravity=tuple(float(g) for g in scene.simulation.gravity),
             grid=GridSpec.build([lo - o for lo, o in zip(lower, origin)], [hi - o for hi, o in zip(upper, origin)],
-                                scene.voxel_size, n_particles),
+                                scene.voxel_size, n_particles, tuple(scene.domain.periodic)),
             contact=contact,
             tables=tables,
             walls=tuple(walls),
@@ -166,11 +167,19 @@ class Model:
             origin=origin,
             box=(tuple(float(v) for v in lower), tuple(float(v) for v in upper)),
             faces=tuple(scene.domain.walls),
+            periodic=tuple(scene.domain.periodic),
         )
 
     def local_box(self) -> tuple:
         """The domain box in the devices' float32 frame: (lower, upper) of the exit check."""
         return tuple(self.to_local(np.asarray(corner, np.float64)[None])[0] for corner in self.box)
+
+    def period(self) -> tuple:
+        """(lower, length) of the periodic wrap in the local frame, float32 as the kernels use them: a
+        wrapped coordinate lies in [lower, lower + length) and pair distances are taken modulo length
+        (length is that of the float32 box, so wrapping and the minimum image agree exactly)."""
+        lo, hi = self.local_box()
+        return lo, (hi - lo).astype(np.float32)
 
     def to_local(self, x) -> np.ndarray:
         """Absolute positions (float64 or float32) -> the devices' float32 local frame."""

@@ -113,6 +113,7 @@ class DomainSpec:
     walls: tuple[str, ...] = ()
     planes: tuple[Plane, ...] = ()
     wall_material: str | dict | None = None  # a name for every box face, or {face: name}; None: rigid
+    periodic: tuple[str, ...] = ()  # axes ("y", "z") that wrap around
 
 
 @dataclass(frozen=True)
@@ -414,6 +415,11 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
             "[[materials]] name, or \"rigid\" (a rigid wall with each sphere's own surface values: the single "
             "[material] behaviour); or a table giving it per face.", 'wall_material = "steel"', None,
             allowed='a material name or "rigid", or a table {face = name}', default_text='"rigid"'),
+        Key("periodic", "other", "Axes that wrap around: a sphere leaving through one face re-enters through the "
+            "opposite one, and contacts across the faces use the minimum image. Neither face of a periodic axis "
+            "may be a wall or an outlet face, and its length must span at least 3 voxels (3 largest diameters). "
+            "Periodic x is not supported yet.", 'periodic = ["y", "z"]', (),
+            allowed="a list of distinct names from 'y', 'z'"),
     ),
     "domain.planes": (
         Key("point", "vector", "A point on the plane.", "point = [0.0, 0.0, 0.0]", unit="m"),
@@ -1109,6 +1115,10 @@ def _domain(src, data) -> DomainSpec:
                   for i, w in enumerate(_array(src, "domain.walls", data.get("walls", ()))))
     if len(set(walls)) != len(walls):
         raise SceneError(src, "domain.walls", data["walls"], f"duplicate wall; each of {', '.join(WALLS)} at most once")
+    periodic = tuple(_periodic_axis(src, f"domain.periodic[{i}]", a, walls)
+                     for i, a in enumerate(_array(src, "domain.periodic", data.get("periodic", ()))))
+    if len(set(periodic)) != len(periodic):
+        raise SceneError(src, "domain.periodic", data["periodic"], "duplicate axis; each of 'y', 'z' at most once")
     planes = tuple(_plane(src, f"domain.planes[{i}]", p)
                    for i, p in enumerate(_array(src, "domain.planes", data.get("planes", ()))))
     wall_material = data.get("wall_material")
@@ -1121,7 +1131,20 @@ def _domain(src, data) -> DomainSpec:
     elif wall_material is not None and not isinstance(wall_material, str):
         raise SceneError(src, "domain.wall_material", wall_material,
                          'must be a material name or "rigid", or a table {face = name}')
-    return DomainSpec(lower=lower, upper=upper, walls=walls, planes=planes, wall_material=wall_material)
+    return DomainSpec(lower=lower, upper=upper, walls=walls, planes=planes, wall_material=wall_material,
+                      periodic=tuple(sorted(periodic)))
+
+
+def _periodic_axis(src, key, axis, walls) -> str:
+    """One axis of domain.periodic: y or z, with no wall on either of its faces."""
+    if axis == "x":
+        raise SceneError(src, key, axis, "periodic x is not supported yet; allowed: 'y', 'z'")
+    _choice(src, key, axis, ("y", "z"))
+    faces = [f for f in walls if f[0] == axis]
+    if faces:
+        raise SceneError(src, key, axis, f"the face {faces[0]!r} is in domain.walls; a periodic axis has no walls "
+                         f"(remove {faces[0]!r} from domain.walls or {axis!r} from domain.periodic)")
+    return axis
 
 
 def _plane(src, key, data) -> Plane:
@@ -1475,6 +1498,9 @@ def _check_lifecycle(scene: Scene, tol: float):
             if reg.face in dom.walls:
                 raise SceneError(src, f"{key}.face", reg.face, "is in domain.walls; an outlet face must be open "
                                  f"(remove {reg.face!r} from domain.walls)")
+            if reg.face[0] in dom.periodic:
+                raise SceneError(src, f"{key}.face", reg.face, f"is a face of the periodic axis {reg.face[0]!r}; "
+                                 "an outlet face must be open (remove it from domain.periodic)")
             continue
         rlo, rhi = region_box(reg)
         if np.any(rhi <= lo) or np.any(rlo >= hi):

@@ -1,0 +1,199 @@
+"""Periodic boundaries (domain.periodic, y and z): wrap, minimum image, conservation, decomposition.
+
+Along a periodic axis a sphere leaving through one face re-enters through the other, neighbour
+cells wrap and pair distances use the minimum image; x (the slab axis) is refused for now.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+import dem_warp as dw
+from conftest import HOOKE, gas_state
+
+R = 0.005
+
+
+def periodic_scene(particles, lower, upper, periodic, walls=(), material=HOOKE, gravity=(0, 0, 0), devices=None,
+                   **sim):
+    return dw.Scene.from_dict({
+        "simulation": {"gravity": list(gravity), **sim},
+        "domain": {"lower": list(lower), "upper": list(upper), "walls": list(walls), "periodic": list(periodic)},
+        "material": material,
+        "particles": particles,
+        "devices": devices or {"kind": "cpu"},
+    })
+
+
+def gas(n=216, box=(0.0, 0.15), speed=0.3):
+    """A frictionless elastic gas, x between walls, y and z periodic."""
+    x, v = gas_state(n, box, R, 3, speed)
+    return periodic_scene([{"kind": "list", "radius": R, "positions": x.tolist(), "velocities": v.tolist()}],
+                          (box[0],) * 3, (box[1],) * 3, ["y", "z"], walls=["x-", "x+"], dt_fraction=0.1)
+
+
+def test_gas_conserves_periodic_momentum_and_wraps():
+    # The x walls push only along x, so the y and z momentum change only by the pair forces, which
+    # are exactly antisymmetric (the minimum image of -d is exactly minus that of d). What remains
+    # is float32 rounding of each particle's v += F/m dt: at most 2^-24 |v| per particle and step,
+    # a zero-mean walk over N = 216 particles and 1e4 steps, sqrt(N * steps) * 2^-24 * max|v|
+    # = 1.5e-5 m/s for max|v| = 1.7 m/s; bound 10 times that (measured: below 2e-6).
+    sim = dw.Simulation(gas())
+    s = sim.gather()
+    p0 = s["velocity"].astype(np.float64).sum(axis=0)
+    v_max = float(np.linalg.norm(s["velocity"], axis=1).max())
+    bound = 10 * math.sqrt(216 * 10_000) * 2.0**-24 * v_max
+    prev, wraps = s["position"], 0
+    for _ in range(100):
+        sim.step(100)
+        s = sim.gather()
+        x = s["position"]
+        # wrapped into the box, up to one float32 spacing at the faces (7.5e-9 m here)
+        assert np.all((x[:, 1:] >= -1e-8) & (x[:, 1:] <= 0.15 + 1e-8)), "positions are wrapped into the box"
+        # a jump of more than half the box in 100 steps (the fastest sphere moves < 2 cm) is a wrap
+        wraps += int((np.abs(x[:, 1:] - prev[:, 1:]) > 0.075).sum())
+        prev = x
+        p = s["velocity"].astype(np.float64).sum(axis=0)
+        assert np.abs(p[1:] - p0[1:]).max() < bound
+    assert sim.step_count == 10_000
+    assert wraps > 100, "spheres must cross the periodic faces"
+
+
+def periodic_thin(x, r, length):
+    """Drop spheres until no overlap, across the y and z faces too, exceeds 0.9 of the smaller radius."""
+    keep = []
+    for i in range(len(x)):
+        if keep:
+            k = np.array(keep)
+            d = x[k] - x[i]
+            d[:, 1:] -= length[1:] * np.round(d[:, 1:] / length[1:])
+            if np.any(r[k] + r[i] - np.linalg.norm(d, axis=1) > 0.9 * np.minimum(r[k], r[i])):
+                continue
+        keep.append(i)
+    return x[keep], r[keep]
+
+
+def minimum_image_forces(x, r, k, length):
+    """Hooke forces of every sphere, O(N^2) in float64 with the minimum image on y and z."""
+    d = x[:, None, :] - x[None, :, :]
+    d[..., 1:] -= length[1:] * np.round(d[..., 1:] / length[1:])
+    dist = np.linalg.norm(d, axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    delta = r[:, None] + r[None, :] - dist
+    touching = delta > 0
+    n = np.where(touching[..., None], d / np.where(touching, dist, 1)[..., None], 0)
+    wrapped = touching & np.any(np.abs(x[:, None, 1:] - x[None, :, 1:]) > 0.5 * length[1:], axis=-1)
+    return (k * np.where(touching, delta, 0)[..., None] * n).sum(axis=1), touching.sum() // 2, wrapped.sum() // 2
+
+
+@pytest.mark.parametrize("dense", [True, False], ids=["cell-table", "binary-search"])
+def test_contacts_across_the_wrap_match_minimum_image_brute_force(dense, monkeypatch):
+    # y is 10.25 voxels long (the last cell of the wrap is wider than d) and z 3.15 (the fewest
+    # allowed), both neighbour searches (grid.DENSE_CELLS forces the choice).
+    # Spheres at rest with overlaps: the first step's force is m v1 / dt (e = 1, no damping).
+    import dem_warp.grid as grid
+
+    monkeypatch.setattr(grid, "DENSE_CELLS", 10**9 if dense else 0)
+    rng = np.random.default_rng(5)
+    radius, n = 2 * R, 900
+    lower = np.array([-0.05, -0.1025, -0.0315])
+    upper = -lower
+    x, r = periodic_thin(rng.uniform(lower, upper, (n, 3)), rng.uniform(0.5 * radius, radius, n), upper - lower)
+    sc = periodic_scene([{"kind": "list", "radius": radius, "positions": [list(lower + radius)]}], lower, upper,
+                        ["y", "z"], dt=1e-6, max_overlap=1.0)
+    length = (upper - lower).astype(np.float32).astype(np.float64)
+    ref, pairs, wrapped = minimum_image_forces(x.astype(np.float32).astype(np.float64),
+                                               r.astype(np.float32).astype(np.float64), HOOKE["stiffness"], length)
+    assert wrapped > 10, "the configuration must contain contacts across the periodic faces"
+    m = len(x)
+    sim = dw.Simulation(sc, initial={"x": x.astype(np.float32), "v": np.zeros((m, 3), np.float32),
+                                     "id": np.arange(m, dtype=np.int32), "radius": r.astype(np.float32)})
+    assert sim.model.grid.dense == dense
+    sim.step(1)
+    s = sim.gather()
+    mass = HOOKE["density"] * 4 / 3 * math.pi * s["radius"].astype(np.float64) ** 3
+    got = s["velocity"].astype(np.float64) * (mass / sim.dt)[:, None]
+    # as in test_grid: float32 positions carry ~1e-7 relative error, an overlap error of ~1e-7 |x|;
+    # a missed or doubled contact would be off by a whole contact force (> 1e-3 of the largest)
+    tol = HOOKE["stiffness"] * 4e-7 * np.abs(x).max() + 1e-4 * np.abs(ref).max()
+    assert np.abs(got - ref).max() < tol
+
+
+def test_sphere_leaving_through_a_periodic_face_reenters_at_the_other():
+    # One sphere flying diagonally in y and z through an empty box: free flight, so its unwrapped
+    # position is x0 + v t; wrapped, that modulo the box. Bound: float32 rounding of x + v dt over
+    # 3000 steps, half a float32 spacing at 0.05 m (1.9e-9 m) per step = 5.6e-6 m; 1e-5 m.
+    x0, v = np.array([0.0, 0.04, -0.045]), np.array([0.0, 1.0, -0.8])
+    sc = periodic_scene([{"kind": "list", "radius": R, "positions": [x0.tolist()], "velocities": [v.tolist()]}],
+                        (-0.05,) * 3, (0.05,) * 3, ["y", "z"], dt=5e-5)
+    sim = dw.Simulation(sc)
+    sim.step(3000)
+    t = 3000 * sim.dt
+    expect = (x0 + v * t + 0.05) % 0.1 - 0.05
+    got = sim.gather()["position"][0].astype(np.float64)
+    assert abs(v[1] * t) > 0.1 and abs(v[2] * t) > 0.1  # it crossed both periodic axes
+    assert np.abs(got - expect).max() < 1e-5
+    # the same flight without periodic axes leaves the domain and stops the run
+    with pytest.raises(dw.StabilityError, match="left the domain"):
+        dw.Simulation(sc.with_overrides(["domain.periodic=[]"])).step(3000)
+
+
+def sliding_beds(devices=1, selection="grid", rebalance_every=0):
+    """Two frictional beds with tangential history on a floor, y periodic, sliding in +y and -y
+    across the wrap while they collapse along x (so spheres cross the slab planes too)."""
+    radius, width, height = 0.004, 0.08, 0.12
+    n = [int(width / (2.2 * radius)), int(0.032 / (2.2 * radius)), int(height / (2.2 * radius))]
+    block = {"kind": "lattice", "radius": radius, "lower": [0, 0, 0], "upper": [width, 0.032, height],
+             "count": n, "spacing": 2.2 * radius, "jitter": 0.05, "seed": 2, "velocity": [0.3, 0.3, 0.0]}
+    # the right bed is narrower: a balanced split then cuts the left one, which spreads across it
+    blocks = [block, {**block, "lower": [0.4 - 0.5 * width, 0, 0], "upper": [0.4, 0.032, height], "seed": 3,
+                      "count": [n[0] // 2] + n[1:], "velocity": [-0.3, -0.3, 0.0]}]
+    material = {"model": "hooke", "density": 2500.0, "stiffness": 500.0, "restitution": 0.5, "friction": 0.3,
+                "tangential": "history"}
+    return periodic_scene(blocks, (0, 0, 0), (0.4, 0.032, 0.2), ["y"], walls=["x-", "x+", "z-"], material=material,
+                          gravity=(0, 0, -9.81), dt_fraction=0.1,
+                          devices={"count": devices, "kind": "cpu", "selection": selection,
+                                   "rebalance_every": rebalance_every})
+
+
+@pytest.mark.parametrize("devices,selection", [(2, "grid"), (3, "prefix")])
+def test_decomposition_invariance_with_periodic_y(devices, selection):
+    ref = dw.Simulation(sliding_beds())
+    start = ref.gather()["position"][:, 1].copy()
+    ref.step(400)
+    sim = dw.Simulation(sliding_beds(devices, selection, rebalance_every=50))
+    sim.step(400)
+    a, b = ref.gather(), sim.gather()
+    for key in ("position", "velocity", "angular_velocity", "contact_partner", "contact_displacement"):
+        assert np.array_equal(a[key], b[key]), key
+    assert (a["contact_partner"] >= 0).sum() > 300  # history is in use
+    # in 400 steps (0.034 s) at 0.3 m/s a sphere moves < 11 mm in y, so a jump of more than 16 mm
+    # (half the period) is a wrap
+    jump = a["position"][:, 1] - start
+    assert (jump < -0.016).sum() > 10 and (jump > 0.016).sum() > 10, "spheres must cross the wrap both ways"
+    assert sum(d["migrated"] for d in sim.stats["devices"]) > 0
+
+
+@pytest.mark.parametrize("domain,match", [
+    ({"periodic": ["x"]}, r"domain\.periodic\[0\].*periodic x is not supported yet"),
+    ({"periodic": ["y"], "walls": ["y+"]}, r"domain\.periodic\[0\].*'y\+' is in domain\.walls"),
+    ({"periodic": ["z", "z"]}, r"domain\.periodic.*duplicate axis"),
+    ({"periodic": ["w"]}, r"domain\.periodic\[0\].*must be one of 'y', 'z'"),
+    ({"periodic": "y"}, r"domain\.periodic.*must be an array"),
+])
+def test_bad_periodic_input(domain, match):
+    with pytest.raises(dw.SceneError, match=match):
+        dw.Scene.from_dict({"domain": {"lower": [0, 0, 0], "upper": [1, 1, 1], **domain}, "material": HOOKE,
+                            "particles": [{"kind": "list", "radius": 0.01, "positions": [[0.5, 0.5, 0.5]]}]})
+
+
+def test_periodic_axis_shorter_than_three_voxels_and_periodic_outlet_face_are_refused():
+    short = periodic_scene([{"kind": "list", "radius": R, "positions": [[0.05, 0.012, 0.05]]}], (0, 0, 0),
+                           (0.1, 0.025, 0.1), ["y"])
+    with pytest.raises(ValueError, match=r"domain\.periodic: the periodic axis 'y' is 0\.025 m long, less than 3 voxels"):
+        dw.Simulation(short)
+    with pytest.raises(dw.SceneError, match=r"outlets\[0\]\.face.*periodic axis 'z'"):
+        dw.Scene.from_dict({"domain": {"lower": [0, 0, 0], "upper": [1, 1, 1], "periodic": ["z"]}, "material": HOOKE,
+                            "particles": [{"kind": "list", "radius": 0.01, "positions": [[0.5, 0.5, 0.5]]}],
+                            "outlets": [{"name": "out", "kind": "face", "face": "z-"}]})
