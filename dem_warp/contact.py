@@ -233,7 +233,7 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     """
     wrap_y = "y" in periodic
     wrap_z = "z" in periodic
-    parts = 2 if wrap_z else 1  # runs per (x, y) row: the z window, and the cell across the z faces
+    parts = 2 if wrap_z else 1  # runs per (x, y) row: the z window, and (wrap_z) the cell across the z faces
     # monitor slots (integrate.py imports this module, so not at the top)
     from .integrate import CROSSED, CROSSED_STEP, CROSSED_WALL, WALL_STEP, WALL_STEP_ID
 
@@ -347,14 +347,17 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
             cx = c[0] + dx
             if cx >= 0 and cx < dims[0]:
                 j = int(-1)  # the three (x, y) rows of a column are searched in key order
-                for run in range(3 * parts):
-                    cy = c[1] + run // parts - 1
+                for run in range(wp.static(3 * parts)):
+                    cy = c[1] + run - 1
                     za = z0
                     zb = z1
                     if wp.static(wrap_z):
+                        cy = c[1] + run // 2 - 1
+                    if wp.static(wrap_y):
+                        cy = (cy + dims[1]) % dims[1]
+                        j = int(-1)
+                    if wp.static(wrap_z):
                         if run % 2 == 1:  # the cell across the z faces (none for an inner cell)
-                            za = 1
-                            zb = 0
                             if c[2] == 0:
                                 za = dims[2] - 1
                                 zb = za
@@ -363,10 +366,9 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                 za = 0
                                 zb = 0
                                 j = int(-1)
-                    if wp.static(wrap_y):
-                        cy = (cy + dims[1]) % dims[1]
-                        j = int(-1)
-                    if cy >= 0 and cy < dims[1] and za <= zb:
+                            else:
+                                cy = -1
+                    if cy >= 0 and cy < dims[1]:
                         j_end = live
                         key_end = cell_key(cx, cy, zb, shift_x, shift_y, id_bits) + (wp.int64(1) << wp.int64(id_bits))
                         if wp.static(dense):

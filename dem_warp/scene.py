@@ -919,6 +919,14 @@ class Scene:
             raise SceneError(src, "devices.count", self.devices.count,
                              f"the domain's x extent {extent:g} holds {columns} voxel columns of {self.voxel_size:g} "
                              f"(2 * radius_max) and each device needs >= 2, so at most {columns // 2} device(s)")
+        for axis in dom.periodic:  # grid.GridSpec.build: the neighbour rows across the wrap must differ
+            a = "xyz".index(axis)
+            length = dom.upper[a] - dom.lower[a]
+            if math.floor(length / self.voxel_size) < 3:
+                raise SceneError(src, "domain.periodic", list(dom.periodic),
+                                 f"the periodic axis {axis!r} is {length:g} m long, less than 3 voxels of "
+                                 f"{self.voxel_size:g} (2 * radius_max); lengthen it to at least "
+                                 f"{3 * self.voxel_size:g} m or make it non-periodic")
         _check_lifecycle(self, tol)
 
 

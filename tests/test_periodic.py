@@ -38,7 +38,9 @@ def test_gas_conserves_periodic_momentum_and_wraps():
     # are exactly antisymmetric (the minimum image of -d is exactly minus that of d). What remains
     # is float32 rounding of each particle's v += F/m dt: at most 2^-24 |v| per particle and step,
     # a zero-mean walk over N = 216 particles and 1e4 steps, sqrt(N * steps) * 2^-24 * max|v|
-    # = 1.5e-5 m/s for max|v| = 1.7 m/s; bound 10 times that (measured: below 2e-6).
+    # = 1.0e-4 m/s for max|v| = 1.14 m/s; bound 10 times that (measured: 9.8e-7, as most spheres
+    # are out of contact on most steps). A contact missing its mirror across the wrap would shift
+    # the sum by a whole elastic impulse, 2 v_n ~ 0.5 m/s.
     sim = dw.Simulation(gas())
     s = sim.gather()
     p0 = s["velocity"].astype(np.float64).sum(axis=0)
@@ -189,10 +191,9 @@ def test_bad_periodic_input(domain, match):
 
 
 def test_periodic_axis_shorter_than_three_voxels_and_periodic_outlet_face_are_refused():
-    short = periodic_scene([{"kind": "list", "radius": R, "positions": [[0.05, 0.012, 0.05]]}], (0, 0, 0),
-                           (0.1, 0.025, 0.1), ["y"])
-    with pytest.raises(ValueError, match=r"domain\.periodic: the periodic axis 'y' is 0\.025 m long, less than 3 voxels"):
-        dw.Simulation(short)
+    with pytest.raises(dw.SceneError, match=r"domain\.periodic.*the periodic axis 'y' is 0\.025 m long, less than 3 voxels"):
+        periodic_scene([{"kind": "list", "radius": R, "positions": [[0.05, 0.012, 0.05]]}], (0, 0, 0),
+                       (0.1, 0.025, 0.1), ["y"])
     with pytest.raises(dw.SceneError, match=r"outlets\[0\]\.face.*periodic axis 'z'"):
         dw.Scene.from_dict({"domain": {"lower": [0, 0, 0], "upper": [1, 1, 1], "periodic": ["z"]}, "material": HOOKE,
                             "particles": [{"kind": "list", "radius": 0.01, "positions": [[0.5, 0.5, 0.5]]}],
