@@ -104,7 +104,9 @@ def liggghts_call(binary: str, ranks: int, text: str, name: str, work: Path) -> 
     cmd = [binary, "-in", str(script), "-log", str(log), "-echo", "none", "-screen", "none"]
     if ranks > 1:
         root = ["--allow-run-as-root"] if os.geteuid() == 0 else []
-        cmd = ["mpirun", *root, "--oversubscribe", "-np", str(ranks)] + cmd
+        # LIGGGHTS is built against OpenMPI: use its launcher, not another MPI's mpirun on PATH
+        mpirun = shutil.which("mpirun.openmpi") or "mpirun"
+        cmd = [mpirun, *root, "--oversubscribe", "-np", str(ranks)] + cmd
     env = dict(os.environ, OMP_NUM_THREADS="1")
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=work, env=env)
     out = log.read_text() if log.exists() else ""

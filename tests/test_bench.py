@@ -34,7 +34,10 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
      and d["rows"][1]["candidates_per_particle"] > d["rows"][0]["candidates_per_particle"]),
 ])
 def test_benchmark_runs_quick(tmp_path, script, check):
-    done = subprocess.run([sys.executable, str(BENCH / f"{script}.py"), "--quick", "--device", "cpu", "--out", str(tmp_path)],
+    # the smoke test does not depend on what else the machine has installed (LIGGGHTS, its MPI)
+    extra = ["--no-liggghts"] if script == "dense_bed" else []
+    done = subprocess.run([sys.executable, str(BENCH / f"{script}.py"), "--quick", "--device", "cpu", "--out", str(tmp_path),
+                           *extra],
                           capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
     (path,) = tmp_path.glob(f"{script}_*.json")
