@@ -23,7 +23,7 @@ from test_lifecycle import check_lifecycle_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / "scenes"
-FIXED_COUNT = ["two_sphere", "wall_drop", "settle", "dam_break", "beads_on_plate"]
+FIXED_COUNT = ["two_sphere", "wall_drop", "settle", "dam_break", "beads_on_plate", "periodic_incline"]
 VARYING_COUNT = ["hopper", "pour"]  # insertions / outlets (issue 13): the count changes
 SHIPPED = FIXED_COUNT + VARYING_COUNT
 G = 9.81
