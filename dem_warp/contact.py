@@ -227,10 +227,12 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     an exclusive scan), so a row of three cells is two table reads instead of a search.
     tables: several materials: the constants come from the pair and wall tables (module doc);
     the scalar constants are then unused.
-    periodic: the axes ("y", "z") that wrap (grid.GridSpec.build): neighbour rows and cells wrap
-    and pair distances use the minimum image. A wrapped y row is searched afresh (rows are then
-    out of key order); periodic z adds, per row, one run for the cell across the z faces.
+    periodic: the axes ("x", "y", "z") that wrap (grid.GridSpec.build): neighbour columns, rows
+    and cells wrap and pair distances use the minimum image. A wrapped y row is searched afresh
+    (rows are then out of key order); periodic z adds, per row, one run for the cell across the z
+    faces; periodic x wraps the columns of one slab that holds them all (simulation.py).
     """
+    wrap_x = "x" in periodic
     wrap_y = "y" in periodic
     wrap_z = "z" in periodic
     parts = 2 if wrap_z else 1  # runs per (x, y) row: the z window, and (wrap_z) the cell across the z faces
@@ -345,6 +347,8 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         z1 = wp.min(c[2] + 1, dims[2] - 1)
         for dx in range(-1, 2):
             cx = c[0] + dx
+            if wp.static(wrap_x):
+                cx = (cx + dims[0]) % dims[0]
             if cx >= 0 and cx < dims[0]:
                 j = int(-1)  # the three (x, y) rows of a column are searched in key order
                 for run in range(wp.static(3 * parts)):
@@ -387,6 +391,8 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                     break
                             if j != i:
                                 d = xi_pos - x[j]
+                                if wp.static(wrap_x):
+                                    d = wp.vec3(minimum_image(d[0], period[0]), d[1], d[2])
                                 if wp.static(wrap_y):
                                     d = wp.vec3(d[0], minimum_image(d[1], period[1]), d[2])
                                 if wp.static(wrap_z):

@@ -38,7 +38,7 @@ class GridSpec:
 
     @staticmethod
     def build(lower, upper, voxel: float, n_particles: int, periodic: tuple = ()) -> "GridSpec":
-        """periodic: axes ("y", "z") that wrap. Such an axis gets floor(L / d) cells, the last one
+        """periodic: axes ("x", "y", "z") that wrap. Such an axis gets floor(L / d) cells, the last one
         wider than d (cell_of clamps into it), so the cells next to a face across the wrap still
         hold every partner within d; it needs at least 3, so that the 3 neighbour rows differ."""
         dims = []

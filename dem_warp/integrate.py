@@ -58,8 +58,9 @@ def wrap_coordinate(x: float, lower: float, length: float):
 @functools.cache
 def integrate_kernel(rotation: bool, materials: bool = False, periodic: tuple = ()):
     """materials: several materials, the mass from the density of each particle's material.
-    periodic: the axes ("y", "z") whose coordinates are wrapped into the box after the move (the
+    periodic: the axes ("x", "y", "z") whose coordinates are wrapped into the box after the move (the
     exit check's box is unbounded on them: device.py)."""
+    wrap_x = "x" in periodic
     wrap_y = "y" in periodic
     wrap_z = "z" in periodic
 
@@ -95,6 +96,8 @@ def integrate_kernel(rotation: bool, materials: bool = False, periodic: tuple = 
             m = sphere_mass(r, density)
         vi = v[i] + (f[i] / m + gravity) * dt
         xi = x[i] + vi * dt
+        if wp.static(wrap_x):
+            xi = wp.vec3(wrap_coordinate(xi[0], wrap_lo[0], period[0]), xi[1], xi[2])
         if wp.static(wrap_y):
             xi = wp.vec3(xi[0], wrap_coordinate(xi[1], wrap_lo[1], period[1]), xi[2])
         if wp.static(wrap_z):

@@ -93,7 +93,7 @@ class Model:
     box: tuple = ((-UNBOUNDED,) * 3, (UNBOUNDED,) * 3)  # absolute domain (lower, upper): centres stay inside
     faces: tuple = ()  # domain.walls: the box faces that are walls (the first len(faces) of `walls`)
     tables: ContactTables | None = None  # several materials: per-pair constants (None: `contact` is all)
-    periodic: tuple = ()  # domain.periodic: the axes ("y", "z") that wrap around
+    periodic: tuple = ()  # domain.periodic: the axes ("x", "y", "z") that wrap around (x: one slab only)
 
     @property
     def law(self) -> str:

@@ -113,7 +113,7 @@ class DomainSpec:
     walls: tuple[str, ...] = ()
     planes: tuple[Plane, ...] = ()
     wall_material: str | dict | None = None  # a name for every box face, or {face: name}; None: rigid
-    periodic: tuple[str, ...] = ()  # axes ("y", "z") that wrap around
+    periodic: tuple[str, ...] = ()  # axes ("x", "y", "z") that wrap around
 
 
 @dataclass(frozen=True)
@@ -418,8 +418,8 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("periodic", "other", "Axes that wrap around: a sphere leaving through one face re-enters through the "
             "opposite one, and contacts across the faces use the minimum image. Neither face of a periodic axis "
             "may be a wall or an outlet face, and its length must span at least 3 voxels (3 largest diameters). "
-            "Periodic x is not supported yet.", 'periodic = ["y", "z"]', (),
-            allowed="a list of distinct names from 'y', 'z'"),
+            "Periodic x (the slab axis) runs on one device for now.", 'periodic = ["y", "z"]', (),
+            allowed="a list of distinct names from 'x', 'y', 'z'"),
     ),
     "domain.planes": (
         Key("point", "vector", "A point on the plane.", "point = [0.0, 0.0, 0.0]", unit="m"),
@@ -919,6 +919,9 @@ class Scene:
             raise SceneError(src, "devices.count", self.devices.count,
                              f"the domain's x extent {extent:g} holds {columns} voxel columns of {self.voxel_size:g} "
                              f"(2 * radius_max) and each device needs >= 2, so at most {columns // 2} device(s)")
+        if "x" in dom.periodic and self.devices.count > 1:
+            raise SceneError(src, "devices.count", self.devices.count, "periodic x (domain.periodic) runs on one "
+                             "device for now (the ring of slabs is not built): use 1, or make x non-periodic")
         for axis in dom.periodic:  # grid.GridSpec.build: the neighbour rows across the wrap must differ
             a = "xyz".index(axis)
             length = dom.upper[a] - dom.lower[a]
@@ -1126,7 +1129,7 @@ def _domain(src, data) -> DomainSpec:
     periodic = tuple(_periodic_axis(src, f"domain.periodic[{i}]", a, walls)
                      for i, a in enumerate(_array(src, "domain.periodic", data.get("periodic", ()))))
     if len(set(periodic)) != len(periodic):
-        raise SceneError(src, "domain.periodic", data["periodic"], "duplicate axis; each of 'y', 'z' at most once")
+        raise SceneError(src, "domain.periodic", data["periodic"], "duplicate axis; each of 'x', 'y', 'z' at most once")
     planes = tuple(_plane(src, f"domain.planes[{i}]", p)
                    for i, p in enumerate(_array(src, "domain.planes", data.get("planes", ()))))
     wall_material = data.get("wall_material")
@@ -1144,10 +1147,8 @@ def _domain(src, data) -> DomainSpec:
 
 
 def _periodic_axis(src, key, axis, walls) -> str:
-    """One axis of domain.periodic: y or z, with no wall on either of its faces."""
-    if axis == "x":
-        raise SceneError(src, key, axis, "periodic x is not supported yet; allowed: 'y', 'z'")
-    _choice(src, key, axis, ("y", "z"))
+    """One axis of domain.periodic, with no wall on either of its faces."""
+    _choice(src, key, axis, ("x", "y", "z"))
     faces = [f for f in walls if f[0] == axis]
     if faces:
         raise SceneError(src, key, axis, f"the face {faces[0]!r} is in domain.walls; a periodic axis has no walls "

@@ -128,6 +128,10 @@ class Simulation:
         self.transport = transport or LocalTransport()
         first = self.transport.first[self.transport.rank] if transport is not None else 0
         self.n_slabs = self.transport.n_slabs if transport is not None else len(names)
+        if "x" in self.model.periodic and self.n_slabs > 1:
+            raise ValueError(f"domain.periodic = {list(self.model.periodic)} with {self.n_slabs} devices: periodic x "
+                             "runs on one device for now (the ring of slabs is not built); use devices.count = 1 "
+                             "or make x non-periodic")
         self.selection = selection or spec.selection
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection = {self.selection!r}: allowed {SELECTIONS}")

@@ -1,7 +1,8 @@
-"""Periodic boundaries (domain.periodic, y and z): wrap, minimum image, conservation, decomposition.
+"""Periodic boundaries (domain.periodic): wrap, minimum image, conservation, decomposition.
 
 Along a periodic axis a sphere leaving through one face re-enters through the other, neighbour
-cells wrap and pair distances use the minimum image; x (the slab axis) is refused for now.
+cells wrap and pair distances use the minimum image; periodic x (the slab axis) runs on one
+device for now, y and z on any number.
 """
 
 import math
@@ -27,18 +28,18 @@ def periodic_scene(particles, lower, upper, periodic, walls=(), material=HOOKE, 
 
 
 def gas(n=216, box=(0.0, 0.15), speed=0.3):
-    """A frictionless elastic gas, x between walls, y and z periodic."""
+    """A frictionless elastic gas in a fully periodic box."""
     x, v = gas_state(n, box, R, 3, speed)
     return periodic_scene([{"kind": "list", "radius": R, "positions": x.tolist(), "velocities": v.tolist()}],
-                          (box[0],) * 3, (box[1],) * 3, ["y", "z"], walls=["x-", "x+"], dt_fraction=0.1)
+                          (box[0],) * 3, (box[1],) * 3, ["x", "y", "z"], dt_fraction=0.1)
 
 
-def test_gas_conserves_periodic_momentum_and_wraps():
-    # The x walls push only along x, so the y and z momentum change only by the pair forces, which
-    # are exactly antisymmetric (the minimum image of -d is exactly minus that of d). What remains
+def test_gas_in_a_fully_periodic_box_conserves_momentum_and_wraps():
+    # No walls: the momentum changes only by the pair forces, which are exactly antisymmetric
+    # (the minimum image of -d is exactly minus that of d). What remains
     # is float32 rounding of each particle's v += F/m dt: at most 2^-24 |v| per particle and step,
     # a zero-mean walk over N = 216 particles and 1e4 steps, sqrt(N * steps) * 2^-24 * max|v|
-    # = 1.0e-4 m/s for max|v| = 1.14 m/s; bound 10 times that (measured: 9.8e-7, as most spheres
+    # = 1.0e-4 m/s for max|v| = 1.14 m/s; bound 10 times that (measured: 1.8e-6, as most spheres
     # are out of contact on most steps). A contact missing its mirror across the wrap would shift
     # the sum by a whole elastic impulse, 2 v_n ~ 0.5 m/s.
     sim = dw.Simulation(gas())
@@ -52,24 +53,24 @@ def test_gas_conserves_periodic_momentum_and_wraps():
         s = sim.gather()
         x = s["position"]
         # wrapped into the box, up to one float32 spacing at the faces (7.5e-9 m here)
-        assert np.all((x[:, 1:] >= -1e-8) & (x[:, 1:] <= 0.15 + 1e-8)), "positions are wrapped into the box"
+        assert np.all((x >= -1e-8) & (x <= 0.15 + 1e-8)), "positions are wrapped into the box"
         # a jump of more than half the box in 100 steps (the fastest sphere moves < 2 cm) is a wrap
-        wraps += int((np.abs(x[:, 1:] - prev[:, 1:]) > 0.075).sum())
+        wraps += int((np.abs(x - prev) > 0.075).sum())
         prev = x
         p = s["velocity"].astype(np.float64).sum(axis=0)
-        assert np.abs(p[1:] - p0[1:]).max() < bound
+        assert np.abs(p - p0).max() < bound
     assert sim.step_count == 10_000
     assert wraps > 100, "spheres must cross the periodic faces"
 
 
 def periodic_thin(x, r, length):
-    """Drop spheres until no overlap, across the y and z faces too, exceeds 0.9 of the smaller radius."""
+    """Drop spheres until no overlap, across the faces too, exceeds 0.9 of the smaller radius."""
     keep = []
     for i in range(len(x)):
         if keep:
             k = np.array(keep)
             d = x[k] - x[i]
-            d[:, 1:] -= length[1:] * np.round(d[:, 1:] / length[1:])
+            d -= length * np.round(d / length)
             if np.any(r[k] + r[i] - np.linalg.norm(d, axis=1) > 0.9 * np.minimum(r[k], r[i])):
                 continue
         keep.append(i)
@@ -77,33 +78,33 @@ def periodic_thin(x, r, length):
 
 
 def minimum_image_forces(x, r, k, length):
-    """Hooke forces of every sphere, O(N^2) in float64 with the minimum image on y and z."""
+    """Hooke forces of every sphere, O(N^2) in float64 with the minimum image on every axis."""
     d = x[:, None, :] - x[None, :, :]
-    d[..., 1:] -= length[1:] * np.round(d[..., 1:] / length[1:])
+    d -= length * np.round(d / length)
     dist = np.linalg.norm(d, axis=-1)
     np.fill_diagonal(dist, np.inf)
     delta = r[:, None] + r[None, :] - dist
     touching = delta > 0
     n = np.where(touching[..., None], d / np.where(touching, dist, 1)[..., None], 0)
-    wrapped = touching & np.any(np.abs(x[:, None, 1:] - x[None, :, 1:]) > 0.5 * length[1:], axis=-1)
+    wrapped = touching & np.any(np.abs(x[:, None, :] - x[None, :, :]) > 0.5 * length, axis=-1)
     return (k * np.where(touching, delta, 0)[..., None] * n).sum(axis=1), touching.sum() // 2, wrapped.sum() // 2
 
 
 @pytest.mark.parametrize("dense", [True, False], ids=["cell-table", "binary-search"])
 def test_contacts_across_the_wrap_match_minimum_image_brute_force(dense, monkeypatch):
-    # y is 10.25 voxels long (the last cell of the wrap is wider than d) and z 3.15 (the fewest
-    # allowed), both neighbour searches (grid.DENSE_CELLS forces the choice).
+    # Fully periodic: x is 5.65 voxels long and y 10.25 (the last cell of the wrap is wider than
+    # d), z 3.15 (the fewest allowed); both neighbour searches (grid.DENSE_CELLS forces the choice).
     # Spheres at rest with overlaps: the first step's force is m v1 / dt (e = 1, no damping).
     import dem_warp.grid as grid
 
     monkeypatch.setattr(grid, "DENSE_CELLS", 10**9 if dense else 0)
     rng = np.random.default_rng(5)
     radius, n = 2 * R, 900
-    lower = np.array([-0.05, -0.1025, -0.0315])
+    lower = np.array([-0.0565, -0.1025, -0.0315])
     upper = -lower
     x, r = periodic_thin(rng.uniform(lower, upper, (n, 3)), rng.uniform(0.5 * radius, radius, n), upper - lower)
     sc = periodic_scene([{"kind": "list", "radius": radius, "positions": [list(lower + radius)]}], lower, upper,
-                        ["y", "z"], dt=1e-6, max_overlap=1.0)
+                        ["x", "y", "z"], dt=1e-6, max_overlap=1.0)
     length = (upper - lower).astype(np.float32).astype(np.float64)
     ref, pairs, wrapped = minimum_image_forces(x.astype(np.float32).astype(np.float64),
                                                r.astype(np.float32).astype(np.float64), HOOKE["stiffness"], length)
@@ -178,16 +179,23 @@ def test_decomposition_invariance_with_periodic_y(devices, selection):
 
 
 @pytest.mark.parametrize("domain,match", [
-    ({"periodic": ["x"]}, r"domain\.periodic\[0\].*periodic x is not supported yet"),
     ({"periodic": ["y"], "walls": ["y+"]}, r"domain\.periodic\[0\].*'y\+' is in domain\.walls"),
     ({"periodic": ["z", "z"]}, r"domain\.periodic.*duplicate axis"),
-    ({"periodic": ["w"]}, r"domain\.periodic\[0\].*must be one of 'y', 'z'"),
+    ({"periodic": ["w"]}, r"domain\.periodic\[0\].*must be one of 'x', 'y', 'z'"),
     ({"periodic": "y"}, r"domain\.periodic.*must be an array"),
 ])
 def test_bad_periodic_input(domain, match):
     with pytest.raises(dw.SceneError, match=match):
         dw.Scene.from_dict({"domain": {"lower": [0, 0, 0], "upper": [1, 1, 1], **domain}, "material": HOOKE,
                             "particles": [{"kind": "list", "radius": 0.01, "positions": [[0.5, 0.5, 0.5]]}]})
+
+
+def test_periodic_x_on_several_devices_is_refused():
+    sc = gas()
+    with pytest.raises(dw.SceneError, match=r"devices\.count.*periodic x \(domain\.periodic\) runs on one device"):
+        sc.with_overrides(["devices.count=2"])
+    with pytest.raises(ValueError, match=r"periodic x runs on one device for now"):
+        dw.Simulation(sc, devices=["cpu", "cpu"])
 
 
 def test_periodic_axis_shorter_than_three_voxels_and_periodic_outlet_face_are_refused():
