@@ -143,8 +143,11 @@ def move_kernel(rotation: bool, mode: str, materials: bool = False):
 
 
 @functools.cache
-def move_slots_kernel(mode: str):
-    """The contact slots follow their particles, one thread per slot, (s, d) as move_kernel."""
+def move_slots_kernel(mode: str, per_particle: bool = False):
+    """The contact slots follow their particles, (s, d) as move_kernel. One thread per slot
+    (dim count * width: neighbouring threads touch neighbouring slots, coalesced on a GPU) or,
+    per_particle, one thread per particle looping its width slots (dim count: on the CPU each
+    thread is a loop iteration, so this does 1/width the index arithmetic and flag reads)."""
 
     @wp.kernel(enable_backward=False, module="unique")
     def move_slots(
@@ -171,7 +174,32 @@ def move_slots_kernel(mode: str):
         hist_id_out[d * width + k % width] = hist_id[s * width + k % width]
         hist_xi_out[d * width + k % width] = hist_xi[s * width + k % width]
 
-    return move_slots
+    @wp.kernel(enable_backward=False, module="unique")
+    def move_particle_slots(
+        index: wp.array[wp.int32],
+        flags: wp.array[wp.int32],
+        begin: int,
+        offset: int,
+        width: int,
+        hist_id: wp.array[wp.int32],
+        hist_xi: wp.array[wp.vec3],
+        hist_id_out: wp.array[wp.int32],
+        hist_xi_out: wp.array[wp.vec3],
+    ):
+        i = wp.tid()
+        s = begin + i
+        d = offset + i
+        if wp.static(mode == "gather"):
+            s = index[i]
+        if wp.static(mode == "scatter"):
+            if flags[i] == 0:
+                return
+            d = index[i] - 1
+        for j in range(width):
+            hist_id_out[d * width + j] = hist_id[s * width + j]
+            hist_xi_out[d * width + j] = hist_xi[s * width + j]
+
+    return move_particle_slots if per_particle else move_slots
 
 
 def move(src: State, dst: State, count: int, mode: str, index=None, flags=None, begin: int = 0, offset: int = 0):
@@ -181,5 +209,7 @@ def move(src: State, dst: State, count: int, mode: str, index=None, flags=None, 
               inputs=args + [src.x, src.v, src.id, src.radius, src.omega, src.material],
               outputs=[dst.x, dst.v, dst.id, dst.radius, dst.omega, dst.material], device=dst.device)
     if src.slots:
-        wp.launch(move_slots_kernel(mode), dim=count * src.slots, inputs=args + [src.slots, src.hist_id, src.hist_xi],
-                  outputs=[dst.hist_id, dst.hist_xi], device=dst.device)
+        cpu = wp.get_device(dst.device).is_cpu  # per particle on the CPU, per slot (coalesced) on a GPU
+        wp.launch(move_slots_kernel(mode, cpu), dim=count if cpu else count * src.slots,
+                  inputs=args + [src.slots, src.hist_id, src.hist_xi], outputs=[dst.hist_id, dst.hist_xi],
+                  device=dst.device)
