@@ -263,7 +263,6 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         dims: wp.vec3i,
         shift_x: int,
         shift_y: int,
-        id_bits: int,
         density: float,
         stiffness: float,
         zeta: float,
@@ -374,13 +373,13 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                 cy = -1
                     if cy >= 0 and cy < dims[1]:
                         j_end = live
-                        key_end = cell_key(cx, cy, zb, shift_x, shift_y, id_bits) + (wp.int64(1) << wp.int64(id_bits))
+                        key_end = cell_key(cx, cy, zb, shift_x, shift_y) + wp.int64(1)
                         if wp.static(dense):
                             row = ((cx - window_lo) * dims[1] + cy) * dims[2]
                             j = cell_start[row + za]
                             j_end = cell_start[row + zb + 1]
                         else:
-                            key_begin = cell_key(cx, cy, za, shift_x, shift_y, id_bits)
+                            key_begin = cell_key(cx, cy, za, shift_x, shift_y)
                             if j < 0:
                                 j = lower_bound(keys, 0, live, key_begin)
                             else:

@@ -129,13 +129,13 @@ class Device:
         """Keys (killing stale ghosts and columns outside the window), sort, reorder, bounds."""
         t0 = time.perf_counter()
         g = self.model.grid
-        lower, inv_voxel, dims, shift_x, shift_y, id_bits = self.grid_args
+        lower, inv_voxel, dims, shift_x, shift_y = self.grid_args
         n = self.n
         wp.launch(
             grid_mod.compute_cell_keys,
             dim=n,
             inputs=[self.state.x, self.state.id, self.bounds, self.window[0], self.window[1],
-                    self.slab[0], self.slab[1], lower, inv_voxel, dims, shift_x, shift_y, id_bits, wp.int64(g.dead_key)],
+                    self.slab[0], self.slab[1], lower, inv_voxel, dims, shift_x, shift_y, wp.int64(g.dead_key)],
             outputs=[self.keys, self.order, self.migrated],
         )
         self.counts["inserted"] += self.pending_inserted  # the build counts them as arrivals
@@ -156,13 +156,13 @@ class Device:
     def compute_forces(self):
         t0 = time.perf_counter()
         m, s, c = self.model, self.state, self.model.contact
-        lower, inv_voxel, dims, shift_x, shift_y, id_bits = self.grid_args
+        lower, inv_voxel, dims, shift_x, shift_y = self.grid_args
         wp.launch(
             contact_kernel(*m.features),
             dim=self.n,
             inputs=[s.x, s.v, s.omega, s.radius, s.id, self.keys, self.bounds, self.cell_start, self.window[0],
                     lower, inv_voxel, dims,
-                    shift_x, shift_y, id_bits, c.density, c.stiffness, c.damping_ratio, c.log_restitution, m.dt,
+                    shift_x, shift_y, c.density, c.stiffness, c.damping_ratio, c.log_restitution, m.dt,
                     c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping, c.shear_pair, c.shear_wall,
                     c.tangential_ratio, c.rolling_friction, *self.walls,
                     s.material, len(m.densities), self.densities, *self.tables, self.period[1], s.hist_id, s.hist_xi],

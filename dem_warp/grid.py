@@ -33,7 +33,6 @@ class GridSpec:
     voxel: float  # d, the largest particle diameter
     dims: tuple  # voxels per axis covering the domain
     bits: tuple  # key bits per axis
-    id_bits: int  # key bits below the cell fields: 0 (ids are ordered by order_by_id, not the key)
     n_particles: int
 
     @staticmethod
@@ -54,13 +53,12 @@ class GridSpec:
                 dims.append(max(1, math.ceil((hi - lo) / voxel)))
         dims = tuple(dims)
         bits = tuple(max(1, math.ceil(math.log2(n))) if n > 1 else 1 for n in dims)
-        id_bits = 0
         if sum(bits) > 62:
             raise ValueError(
                 f"the domain spans {dims} voxels of side {voxel:g}: the cell sort key needs {sum(bits)} bits, "
                 "at most 62 are available; shrink the domain or enlarge the particles"
             )
-        return GridSpec(tuple(float(v) for v in lower), float(voxel), dims, bits, id_bits, n_particles)
+        return GridSpec(tuple(float(v) for v in lower), float(voxel), dims, bits, n_particles)
 
     @property
     def dense(self) -> bool:
@@ -74,7 +72,7 @@ class GridSpec:
 
     @property
     def key_bits(self) -> int:
-        return sum(self.bits) + self.id_bits
+        return sum(self.bits)
 
     @property
     def dead_key(self) -> int:
@@ -86,7 +84,7 @@ class GridSpec:
 
     def column_key(self, column: int) -> int:
         """Smallest key of voxel column `column` (column n_columns gives the end of the last)."""
-        return column << (self.bits[1] + self.bits[2] + self.id_bits)
+        return column << (self.bits[1] + self.bits[2])
 
     def columns_of(self, x: np.ndarray) -> np.ndarray:
         """Column index of positions, with exactly the float32 arithmetic of the kernels."""
@@ -95,14 +93,13 @@ class GridSpec:
         return np.clip(c, 0, self.dims[0] - 1).astype(np.int64)
 
     def kernel_args(self):
-        """(lower, inv_voxel, dims, shift_x, shift_y, id_bits) as passed to the kernels."""
+        """(lower, inv_voxel, dims, shift_x, shift_y) as passed to the kernels."""
         return (
             wp.vec3(*self.lower),
             float(np.float32(1.0 / self.voxel)),
             wp.vec3i(*self.dims),
-            self.bits[1] + self.bits[2] + self.id_bits,
-            self.bits[2] + self.id_bits,
-            self.id_bits,
+            self.bits[1] + self.bits[2],
+            self.bits[2],
         )
 
 
@@ -123,11 +120,11 @@ def cell_of(x: wp.vec3, lower: wp.vec3, inv_voxel: float, dims: wp.vec3i) -> wp.
 
 
 @wp.func
-def cell_key(ix: int, iy: int, iz: int, shift_x: int, shift_y: int, id_bits: int) -> wp.int64:
+def cell_key(ix: int, iy: int, iz: int, shift_x: int, shift_y: int) -> wp.int64:
     return (
         (wp.int64(ix) << wp.int64(shift_x))
         | (wp.int64(iy) << wp.int64(shift_y))
-        | (wp.int64(iz) << wp.int64(id_bits))
+        | wp.int64(iz)
     )
 
 
@@ -170,7 +167,6 @@ def compute_cell_keys(
     dims: wp.vec3i,
     shift_x: int,
     shift_y: int,
-    id_bits: int,
     dead_key: wp.int64,
     keys: wp.array[wp.int64],
     order: wp.array[wp.int32],
@@ -188,7 +184,7 @@ def compute_cell_keys(
     if stale or c[0] < keep_lo or c[0] > keep_hi:
         keys[i] = dead_key
     else:
-        keys[i] = cell_key(c[0], c[1], c[2], shift_x, shift_y, id_bits)
+        keys[i] = cell_key(c[0], c[1], c[2], shift_x, shift_y)
         if i >= prev_bounds[2] and c[0] >= slab_lo and c[0] < slab_hi:
             wp.atomic_add(migrated, 0, 1)
 
