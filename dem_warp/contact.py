@@ -64,8 +64,9 @@ WALL_STEP_LIMIT = 1.0
 #: two steps: the last sample before a contact starts lies within one step of it, and a second
 #: one covers a speed that grew during that step (a collision)
 WALL_REACH_STEPS = 2.0
-#: a row of the material tables (materials.ROW, padded to materials.ROW_WIDTH)
+#: a row of the material tables (materials.ROW, padded to materials.ROW_WIDTH), and its fields
 TableRow = wp.types.vector(length=8, dtype=wp.float32)
+K_N, ZETA, LN_E, MODULUS, MU, SHEAR, MU_R = range(7)
 
 
 @wp.func
@@ -302,24 +303,11 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         vi = v[i]
         ri = radius[i]
         # the particle's own pair constants (tables: its material with itself)
-        k_i = stiffness
-        zeta_i = zeta
-        ln_e_i = ln_e
-        e_pair = modulus_pair
-        mu_i = mu
-        g_pair = shear_pair
-        mu_r_i = mu_r
+        own_law = TableRow(stiffness, zeta, ln_e, modulus_pair, mu, shear_pair, mu_r, 0.0)
         mat_i = int(0)
         if wp.static(tables):
             mat_i = material[i]
-            own_row = pair_table[mat_i * n_materials + mat_i]
-            k_i = own_row[0]
-            zeta_i = own_row[1]
-            ln_e_i = own_row[2]
-            e_pair = own_row[3]
-            mu_i = own_row[4]
-            g_pair = own_row[5]
-            mu_r_i = own_row[6]
+            own_law = pair_table[mat_i * n_materials + mat_i]
             mi = sphere_mass(ri, densities[mat_i])
         else:
             mi = sphere_mass(ri, density)
@@ -333,8 +321,8 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         # coefficients once per particle, not once per contact
         m_same = 0.5 * mi
         r_same = 0.5 * ri
-        coef_same = coefficients(m_same, r_same, e_pair, k_i, zeta_i, ln_e_i, dt)
-        ct_pair = tangential_constants(g_pair, e_pair, kt_ratio, zeta_i)
+        coef_same = coefficients(m_same, r_same, own_law[MODULUS], own_law[K_N], own_law[ZETA], own_law[LN_E], dt)
+        ct_pair = tangential_constants(own_law[SHEAR], own_law[MODULUS], kt_ratio, own_law[ZETA])
         base = i * slots
         used = int(0)
         own = SlotIds()
@@ -406,10 +394,10 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                     m_eff = m_same
                                     r_eff = r_same
                                     coef = coef_same
-                                    k_c = k_i
-                                    zeta_c = zeta_i
-                                    mu_c = mu_i
-                                    mu_r_c = mu_r_i
+                                    k_c = own_law[K_N]
+                                    zeta_c = own_law[ZETA]
+                                    mu_c = own_law[MU]
+                                    mu_r_c = own_law[MU_R]
                                     ct_c = ct_pair
                                     if wp.static(tables):
                                         mat_j = material[j]
@@ -420,12 +408,12 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                                 m_eff = mi * mj / (mi + mj)
                                             if rj != ri:
                                                 r_eff = ri * rj / rsum
-                                            k_c = pair_row[0]
-                                            zeta_c = pair_row[1]
-                                            mu_c = pair_row[4]
-                                            mu_r_c = pair_row[6]
-                                            coef = coefficients(m_eff, r_eff, pair_row[3], k_c, zeta_c, pair_row[2], dt)
-                                            ct_c = tangential_constants(pair_row[5], pair_row[3], kt_ratio, zeta_c)
+                                            k_c = pair_row[K_N]
+                                            zeta_c = pair_row[ZETA]
+                                            mu_c = pair_row[MU]
+                                            mu_r_c = pair_row[MU_R]
+                                            coef = coefficients(m_eff, r_eff, pair_row[MODULUS], k_c, zeta_c, pair_row[LN_E], dt)
+                                            ct_c = tangential_constants(pair_row[SHEAR], pair_row[MODULUS], kt_ratio, zeta_c)
                                     else:
                                         if rj != ri:
                                             mj = sphere_mass(rj, density)
@@ -485,43 +473,30 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                         wp.atomic_max(monitor, CROSSED_WALL, float(w) + 1.0)
                         wp.atomic_max(monitor, CROSSED_STEP, wp.length(vi) * dt / ri)
                 if delta > 0.0:
-                    k_w = stiffness
-                    zeta_w = zeta
-                    e_w = modulus_wall
-                    mu_w = mu
-                    g_w = shear_wall
-                    mu_r_w = mu_r
-                    ln_e_w = ln_e
+                    wall_law = TableRow(stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, 0.0)
                     if wp.static(tables):
-                        wall_row = wall_table[mat_i * wall_point.shape[0] + w]
-                        k_w = wall_row[0]
-                        zeta_w = wall_row[1]
-                        ln_e_w = wall_row[2]
-                        e_w = wall_row[3]
-                        mu_w = wall_row[4]
-                        g_w = wall_row[5]
-                        mu_r_w = wall_row[6]
-                    coef = coefficients(mi, ri, e_w, k_w, zeta_w, ln_e_w, dt)
-                    fk = normal_law(delta, wp.dot(vi, nw), coef, k_w, zeta_w)
+                        wall_law = wall_table[mat_i * wall_point.shape[0] + w]
+                    coef = coefficients(mi, ri, wall_law[MODULUS], wall_law[K_N], wall_law[ZETA], wall_law[LN_E], dt)
+                    fk = normal_law(delta, wp.dot(vi, nw), coef, wall_law[K_N], wall_law[ZETA])
                     fi = fi + nw * fk[0]
                     if wp.static(friction):
                         vrel = vi - wp.cross(wi * ri, nw)
                         ft = wp.vec3()
                         if wp.static(viscous):
-                            ft = coulomb_friction(vrel, nw, fk[0], fk[2], mu_w, zeta_t)
+                            ft = coulomb_friction(vrel, nw, fk[0], fk[2], wall_law[MU], zeta_t)
                         if wp.static(history):
-                            kg = tangential_spring(fk, tangential_constants(g_w, e_w, kt_ratio, zeta_w))
+                            kg = tangential_spring(fk, tangential_constants(wall_law[SHEAR], wall_law[MODULUS], kt_ratio, wall_law[ZETA]))
                             xi_old = wp.vec3()
                             for k in range(slots):
                                 if own[k] == -2 - w:
                                     xi_old = hist_xi[base + k]
                             ft = history_contact(xi_old, hist_id_next, hist_xi_next, base, slots,
-                                                 used, -2 - w, vrel, nw, fk[0], kg, mu_w, dt)
+                                                 used, -2 - w, vrel, nw, fk[0], kg, wall_law[MU], dt)
                             used += 1
                         fi = fi + ft
                         ti = ti + wp.cross(nw * (-ri), ft)
                         if wp.static(rolling):
-                            ti = ti + rolling_torque(wi, fk[0], ri, mu_r_w)
+                            ti = ti + rolling_torque(wi, fk[0], ri, wall_law[MU_R])
                     max_overlap = wp.max(max_overlap, delta / ri)
         f[i] = fi
         if wp.static(friction):
