@@ -97,6 +97,25 @@ class State:
 
 
 @functools.cache
+def source_and_destination(mode: str):
+    """The (source, destination, moves) of entry i for a move mode (see move_kernel)."""
+
+    @wp.func
+    def pair(i: int, index: wp.array[wp.int32], flags: wp.array[wp.int32], begin: int, offset: int):
+        s = begin + i
+        d = offset + i
+        moves = int(1)
+        if wp.static(mode == "gather"):
+            s = index[i]
+        if wp.static(mode == "scatter"):
+            moves = flags[i]
+            d = index[i] - 1
+        return wp.vec3i(s, d, moves)
+
+    return pair
+
+
+@functools.cache
 def move_kernel(rotation: bool, mode: str, materials: bool = False):
     """dst[d] = src[s] for every carried field but the slots; the pair (s, d) by mode:
     "gather" s = index[i], d = i (the grid's sort permutation); "scatter" flagged i only,
@@ -121,15 +140,11 @@ def move_kernel(rotation: bool, mode: str, materials: bool = False):
         omega_out: wp.array[wp.vec3],
         material_out: wp.array[wp.int32],
     ):
-        i = wp.tid()
-        s = begin + i
-        d = offset + i
-        if wp.static(mode == "gather"):
-            s = index[i]
-        if wp.static(mode == "scatter"):
-            if flags[i] == 0:
-                return
-            d = index[i] - 1
+        sd = wp.static(source_and_destination(mode))(wp.tid(), index, flags, begin, offset)
+        if sd[2] == 0:
+            return
+        s = sd[0]
+        d = sd[1]
         x_out[d] = x[s]
         v_out[d] = v[s]
         pid_out[d] = pid[s]
@@ -162,15 +177,11 @@ def move_slots_kernel(mode: str, per_particle: bool = False):
         hist_xi_out: wp.array[wp.vec3],
     ):
         k = wp.tid()
-        i = k / width
-        s = begin + i
-        d = offset + i
-        if wp.static(mode == "gather"):
-            s = index[i]
-        if wp.static(mode == "scatter"):
-            if flags[i] == 0:
-                return
-            d = index[i] - 1
+        sd = wp.static(source_and_destination(mode))(k / width, index, flags, begin, offset)
+        if sd[2] == 0:
+            return
+        s = sd[0]
+        d = sd[1]
         hist_id_out[d * width + k % width] = hist_id[s * width + k % width]
         hist_xi_out[d * width + k % width] = hist_xi[s * width + k % width]
 
@@ -186,15 +197,11 @@ def move_slots_kernel(mode: str, per_particle: bool = False):
         hist_id_out: wp.array[wp.int32],
         hist_xi_out: wp.array[wp.vec3],
     ):
-        i = wp.tid()
-        s = begin + i
-        d = offset + i
-        if wp.static(mode == "gather"):
-            s = index[i]
-        if wp.static(mode == "scatter"):
-            if flags[i] == 0:
-                return
-            d = index[i] - 1
+        sd = wp.static(source_and_destination(mode))(wp.tid(), index, flags, begin, offset)
+        if sd[2] == 0:
+            return
+        s = sd[0]
+        d = sd[1]
         for j in range(width):
             hist_id_out[d * width + j] = hist_id[s * width + j]
             hist_xi_out[d * width + j] = hist_xi[s * width + j]
