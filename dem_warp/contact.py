@@ -19,8 +19,9 @@ Tangential (only compiled when mu > 0), on the relative velocity v_t at the cont
 - "history": a tangential spring per contact (Mindlin / LIGGGHTS tangential_history). Each
   particle keeps, per contact, the partner's id and the spring displacement xi. Each step:
   xi is rotated into the current tangent plane (projected, length kept), xi += v_t dt,
-  F_t = -k_t xi - g_t v_t; if |k_t xi| > mu |F_n| the contact slides: xi is scaled to
-  |k_t xi| = mu |F_n| and F_t = -k_t xi. k_t = 8 G* sqrt(R* delta) (hertz) or
+  F_t = -k_t xi - g_t v_t; if |F_t| > mu |F_n| the contact slides: F_t is scaled to mu |F_n| and xi set
+  to what gives that force, xi = -(F_t + g_t v_t) / k_t (LAMMPS gran/hooke/history, LIGGGHTS), so no
+  step exceeds the Coulomb limit, not even at the onset of a slip when the dashpot is large. k_t = 8 G* sqrt(R* delta) (hertz) or
   tangential_stiffness_ratio * k (hooke); g_t = 2 sqrt(5/6) zeta sqrt(k_t m*) (hertz) or
   2 zeta sqrt(k_t m*) (hooke). Wall contacts use slots too (partner -2 - wall index).
 Rolling resistance (only when material.rolling_friction mu_r > 0): a constant torque
@@ -129,13 +130,12 @@ def history_friction(xi_old: wp.vec3, vrel: wp.vec3, n: wp.vec3, fn: float, kt: 
     if new_len2 > 0.0:
         xi = xi * wp.sqrt(wp.dot(xi_old, xi_old) / new_len2)
     xi = xi + vt * dt
-    spring = xi * (-kt)
-    ft = spring - vt * gt
+    ft = xi * (-kt) - vt * gt
     cap = mu * wp.abs(fn)
-    spring_len2 = wp.dot(spring, spring)
-    if spring_len2 > cap * cap:
-        xi = xi * (cap / wp.sqrt(spring_len2))
-        ft = xi * (-kt)
+    ft_len2 = wp.dot(ft, ft)
+    if ft_len2 > cap * cap:  # sliding: the whole force (spring and dashpot) at the Coulomb limit
+        ft = ft * (cap / wp.sqrt(ft_len2))
+        xi = (ft + vt * gt) * (-1.0 / kt)
     return ft, xi
 
 
@@ -221,7 +221,7 @@ def minimum_image(d: float, length: float):
 
 @functools.cache
 def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False, dense: bool = False,
-                   tables: bool = False, periodic: tuple = ()):
+                   tables: bool = False, periodic: tuple = (), moving: bool = False, loads: bool = False):
     """The contact_forces kernel for one feature set (cached: one module per variant).
 
     dense: the grid also has a cell-start table over the device's window (a count per cell and
@@ -232,6 +232,11 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     and cells wrap and pair distances use the minimum image. A wrapped y row is searched afresh
     (rows are then out of key order); periodic z adds, per row, one run for the cell across the z
     faces; periodic x wraps the columns of one slab that holds them all (simulation.py).
+    moving: walls move (walls.py places them each step): a wall contact takes the relative velocity to the
+    wall's surface (wall_velocity), in the laws and in the crossing check.
+    loads: also write each owned particle's force on each wall, and its torque about the wall's load
+    point, to load_force / load_torque[w * load_stride + i] (zero without contact), for walls.wall_loads
+    to sum in a fixed order; launched only on steps whose loads are wanted.
     """
     wrap_x = "x" in periodic
     wrap_y = "y" in periodic
@@ -287,6 +292,9 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         pair_table: wp.array[TableRow],
         wall_table: wp.array[TableRow],
         period: wp.vec3,
+        wall_velocity: wp.array[wp.vec3],
+        load_point: wp.array[wp.vec3],
+        load_stride: int,
         hist_id: wp.array[wp.int32],
         hist_xi: wp.array[wp.vec3],
         f: wp.array[wp.vec3],
@@ -294,6 +302,8 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         hist_id_next: wp.array[wp.int32],
         hist_xi_next: wp.array[wp.vec3],
         monitor: wp.array[wp.float32],
+        load_force: wp.array[wp.vec3],
+        load_torque: wp.array[wp.vec3],
     ):
         i = wp.tid()
         if i < bounds[0] or i >= bounds[1]:
@@ -446,11 +456,14 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                     max_overlap = wp.max(max_overlap, delta / wp.min(ri, rj))
                             j += 1
         if wp.static(walls):
-            step_r = wp.length(vi) * dt / ri
-            reach = float(0.0)  # how far in front of a contact a step is checked: only when it is too long
-            if step_r > WALL_STEP_LIMIT:
-                reach = WALL_REACH_STEPS * step_r * ri
             for w in range(wall_point.shape[0]):
+                vw = vi  # the particle's velocity relative to the wall's surface
+                if wp.static(moving):
+                    vw = vi - wall_velocity[w]
+                step_r = wp.length(vw) * dt / ri
+                reach = float(0.0)  # how far in front of a contact a step is checked: only when it is too long
+                if step_r > WALL_STEP_LIMIT:
+                    reach = WALL_REACH_STEPS * step_r * ri
                 plane_n = wall_normal[w]
                 h = wp.dot(xi_pos - wall_point[w], plane_n)
                 nw = plane_n
@@ -467,20 +480,23 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                         wp.atomic_max(monitor, WALL_STEP, step_r)
                         wp.atomic_max(monitor, WALL_STEP_ID, float(pid[i]) + 1.0)
                 elif h <= 0.0:
-                    if crossed_plane(xi_pos, vi, dt, h, plane_n, wall_lo[w], wall_hi[w], CROSSING_TOLERANCE * ri):
+                    if crossed_plane(xi_pos, vw, dt, h, plane_n, wall_lo[w], wall_hi[w], CROSSING_TOLERANCE * ri):
                         delta = ri - h  # >= r: pushed back out, and the monitor stops the run
                         wp.atomic_max(monitor, CROSSED, float(pid[i]) + 1.0)
                         wp.atomic_max(monitor, CROSSED_WALL, float(w) + 1.0)
-                        wp.atomic_max(monitor, CROSSED_STEP, wp.length(vi) * dt / ri)
+                        wp.atomic_max(monitor, CROSSED_STEP, step_r)
+                f_wall = wp.vec3()  # the force and torque (about load_point) the particle puts on the wall
+                t_wall = wp.vec3()
                 if delta > 0.0:
                     wall_law = TableRow(stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, 0.0)
                     if wp.static(tables):
                         wall_law = wall_table[mat_i * wall_point.shape[0] + w]
                     coef = coefficients(mi, ri, wall_law[MODULUS], wall_law[K_N], wall_law[ZETA], wall_law[LN_E], dt)
-                    fk = normal_law(delta, wp.dot(vi, nw), coef, wall_law[K_N], wall_law[ZETA])
+                    fk = normal_law(delta, wp.dot(vw, nw), coef, wall_law[K_N], wall_law[ZETA])
                     fi = fi + nw * fk[0]
+                    f_wall = nw * (-fk[0])
                     if wp.static(friction):
-                        vrel = vi - wp.cross(wi * ri, nw)
+                        vrel = vw - wp.cross(wi * ri, nw)
                         ft = wp.vec3()
                         if wp.static(viscous):
                             ft = coulomb_friction(vrel, nw, fk[0], fk[2], wall_law[MU], zeta_t)
@@ -495,9 +511,17 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                             used += 1
                         fi = fi + ft
                         ti = ti + wp.cross(nw * (-ri), ft)
+                        f_wall = f_wall - ft
                         if wp.static(rolling):
-                            ti = ti + rolling_torque(wi, fk[0], ri, wall_law[MU_R])
+                            t_roll = rolling_torque(wi, fk[0], ri, wall_law[MU_R])
+                            ti = ti + t_roll
+                            t_wall = -t_roll
                     max_overlap = wp.max(max_overlap, delta / ri)
+                    if wp.static(loads):  # about the load point, from the contact point on the wall
+                        t_wall = t_wall + wp.cross(xi_pos - nw * ri - load_point[w], f_wall)
+                if wp.static(loads):
+                    load_force[w * load_stride + i] = f_wall
+                    load_torque[w * load_stride + i] = t_wall
         f[i] = fi
         if wp.static(friction):
             torque[i] = ti

@@ -25,6 +25,7 @@ from .exchange import PrefixSelector
 from .integrate import MONITOR_SIZE, integrate_kernel
 from .outlets import UNBOUNDED, empty_tallies, remove_in_outlets
 from .state import State, move
+from .walls import WallMotion, sum_loads
 
 OWNED_START, OWNED_END, LIVE, LEFT_SEND_END, RIGHT_SEND_START = range(5)
 
@@ -80,6 +81,13 @@ class Device:
                     self.pinned_tallies = wp.zeros(len(self.host_tallies), dtype=wp.uint64, device="cpu", pinned=True)
             walls = model.wall_arrays()
             self.walls = [wp.array(walls[c], dtype=wp.vec3, device=self.device) for c in ("point", "normal", "lo", "hi")]
+            self.motion = None  # moving walls: the rest planes stay in motion.rest, self.walls is placed each step
+            if model.moving_walls:
+                self.motion = WallMotion(model, [wp.clone(a) for a in self.walls], self.device)
+            self.unused = wp.zeros(1, dtype=wp.vec3, device=self.device)  # for the kernels' absent arrays
+            self.load_points = wp.array(model.load_points(), dtype=wp.vec3, device=self.device)
+            self.load_rows = None  # (force, torque) rows per wall, allocated when loads are first wanted
+            self.load_stride = 0  # entries per row (the capacity when the rows were allocated)
             self.densities = wp.array(np.array(model.densities, np.float32), dtype=wp.float32, device=self.device)
             self.tables = [wp.array(model.tables.rows(w) if model.tables else np.zeros((1, 8), np.float32),
                                     dtype=TableRow, device=self.device) for w in ("pairs", "walls")]
@@ -153,20 +161,23 @@ class Device:
             wp.utils.array_scan(self.cell_count, self.cell_start, inclusive=False)
         self._timed("grid", t0)
 
-    def compute_forces(self):
+    def compute_forces(self, loads: bool = False):
         t0 = time.perf_counter()
         m, s, c = self.model, self.state, self.model.contact
         lower, inv_voxel, dims, shift_x, shift_y = self.grid_args
+        rows = self._load_rows() if loads else (self.unused, self.unused)
         wp.launch(
-            contact_kernel(*m.features),
+            contact_kernel(*m.features, loads=loads),
             dim=self.n,
             inputs=[s.x, s.v, s.omega, s.radius, s.id, self.keys, self.bounds, self.cell_start, self.window[0],
                     lower, inv_voxel, dims,
                     shift_x, shift_y, c.density, c.stiffness, c.damping_ratio, c.log_restitution, m.dt,
                     c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping, c.shear_pair, c.shear_wall,
                     c.tangential_ratio, c.rolling_friction, *self.walls,
-                    s.material, len(m.densities), self.densities, *self.tables, self.period[1], s.hist_id, s.hist_xi],
-            outputs=[s.f, s.torque, s.hist_id_next, s.hist_xi_next, self.monitor],
+                    s.material, len(m.densities), self.densities, *self.tables, self.period[1],
+                    self.motion.surface_velocity if self.motion else self.unused, self.load_points,
+                    self.load_stride, s.hist_id, s.hist_xi],
+            outputs=[s.f, s.torque, s.hist_id_next, s.hist_xi_next, self.monitor, *rows],
         )
         if m.slots:
             s.swap_history()
@@ -198,11 +209,33 @@ class Device:
         after the outlets, so removed entries (id -1) are not counted."""
         wp.launch(owned_census, dim=self.n, inputs=[self.state.id, self.bounds], outputs=[self.census])
 
-    def compute(self, census: bool = False):
-        """Grid, forces, integration and outlets: everything before the exchange."""
+    def _load_rows(self) -> tuple:
+        """The loads variant's rows: one of `capacity` entries per wall, for force and torque."""
+        if self.load_rows is None or self.load_stride != self.state.capacity:
+            self.load_stride = self.state.capacity
+            size = len(self.model.walls) * self.load_stride
+            self.load_rows = tuple(wp.zeros(size, dtype=wp.vec3, device=self.device) for _ in range(2))
+        return self.load_rows
+
+    def wall_loads(self) -> np.ndarray:
+        """(n_walls, 2, 3) float64: the force and torque the owned particles put on each wall in
+        the last step computed with loads (walls.py); the owned range is that step's (the exchange
+        after it appends only beyond `live`)."""
+        if self.load_rows is None:
+            raise RuntimeError("no step has computed wall loads yet (Simulation.want_loads)")
+        with self.scoped():
+            bounds = self.bounds.numpy()
+            return sum_loads(*self.load_rows, self.load_stride, len(self.model.walls),
+                             int(bounds[OWNED_START]), int(bounds[OWNED_END]))
+
+    def compute(self, census: bool = False, t: float = 0.0, loads: bool = False):
+        """Grid, forces, integration and outlets: everything before the exchange. t is the time
+        at the start of the step (where moving walls are placed); loads: also write the wall loads."""
         with self.scoped():
             self.build_grid()
-            self.compute_forces()
+            if self.motion is not None:
+                self.motion.place(t, self.walls)
+            self.compute_forces(loads)
             self.integrate()
             if self.outlets:
                 self.remove_outgoing()

@@ -38,6 +38,14 @@ class Wall:
     normal: tuple
     lo: tuple = (-UNBOUNDED,) * 3
     hi: tuple = (UNBOUNDED,) * 3
+    velocity: tuple = (0.0, 0.0, 0.0)  # prescribed motion (walls.py): x(t) = x0 + velocity t + A sin(2 pi f t)
+    amplitude: tuple = (0.0, 0.0, 0.0)
+    frequency: float = 0.0
+    load_point: tuple | None = None  # the wall torque's reference point (None: `point`)
+
+    @property
+    def moving(self) -> bool:
+        return any(self.velocity) or any(self.amplitude)
 
 
 #: float32 must resolve this fraction of the smallest radius anywhere in the domain ...
@@ -109,6 +117,11 @@ class Model:
         return len(self.walls) > 0
 
     @property
+    def moving_walls(self) -> bool:
+        """Whether any wall moves (the contact kernel then takes each wall's surface velocity)."""
+        return any(w.moving for w in self.walls)
+
+    @property
     def slots(self) -> int:
         """Contact slots per particle (0: no tangential history)."""
         return self.contact.slots
@@ -116,9 +129,9 @@ class Model:
     @property
     def features(self) -> tuple:
         """The compile-time feature set: (law, friction, walls, history slots, rolling resistance,
-        dense cell table, per-pair material tables, periodic axes)."""
+        dense cell table, per-pair material tables, periodic axes, moving walls)."""
         return (self.law, self.rotation, self.has_walls, self.slots, self.contact.rolling_friction > 0, self.grid.dense,
-                self.tables is not None, self.periodic)
+                self.tables is not None, self.periodic, self.moving_walls)
 
     @property
     def densities(self) -> tuple:
@@ -144,6 +157,10 @@ class Model:
                     tuple(plane.normal),
                     tuple(getattr(plane, "lower", None) or (-UNBOUNDED,) * 3),
                     tuple(getattr(plane, "upper", None) or (UNBOUNDED,) * 3),
+                    tuple(plane.velocity or (0.0, 0.0, 0.0)),
+                    tuple(plane.vibration_amplitude or (0.0, 0.0, 0.0)),
+                    float(plane.vibration_frequency or 0.0),
+                    tuple(plane.load_point) if plane.load_point is not None else None,
                 )
             )
         radius_min = float(scene.radius_min)
@@ -202,3 +219,15 @@ class Model:
         for c in ("point", "lo", "hi"):
             out[c] -= np.asarray(self.origin)
         return {c: v.astype(np.float32) for c, v in out.items()}
+
+    def wall_motion(self) -> dict:
+        """Each wall's prescribed motion (walls.py): velocity, amplitude (n_walls, 3) and
+        frequency (n_walls,), float64."""
+        return {"velocity": np.array([w.velocity for w in self.walls], np.float64).reshape(-1, 3),
+                "amplitude": np.array([w.amplitude for w in self.walls], np.float64).reshape(-1, 3),
+                "frequency": np.array([w.frequency for w in self.walls], np.float64)}
+
+    def load_points(self) -> np.ndarray:
+        """Each wall's torque reference point, float32 in the local frame (n_walls, 3)."""
+        points = [w.load_point if w.load_point is not None else w.point for w in self.walls]
+        return self.to_local(np.array(points, np.float64).reshape(-1, 3))

@@ -463,12 +463,13 @@ def execute(opts: RunOptions) -> int:
         gathered = sim.gather()  # collective under MPI
         peaks = sim.take_peaks()  # the monitor's maxima since the previous frame
         lifecycle = None
+        loads = sim.wall_loads() if sim.model.walls and sim.loads_ready else None  # collective under MPI
         if varying:
             totals = sim.lifecycle_totals()
             lifecycle = _lifecycle_observables(totals, last_totals)
             last_totals = totals
         if root:
-            writer.write_frame(sim.step_count, sim.time, gathered, owned(gathered), peaks, lifecycle)
+            writer.write_frame(sim.step_count, sim.time, gathered, owned(gathered), peaks, lifecycle, loads)
             dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
         frames_this_run += 1
 
@@ -493,6 +494,7 @@ def execute(opts: RunOptions) -> int:
                 every_ck = scene.output.checkpoint_every
                 stopped = False
                 for target in _frame_steps(start_step, scene.n_steps, scene.simulation.output_every):
+                    sim.want_loads(target)
                     while sim.step_count < target:
                         sim.step(min(chunk, target - sim.step_count))
                         progress.update(sim.step_count, sim.time)

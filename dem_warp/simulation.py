@@ -142,6 +142,7 @@ class Simulation:
         self.counters = {"fallbacks": 0, "rebalances": 0, "courant_violations": 0, "max_courant": 0.0}
         self._peak_overlap = 0.0
         self._warned_unguarded = False
+        self._loads_step = -1  # want_loads: the step whose wall loads are computed
         self.wall_time = 0.0
         self._steps_run = 0
         self._particle_steps = 0
@@ -398,11 +399,34 @@ class Simulation:
         if self.inserter and self.inserter.due(self.time):
             self._insert()
 
+    def want_loads(self, step: int):
+        """Compute the wall loads (walls.py) in the step that ends at `step`; wall_loads() then
+        returns them. Other steps run the kernel without them."""
+        self._loads_step = int(step)
+
+    @property
+    def loads_ready(self) -> bool:
+        """Whether the last step computed the wall loads (the step want_loads named)."""
+        return self.step_count == self._loads_step
+
+    def wall_loads(self) -> dict:
+        """{"force", "torque"}: (n_walls, 3) float64, what the particles put on each wall (box faces
+        in domain.walls order, then the planes) in the step want_loads named, the torque about each
+        wall's load point; the devices (of every rank) are added in slab order."""
+        parts = [p for rank in self.transport.allgather([(d.index, d.wall_loads()) for d in self.devices])
+                 for p in rank]
+        total = np.zeros((len(self.model.walls), 2, 3), np.float64)
+        for _, part in sorted(parts, key=lambda p: p[0]):
+            total += part
+        return {"force": total[:, 0], "torque": total[:, 1]}
+
     def _step_and_exchange(self):
         take = self.n_slabs > 1 and self._census_due()
+        t = (self.step_count - 1) * self.model.dt  # the step's start (step_count counts it already)
+        loads = self.step_count == self._loads_step
         if self.n_slabs == 1:
             d = self.devices[0]
-            d.compute()
+            d.compute(t=t, loads=loads)
             if d.device.is_cpu or self.step_count % CUDA_MONITOR_EVERY == 0:
                 self._judge([d.read_back()], take)
             return
@@ -410,7 +434,7 @@ class Simulation:
         prefix = self.selection == "prefix"
 
         def enqueue(d):
-            d.compute(take)
+            d.compute(take, t, loads)
             if prefix:
                 d.compact_sends()
 

@@ -59,6 +59,12 @@ LIFECYCLE_OBSERVABLES = {  # scenes with insertions or outlets: counts since the
     "inserted_count": (np.int64, None, "spheres inserted since the previous frame"),
     "inserted_mass": (np.float64, "kg", "mass inserted since the previous frame"),
 }
+WALL_OBSERVABLES = {  # scenes with walls: (F, n_walls, 3), walls in the group's "walls" attribute order
+    "wall_force": (np.float64, "N", "force the particles put on each wall in the step that ends at the frame "
+                                    "(NaN where no step ended there: the first frame of a run)"),
+    "wall_torque": (np.float64, "N m", "torque of those forces about each wall's load point (domain.planes "
+                                       "load_point; a box face's own corner point)"),
+}
 STRINGS = h5py.string_dtype()
 CHUNK_ROWS = 4096  # particle rows per chunk of a varying particle count
 
@@ -72,6 +78,12 @@ def fixed_string(text: str) -> np.ndarray:
 
 def _set_string(obj, name: str, text: str):
     obj.attrs.create(name, fixed_string(text))
+
+
+def wall_names(scene) -> tuple:
+    """The walls in Model.walls order: box faces (domain.walls), then "planes[i]"."""
+    dom = scene.domain
+    return tuple(dom.walls) + tuple(f"planes[{i}]" for i in range(len(dom.planes)))
 
 
 def author_name(scene=None) -> str:
@@ -122,6 +134,7 @@ class TrajectoryWriter:
     def __init__(self, path: str | Path, scene, n_devices: int, rotation: bool, version: str,
                  append_after_step: int | None = None, walls=()):
         self.path = Path(path)
+        self.wall_names = wall_names(scene)
         self.density = float(scene.material.density) if scene.contact_tables is None else \
             [m.density for m in scene.resolved_materials]  # per material index
         self.n_devices = n_devices
@@ -173,6 +186,10 @@ class TrajectoryWriter:
             step, time = g["step"], g["time"]
         g = _time_dependent(obs, "owned", np.int64, (self.n_devices,), step, time, None)
         _set_string(g, "description", "owned particles per device")
+        for name, (dtype, unit, description) in self._wall_observables().items():
+            g = _time_dependent(obs, name, dtype, (len(self.wall_names), 3), step, time, unit)
+            _set_string(g, "description", description)
+            g.attrs.create("walls", list(self.wall_names), dtype=STRINGS)
         params = f.create_group("parameters")
         params.attrs["program"] = "dem_warp"
         params.attrs.create("scene_toml", scene.to_toml(), dtype=STRINGS)
@@ -187,7 +204,7 @@ class TrajectoryWriter:
         have = [e for e in PARTICLE_ELEMENTS if e in part]
         observed = sorted(f["observables"])
         if (have != self.elements or f["observables/owned/value"].shape[1] != self.n_devices
-                or observed != sorted([*self.observables, "owned"])):
+                or observed != sorted([*self.observables, *self._wall_observables(), "owned"])):
             raise ValueError(f"{self.path}: its layout (elements {have}, observables {observed}, "
                              f"{f['observables/owned/value'].shape[1]} devices) does not match this run")
         steps = part["position/step"][()]
@@ -196,6 +213,9 @@ class TrajectoryWriter:
             for name in group:
                 if "value" in group[name]:
                     self._resize(group[name], keep)
+
+    def _wall_observables(self) -> dict:
+        return WALL_OBSERVABLES if self.wall_names else {}
 
     @staticmethod
     def _resize(g: h5py.Group, frames: int):
@@ -214,10 +234,12 @@ class TrajectoryWriter:
         return int(steps[-1]) if steps.shape[0] else None
 
     # ---- frames
-    def write_frame(self, step: int, time: float, frame: dict, owned, peaks: dict, lifecycle: dict | None = None) -> dict:
+    def write_frame(self, step: int, time: float, frame: dict, owned, peaks: dict, lifecycle: dict | None = None,
+                    loads: dict | None = None) -> dict:
         """Append one gathered frame; `peaks` is Simulation.take_peaks() (the maxima since the
         previous frame), `lifecycle` the inserted / outlet observables since then (scenes with a
-        varying count). Returns the frame's observables."""
+        varying count), `loads` Simulation.wall_loads() of the step that ended here (None: NaN).
+        Returns the frame's observables."""
         f = self.file
         k = self.n_frames
         part, obs = f["particles/all"], f["observables"]
@@ -228,6 +250,10 @@ class TrajectoryWriter:
         if self.varying:
             values["particle_count"] = n
             values.update(lifecycle or {})
+        if self.wall_names:
+            nan = np.full((len(self.wall_names), 3), np.nan)
+            values["wall_force"] = nan if loads is None else loads["force"]
+            values["wall_torque"] = nan if loads is None else loads["torque"]
         shared = [part[self.elements[0]], obs["kinetic_energy"]]
         for g in shared:
             for key, v in (("step", step), ("time", time)):

@@ -1,0 +1,160 @@
+"""Moving wall planes (a belt, a vibrating floor) and wall loads, against analytic answers, a NumPy
+contact-force reference and the momentum balance; K devices and restart bitwise.
+
+Two scenes (one kernel variant each, plus the loads variant of the second): `belt` (one sphere on a
+floor moving along itself, hooke with history friction) and `shaker` (spheres dropped in a box onto
+a vibrating floor plane, frictionless hooke, two devices possible)."""
+
+import math
+
+import numpy as np
+import pytest
+
+import dem_warp as dw
+from dem_warp.state import GATHERED
+
+R = 0.01
+RHO = 2500.0
+MASS = RHO * 4.0 / 3.0 * math.pi * R ** 3
+G = 9.81
+K = 1.0e4
+U = 0.1  # belt speed
+MU = 0.5
+
+
+def belt_scene(speed=U, mu=MU):
+    return dw.Scene.from_dict({
+        "simulation": {"gravity": [0, 0, -G], "duration": 0.08, "dt_fraction": 0.05},
+        "domain": {"lower": [-0.2, -0.05, -0.02], "upper": [0.2, 0.05, 0.08],
+                   "planes": [{"point": [0, 0, 0], "normal": [0, 0, 1], "velocity": [speed, 0, 0]}]},
+        "material": {"model": "hooke", "density": RHO, "stiffness": K, "restitution": 0.5, "friction": mu,
+                     "tangential": "history"},
+        # resting at the static overlap m g / k: the normal force is m g from the first step
+        "particles": [{"kind": "list", "radius": R, "positions": [[0.0, 0.0, R - MASS * G / K]]}],
+        "devices": {"kind": "cpu"},
+    })
+
+
+def test_sphere_on_a_belt_slips_at_the_coulomb_limit_then_rolls_at_two_sevenths():
+    """A sphere at rest on a floor that moves at U: friction mu m g accelerates it (a = mu g) and spins
+    it until its contact point moves with the belt; then (no slip, I = 2/5 m r^2) v = 2 U / 7 and
+    v - r w_y = U. The spring's stick oscillation is damped; 1 % covers what is left of it."""
+    sim = dw.Simulation(belt_scene())
+    t_slip = (2.0 * U / 7.0) / (MU * G)  # 0.0117 s
+    sim.step(int(0.5 * t_slip / sim.dt))
+    half = sim.gather()
+    assert half["velocity"][0, 0] == pytest.approx(MU * G * sim.time, rel=0.02)  # slipping: a = mu g (dt rounding)
+    sim.step(int(0.07 / sim.dt))
+    end = sim.gather()
+    v, w = end["velocity"][0], end["angular_velocity"][0]
+    assert v[0] == pytest.approx(2.0 * U / 7.0, rel=0.01)
+    assert v[0] - R * w[1] == pytest.approx(U, rel=0.01)  # the contact point moves with the belt
+    assert abs(v[1]) < 1e-6 and abs(v[2]) < 1e-3
+
+
+def shaker_scene(devices=1, amplitude=0.002, frequency=10.0, selection="grid"):
+    return dw.Scene.from_dict({
+        "simulation": {"gravity": [0, 0, -G], "dt_fraction": 0.1, "duration": 0.2},
+        "domain": {"lower": [0, 0, 0], "upper": [0.2, 0.07, 0.2], "walls": ["x-", "x+", "y-", "y+", "z-"],
+                   "planes": [{"point": [0, 0, 0.01], "normal": [0, 0, 1], "load_point": [0.1, 0.035, 0.0],
+                               "vibration_amplitude": [0, 0, amplitude], "vibration_frequency": frequency}]},
+        "material": {"model": "hooke", "density": RHO, "stiffness": K, "restitution": 0.5},
+        "particles": [{"kind": "lattice", "radius": R, "lower": [0.012, 0.011, 0.04], "upper": [0.188, 0.059, 0.15],
+                       "count": [7, 2, 4], "spacing": 0.023, "jitter": 0.1, "seed": 4}],
+        "devices": {"kind": "cpu", "count": devices, "selection": selection},
+    })
+
+
+def hooke_wall_force(g, sim, point, normal, surface_velocity):
+    """NumPy reference of a frictionless hooke wall contact (the discrete-matched spring-dashpot of
+    contact.py's doc, written out here): (n, 3) force on each particle."""
+    m = RHO * 4.0 / 3.0 * np.pi * g["radius"].astype(np.float64) ** 3
+    e = 0.5
+    w0 = np.sqrt(K / m)
+    theta = w0 * sim.dt * np.sqrt(1.0 - (np.log(e) / np.hypot(np.pi, np.log(e))) ** 2)
+    rho = np.exp(theta * np.log(e) / np.pi)
+    k_step = m * ((1 - rho) ** 2 + 4 * rho * np.sin(theta / 2) ** 2) / sim.dt ** 2
+    c_step = (1 - rho ** 2) * m / sim.dt
+    h = (g["position"] - point) @ normal
+    delta = g["radius"] - h
+    vn = (g["velocity"] - surface_velocity) @ normal
+    fn = np.where(delta > 0, k_step * delta - c_step * vn, 0.0)
+    return fn[:, None] * normal[None]
+
+
+def test_vibrating_floor_loads_match_a_numpy_reference_and_the_momentum_balance():
+    """At a step with contacts on the moving floor: (1) the floor's force and torque (about its
+    load point) equal a NumPy brute force of the hooke law with the floor's analytic position and
+    velocity at that time; (2) all walls' forces add up to minus what the particles' momentum change
+    says the walls did: sum m dv/dt - M g (pair forces cancel)."""
+    sc = shaker_scene()
+    sim = dw.Simulation(sc)
+    amplitude, f = 0.002, 10.0
+    sim.step(int(0.1 / sim.dt))  # spheres have landed on the vibrating floor
+    before = sim.gather()
+    t = sim.time
+    sim.want_loads(sim.step_count + 1)
+    sim.step(1)
+    after = sim.gather()
+    loads = sim.wall_loads()
+    floor = len(sc.domain.walls)  # planes follow the box faces
+    offset = amplitude * math.sin(2 * math.pi * f * t)
+    speed = amplitude * 2 * math.pi * f * math.cos(2 * math.pi * f * t)
+    point, normal = np.array([0, 0, 0.01 + offset]), np.array([0.0, 0.0, 1.0])
+    f_particles = hooke_wall_force(before, sim, point, normal, np.array([0, 0, speed]))
+    assert np.count_nonzero(f_particles[:, 2]) >= 3  # a real test: several spheres on the floor
+    ref_force = -f_particles.sum(0)
+    contact_points = before["position"] - before["radius"][:, None] * normal
+    ref_torque = np.cross(contact_points - np.array([0.1, 0.035, 0.0]), -f_particles).sum(0)
+    # the engine's overlaps come from float32 positions (the floor's too): 2 float32 spacings at 0.1 m
+    # per contact, times the stiffness; the torque's lever arms are < 0.15 m
+    atol = np.count_nonzero(f_particles[:, 2]) * K * 2 * float(np.spacing(np.float32(0.1)))
+    assert np.allclose(loads["force"][floor], ref_force, rtol=0, atol=atol)
+    assert np.allclose(loads["torque"][floor], ref_torque, rtol=0, atol=0.15 * atol)
+    m = RHO * 4.0 / 3.0 * np.pi * before["radius"].astype(np.float64) ** 3
+    dv = after["velocity"].astype(np.float64) - before["velocity"]
+    on_particles = (m[:, None] * dv / sim.dt).sum(0) - m.sum() * np.array([0, 0, -G])
+    total = loads["force"].sum(0)
+    assert np.allclose(-total, on_particles, rtol=0, atol=1e-3 * np.abs(on_particles).max())
+
+
+def test_resting_bed_on_a_still_floor_weighs_its_weight():
+    """The floor's force of a settled bed equals its weight (the side walls carry no vertical load
+    without friction). Frictionless spheres settle slowly: at 2 s the kinetic energy is ~1e-6 of
+    m g h and the floor force within 3e-4 of the weight (measured), so 1e-3."""
+    sc = shaker_scene(amplitude=0.0)
+    sim = dw.Simulation(sc)
+    sim.step(int(2.0 / sim.dt))
+    sim.want_loads(sim.step_count + 1)
+    sim.step(1)
+    loads = sim.wall_loads()
+    weight = sim.gather()["radius"].size * MASS * G
+    assert loads["force"][len(sc.domain.walls)][2] == pytest.approx(-weight, rel=1e-3)
+    side = loads["force"][:2 * 2, :2]  # x-, x+, y-, y+ push back on the bed's sideways pressure ...
+    assert np.abs(side).max() > 0.01 * weight
+    assert np.abs(loads["force"][:, :2].sum(0)).max() < 1e-3 * weight  # ... in balance
+
+
+@pytest.mark.parametrize("selection", ["grid", "prefix"])
+def test_moving_walls_two_devices_and_restart_are_bitwise(selection):
+    steps = int(0.15 / shaker_scene().dt)
+    one = dw.Simulation(shaker_scene(1))
+    one.step(steps)
+    two = dw.Simulation(shaker_scene(2, selection=selection))
+    two.step(steps // 2)
+    snap = two.gather()
+    again = dw.Simulation(shaker_scene(2, selection=selection), step=steps // 2, splits=two.decomposition.splits,
+                          initial={k: snap[v] for k, v in GATHERED.items() if v in snap})
+    two.step(steps - steps // 2)
+    again.step(steps - steps // 2)
+    a, b, c = one.gather(), two.gather(), again.gather()
+    for key in a:
+        assert np.array_equal(a[key], b[key]), key
+        assert np.array_equal(a[key], c[key]), key
+
+
+def test_vibration_needs_amplitude_and_frequency():
+    with pytest.raises(dw.SceneError, match=r"vibration_frequency.*missing"):
+        dw.Scene.from_dict({**shaker_scene().to_dict(), "domain": {
+            "lower": [0, 0, 0], "upper": [0.2, 0.06, 0.2],
+            "planes": [{"point": [0, 0, 0.01], "normal": [0, 0, 1], "vibration_amplitude": [0, 0, 0.001]}]}})
