@@ -158,8 +158,8 @@ class Model:
                     tuple(getattr(plane, "lower", None) or (-UNBOUNDED,) * 3),
                     tuple(getattr(plane, "upper", None) or (UNBOUNDED,) * 3),
                     tuple(plane.velocity or (0.0, 0.0, 0.0)),
-                    tuple(plane.vibration_amplitude or (0.0, 0.0, 0.0)),
-                    float(plane.vibration_frequency or 0.0),
+                    tuple(plane.amplitude),
+                    float(plane.frequency),
                     tuple(plane.load_point) if plane.load_point is not None else None,
                 )
             )

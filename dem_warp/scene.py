@@ -105,13 +105,9 @@ class Plane:
     upper: tuple[float, float, float] | None = None
     material: str | None = None  # None: domain.wall_material
     velocity: tuple[float, float, float] | None = None  # None: at rest
-    vibration_amplitude: tuple[float, float, float] | None = None  # with vibration_frequency
-    vibration_frequency: float | None = None
+    amplitude: tuple[float, float, float] = (0.0, 0.0, 0.0)  # vibration, with frequency
+    frequency: float = 0.0
     load_point: tuple[float, float, float] | None = None  # None: the plane's point
-
-    @property
-    def moving(self) -> bool:
-        return any(self.velocity or ()) or any(self.vibration_amplitude or ())
 
 
 @dataclass(frozen=True)
@@ -442,11 +438,11 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("velocity", "vector", "The plane moves at this constant velocity (its bounds move with it); the "
             "surface velocity enters every contact's relative velocity, so a plane moving along itself drags "
             "particles like a belt.", "velocity = [0.05, 0.0, 0.0]", None, "m s-1", default_text="at rest"),
-        Key("vibration_amplitude", "vector", "Sinusoidal vibration: the plane is displaced by "
-            "A sin(2 pi f t) with this vector A (added to any velocity).", "vibration_amplitude = [0.0, 0.0, 0.001]",
-            None, "m", default_text="no vibration"),
-        Key("vibration_frequency", "number", "Frequency f of that vibration; required with vibration_amplitude.",
-            "vibration_frequency = 30.0", None, "Hz", {"gt": 0}, default_text="no vibration"),
+        Key("amplitude", "vector", "Sinusoidal vibration: the plane is displaced by amplitude sin(2 pi frequency t) "
+            "(a vector: its direction is that of the vibration; added to any velocity).",
+            "amplitude = [0.0, 0.0, 0.001]", (0.0, 0.0, 0.0), "m"),
+        Key("frequency", "number", "Frequency of that vibration; > 0 when amplitude is given.", "frequency = 30.0",
+            0.0, "Hz", {"ge": 0}),
         Key("load_point", "vector", "Point about which the plane's torque (the wall_torque observable) is taken.",
             "load_point = [0.0, 0.0, 0.0]", None, "m", default_text="the plane's point"),
     ),
@@ -1185,15 +1181,12 @@ def _plane(src, key, data) -> Plane:
     lower, upper = t.read("lower"), t.read("upper")
     if lower is not None and upper is not None and any(u < l for l, u in zip(lower, upper)):
         raise SceneError(src, f"{key}.upper", data["upper"], f"must be >= {key}.lower = {_show(lower)} on every axis")
-    amplitude, frequency = t.read("vibration_amplitude"), t.read("vibration_frequency")
-    if (amplitude is None) != (frequency is None):
-        given, missing = ("vibration_amplitude", "vibration_frequency") if frequency is None else \
-            ("vibration_frequency", "vibration_amplitude")
-        raise SceneError(src, f"{key}.{missing}", _MISSING, f"missing; required with {key}.{given} "
-                         "(a vibration needs both an amplitude vector and a frequency > 0)")
+    amplitude, frequency = t.read("amplitude"), t.read("frequency")
+    if any(amplitude) and frequency == 0.0:
+        raise SceneError(src, f"{key}.frequency", data.get("frequency", _MISSING),
+                         f"must be > 0 with {key}.amplitude = {_show(amplitude)} (a vibration needs a frequency)")
     return Plane(point=point, normal=normal, lower=lower, upper=upper, material=t.read("material"),
-                 velocity=t.read("velocity"), vibration_amplitude=amplitude, vibration_frequency=frequency,
-                 load_point=t.read("load_point"))
+                 velocity=t.read("velocity"), amplitude=amplitude, frequency=frequency, load_point=t.read("load_point"))
 
 
 def _material(src, data) -> Material:

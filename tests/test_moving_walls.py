@@ -57,7 +57,7 @@ def shaker_scene(devices=1, amplitude=0.002, frequency=10.0, selection="grid"):
         "simulation": {"gravity": [0, 0, -G], "dt_fraction": 0.1, "duration": 0.2},
         "domain": {"lower": [0, 0, 0], "upper": [0.2, 0.07, 0.2], "walls": ["x-", "x+", "y-", "y+", "z-"],
                    "planes": [{"point": [0, 0, 0.01], "normal": [0, 0, 1], "load_point": [0.1, 0.035, 0.0],
-                               "vibration_amplitude": [0, 0, amplitude], "vibration_frequency": frequency}]},
+                               "amplitude": [0, 0, amplitude], "frequency": frequency}]},
         "material": {"model": "hooke", "density": RHO, "stiffness": K, "restitution": 0.5},
         "particles": [{"kind": "lattice", "radius": R, "lower": [0.012, 0.011, 0.04], "upper": [0.188, 0.059, 0.15],
                        "count": [7, 2, 4], "spacing": 0.023, "jitter": 0.1, "seed": 4}],
@@ -153,8 +153,8 @@ def test_moving_walls_two_devices_and_restart_are_bitwise(selection):
         assert np.array_equal(a[key], c[key]), key
 
 
-def test_vibration_needs_amplitude_and_frequency():
-    with pytest.raises(dw.SceneError, match=r"vibration_frequency.*missing"):
+def test_vibration_needs_a_frequency():
+    with pytest.raises(dw.SceneError, match=r"planes\[0\]\.frequency.*must be > 0"):
         dw.Scene.from_dict({**shaker_scene().to_dict(), "domain": {
             "lower": [0, 0, 0], "upper": [0.2, 0.06, 0.2],
-            "planes": [{"point": [0, 0, 0.01], "normal": [0, 0, 1], "vibration_amplitude": [0, 0, 0.001]}]}})
+            "planes": [{"point": [0, 0, 0.01], "normal": [0, 0, 1], "amplitude": [0, 0, 0.001]}]}})

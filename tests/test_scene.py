@@ -593,9 +593,8 @@ def example_scene(section, k):
             d["domain"]["walls"] = ["z-"]
     if section == "domain.planes":
         d["domain"]["planes"] = [{"point": [0, 0, 0], "normal": [0, 0, 1], k.name: value}]
-        if k.name.startswith("vibration_"):  # a vibration needs both keys
-            d["domain"]["planes"][0] = {"vibration_amplitude": [0, 0, 1e-3], "vibration_frequency": 30.0,
-                                        **d["domain"]["planes"][0]}
+        if k.name == "amplitude":  # a vibration needs a frequency
+            d["domain"]["planes"][0]["frequency"] = 30.0
     elif section == "particles":
         d["particles"][0].pop(REPLACES.get(k.name), None)
         d["particles"][0][k.name] = value
