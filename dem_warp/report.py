@@ -109,6 +109,14 @@ def info(path: str | Path) -> str:
                 unit = _text(f["observables"][name]["value"].attrs.get("unit", ""))
                 if val.ndim == 1:
                     rows.append([name, f"{val.min():.4g}", f"{val.max():.4g}", f"{val[0]:.4g}", f"{val[-1]:.4g}", unit])
+                elif val.ndim == 3:  # a vector per wall (wall loads): its magnitude's range, the last vector
+                    labels = [_text(w) for w in f["observables"][name].attrs.get("walls", range(val.shape[1]))]
+                    for k, label in enumerate(labels):
+                        size = np.linalg.norm(val[:, k], axis=1)
+                        known = size[np.isfinite(size)]
+                        rows.append([f"{name} {label}", f"|{known.min():.4g}|" if known.size else "-",
+                                     f"|{known.max():.4g}|" if known.size else "-", "-",
+                                     np.array2string(val[-1, k], precision=4), unit])
                 else:
                     rows.append([name, str(val.min(axis=0).tolist()), str(val.max(axis=0).tolist()),
                                  str(val[0].tolist()), str(val[-1].tolist()), unit])

@@ -38,6 +38,7 @@ from .monitor import StabilityError
 from .scene import Scene, load_scene
 
 RUN_FILES = ("traj.h5", "traj.xdmf", "traj.pvsm", "checkpoint.h5", "scene.toml", "summary.json", "log.txt")
+XDMF_EVERY_S = 5.0  # traj.xdmf lists every frame (rewritten whole): at most this often, and at the end
 EXIT_OK, EXIT_INPUT, EXIT_UNSTABLE = 0, 2, 3
 
 
@@ -446,6 +447,7 @@ def execute(opts: RunOptions) -> int:
     log.info(head)
 
     status, code, message = "completed", EXIT_OK, None
+    xdmf_written = [time.perf_counter()]  # when traj.xdmf was last brought up to date
     frames_this_run = 0
     progress = None
 
@@ -470,8 +472,13 @@ def execute(opts: RunOptions) -> int:
             last_totals = totals
         if root:
             writer.write_frame(sim.step_count, sim.time, gathered, owned(gathered), peaks, lifecycle, loads)
-            dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
+            if time.perf_counter() - xdmf_written[0] > XDMF_EVERY_S:  # it lists every frame: not each one
+                write_index()
         frames_this_run += 1
+
+    def write_index():
+        dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
+        xdmf_written[0] = time.perf_counter()
 
     def checkpoint():
         gathered = sim.gather(local=True)  # the devices' float32 frame + origin: restart is bitwise
@@ -487,7 +494,7 @@ def execute(opts: RunOptions) -> int:
                 if sim.transport.allgather(writer.last_step != sim.step_count if root else None)[0]:
                     frame()
                 elif root:
-                    dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
+                    write_index()
                 progress = _Progress(log, start_step, scene.n_steps, lambda: sim.particle_steps,
                                      opts.progress if root else False)
                 chunk = max(1, (scene.n_steps - start_step) // 200)
@@ -522,6 +529,8 @@ def execute(opts: RunOptions) -> int:
             progress.close()
         n_frames = writer.n_frames if writer is not None else frames_this_run
         if writer is not None:
+            if writer.file.id.valid:
+                write_index()
             writer.close()
         stats = _all_stats(sim)
         stats["steps_run"] = stats["steps"] - start_step
