@@ -160,31 +160,6 @@ def tangential_spring(fk: wp.vec3, ct: wp.vec2):
 
 
 @wp.func
-def history_contact(
-    xi_old: wp.vec3,
-    hist_id_next: wp.array[wp.int32],
-    hist_xi_next: wp.array[wp.vec3],
-    base: int,
-    slots: int,
-    used: int,
-    partner: int,
-    vrel: wp.vec3,
-    n: wp.vec3,
-    fn: float,
-    kg: wp.vec2,
-    mu: float,
-    dt: float,
-):
-    """F_t of one contact whose spring was xi_old (zero for a new contact): advances the spring
-    and stores it in slot `used` of the next step's slots (if there is room)."""
-    ft, xi_new = history_friction(xi_old, vrel, n, fn, kg[0], kg[1], mu, dt)
-    if used < slots:
-        hist_id_next[base + used] = partner
-        hist_xi_next[base + used] = xi_new
-    return ft
-
-
-@wp.func
 def rolling_torque(w_rel: wp.vec3, fn: float, r_eff: float, mu_r: float):
     w = wp.length(w_rel)
     t = wp.vec3()
@@ -220,8 +195,210 @@ def minimum_image(d: float, length: float):
 
 
 @functools.cache
+def minimum_image_of(periodic: tuple):
+    """image(d, period): a centre difference with the minimum image taken on the wrapped axes."""
+    wrap_x = "x" in periodic
+    wrap_y = "y" in periodic
+    wrap_z = "z" in periodic
+
+    @wp.func
+    def image(d: wp.vec3, period: wp.vec3):
+        if wp.static(wrap_x):
+            d = wp.vec3(minimum_image(d[0], period[0]), d[1], d[2])
+        if wp.static(wrap_y):
+            d = wp.vec3(d[0], minimum_image(d[1], period[1]), d[2])
+        if wp.static(wrap_z):
+            d = wp.vec3(d[0], d[1], minimum_image(d[2], period[2]))
+        return d
+
+    return image
+
+
+@functools.cache
+def contact_response(law: str, friction: bool, history: bool, rolling: bool):
+    """The part of every contact after its geometry (pair, plane, and mesh contacts later):
+    normal law -> tangential law (viscous or history) -> rolling -> force and torque on i.
+
+    respond(fi, ti, n, delta, vn, vc, w_rel, ri, r_eff, coef, k, zeta, mu, mu_r, ct, zeta_t, xi_old, dt)
+    returns (fi, ti, xi): the force and torque sums with this contact added (in the order the
+    sums have always been taken, so results do not change), and the new tangential spring
+    (history; zero otherwise). n: unit normal towards i; delta: overlap; vn: normal relative
+    velocity of the centres; vc: relative velocity at the contact point (spin included; read with
+    friction); w_rel: relative spin (rolling); ri: i's lever arm; (r_eff, coef, k, zeta, mu,
+    mu_r, ct): the contact's constants (pair_constants / wall_constants); xi_old: its spring."""
+    normal_law = hooke_normal if law == "hooke" else hertz_normal
+    viscous = friction and not history
+
+    @wp.func
+    def respond(fi: wp.vec3, ti: wp.vec3, n: wp.vec3, delta: float, vn: float, vc: wp.vec3, w_rel: wp.vec3,
+                ri: float, r_eff: float, coef: wp.vec3, k: float, zeta: float, mu: float, mu_r: float, ct: wp.vec2,
+                zeta_t: float, xi_old: wp.vec3, dt: float):
+        fk = normal_law(delta, vn, coef, k, zeta)
+        fi = fi + n * fk[0]
+        xi = wp.vec3()
+        if wp.static(friction):
+            ft = wp.vec3()
+            if wp.static(viscous):
+                ft = coulomb_friction(vc, n, fk[0], fk[2], mu, zeta_t)
+            if wp.static(history):
+                kg = tangential_spring(fk, ct)
+                ft, xi = history_friction(xi_old, vc, n, fk[0], kg[0], kg[1], mu, dt)
+            fi = fi + ft
+            ti = ti + wp.cross(n * (-ri), ft)
+            if wp.static(rolling):
+                ti = ti + rolling_torque(w_rel, fk[0], r_eff, mu_r)
+        return fi, ti, xi
+
+    return respond
+
+
+@functools.cache
+def law_constants(law: str, tables: bool):
+    """The constants of a particle (with itself), of a pair, and of a particle and a wall.
+
+    own(...) -> (own_law, mat_i, mi, coef_same, ct_same): the particle's row and mass, and the
+    coefficients of a partner of the same material and radius (every pair of a monodisperse
+    bed: computed once per particle, not once per contact).
+    pair(...) -> (m_eff, r_eff, coef, k, zeta, mu, mu_r, ct) of particle i and partner j.
+    wall(...) -> (coef, k, zeta, mu, mu_r, ct) of particle i and wall w."""
+    coefficients = hooke_coefficients if law == "hooke" else hertz_coefficients
+    tangential_constants = hooke_tangential_constants if law == "hooke" else hertz_tangential_constants
+
+    @wp.func
+    def own(i: int, ri: float, material: wp.array[wp.int32], n_materials: int, densities: wp.array[wp.float32],
+            pair_table: wp.array[TableRow], density: float, stiffness: float, zeta: float, ln_e: float,
+            modulus_pair: float, mu: float, shear_pair: float, mu_r: float, kt_ratio: float, dt: float):
+        own_law = TableRow(stiffness, zeta, ln_e, modulus_pair, mu, shear_pair, mu_r, 0.0)
+        mat_i = int(0)
+        mi = float(0.0)
+        if wp.static(tables):
+            mat_i = material[i]
+            own_law = pair_table[mat_i * n_materials + mat_i]
+            mi = sphere_mass(ri, densities[mat_i])
+        else:
+            mi = sphere_mass(ri, density)
+        coef_same = coefficients(0.5 * mi, 0.5 * ri, own_law[MODULUS], own_law[K_N], own_law[ZETA], own_law[LN_E], dt)
+        ct_same = tangential_constants(own_law[SHEAR], own_law[MODULUS], kt_ratio, own_law[ZETA])
+        return own_law, mat_i, mi, coef_same, ct_same
+
+    @wp.func
+    def pair(own_law: TableRow, mat_i: int, mi: float, ri: float, coef_same: wp.vec3, ct_same: wp.vec2,
+             j: int, rj: float, rsum: float, material: wp.array[wp.int32], n_materials: int,
+             densities: wp.array[wp.float32], pair_table: wp.array[TableRow], density: float, stiffness: float,
+             zeta: float, ln_e: float, modulus_pair: float, kt_ratio: float, dt: float):
+        m_eff = 0.5 * mi
+        r_eff = 0.5 * ri
+        coef = coef_same
+        k_c = own_law[K_N]
+        zeta_c = own_law[ZETA]
+        mu_c = own_law[MU]
+        mu_r_c = own_law[MU_R]
+        ct_c = ct_same
+        if wp.static(tables):
+            mat_j = material[j]
+            if mat_j != mat_i or rj != ri:
+                pair_row = pair_table[mat_i * n_materials + mat_j]
+                mj = sphere_mass(rj, densities[mat_j])
+                if mj != mi:
+                    m_eff = mi * mj / (mi + mj)
+                if rj != ri:
+                    r_eff = ri * rj / rsum
+                k_c = pair_row[K_N]
+                zeta_c = pair_row[ZETA]
+                mu_c = pair_row[MU]
+                mu_r_c = pair_row[MU_R]
+                coef = coefficients(m_eff, r_eff, pair_row[MODULUS], k_c, zeta_c, pair_row[LN_E], dt)
+                ct_c = tangential_constants(pair_row[SHEAR], pair_row[MODULUS], kt_ratio, zeta_c)
+        else:
+            if rj != ri:
+                mj = sphere_mass(rj, density)
+                m_eff = mi * mj / (mi + mj)
+                r_eff = ri * rj / rsum
+                coef = coefficients(m_eff, r_eff, modulus_pair, stiffness, zeta, ln_e, dt)
+        return m_eff, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c
+
+    @wp.func
+    def wall(mat_i: int, mi: float, ri: float, w: int, n_walls: int, wall_table: wp.array[TableRow],
+             stiffness: float, zeta: float, ln_e: float, modulus_wall: float, mu: float, shear_wall: float,
+             mu_r: float, kt_ratio: float, dt: float):
+        wall_law = TableRow(stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, 0.0)
+        if wp.static(tables):
+            wall_law = wall_table[mat_i * n_walls + w]
+        coef = coefficients(mi, ri, wall_law[MODULUS], wall_law[K_N], wall_law[ZETA], wall_law[LN_E], dt)
+        ct = tangential_constants(wall_law[SHEAR], wall_law[MODULUS], kt_ratio, wall_law[ZETA])
+        return coef, wall_law[K_N], wall_law[ZETA], wall_law[MU], wall_law[MU_R], ct
+
+    return own, pair, wall
+
+
+@functools.cache
+def wall_geometry():
+    """overlap(...) -> (delta, n) of particle i and wall w (delta 0: no contact); a centre that
+    crossed the plane within the step (crossed_plane) gets delta = r - h >= r and is written to
+    the monitor's CROSSED slots. too_fast(...) marks a particle moving more than WALL_STEP_LIMIT
+    radii per step within WALL_REACH_STEPS such steps of the wall (reach > 0: only then)."""
+    from .integrate import CROSSED, CROSSED_STEP, CROSSED_WALL, WALL_STEP, WALL_STEP_ID
+
+    @wp.func
+    def overlap(xi_pos: wp.vec3, vi: wp.vec3, ri: float, dt: float, w: int, wall_point: wp.array[wp.vec3],
+                wall_normal: wp.array[wp.vec3], wall_lo: wp.array[wp.vec3], wall_hi: wp.array[wp.vec3], pid_i: int,
+                monitor: wp.array[wp.float32]):
+        plane_n = wall_normal[w]
+        h = wp.dot(xi_pos - wall_point[w], plane_n)
+        nw = plane_n
+        delta = float(0.0)
+        if h > 0.0 and h < ri:
+            # nearest point of the (bounded) plane: its edges and corners act like rims
+            q = wp.min(wp.max(xi_pos - plane_n * h, wall_lo[w]), wall_hi[w])
+            gap = xi_pos - q
+            dist = wp.length(gap)
+            if dist < ri and dist > 0.0:
+                nw = gap / dist
+                delta = ri - dist
+        elif h <= 0.0:
+            if crossed_plane(xi_pos, vi, dt, h, plane_n, wall_lo[w], wall_hi[w], CROSSING_TOLERANCE * ri):
+                delta = ri - h  # >= r: pushed back out, and the monitor stops the run
+                wp.atomic_max(monitor, CROSSED, float(pid_i) + 1.0)
+                wp.atomic_max(monitor, CROSSED_WALL, float(w) + 1.0)
+                wp.atomic_max(monitor, CROSSED_STEP, wp.length(vi) * dt / ri)
+        return delta, nw
+
+    @wp.func
+    def too_fast(xi_pos: wp.vec3, ri: float, reach: float, step_r: float, w: int, wall_point: wp.array[wp.vec3],
+                 wall_normal: wp.array[wp.vec3], wall_lo: wp.array[wp.vec3], wall_hi: wp.array[wp.vec3], pid_i: int,
+                 monitor: wp.array[wp.float32]):
+        plane_n = wall_normal[w]
+        h = wp.dot(xi_pos - wall_point[w], plane_n)
+        if h > 0.0 and h < ri + reach:
+            q = wp.min(wp.max(xi_pos - plane_n * h, wall_lo[w]), wall_hi[w])
+            if wp.length(xi_pos - q) < ri + reach:
+                wp.atomic_max(monitor, WALL_STEP, step_r)
+                wp.atomic_max(monitor, WALL_STEP_ID, float(pid_i) + 1.0)
+
+    return overlap, too_fast
+
+
+@wp.func
+def insert_candidate(cand: wp.array[wp.int32], pid: wp.array[wp.int32], base: int, stride: int, count: int, cap: int,
+                     j: int):
+    """Insert array index j into a candidate row kept in partner-id order (insertion sort: a row
+    holds ~10 entries); returns the new count, which counts past cap (stores only within it)."""
+    if count < cap:
+        key = pid[j]
+        k = count
+        while k > 0:
+            prev = cand[base + (k - 1) * stride]
+            if pid[prev] < key:
+                break
+            cand[base + k * stride] = prev
+            k -= 1
+        cand[base + k * stride] = j
+    return count + 1
+
+
+@functools.cache
 def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False, dense: bool = False,
-                   tables: bool = False, periodic: tuple = ()):
+                   tables: bool = False, periodic: tuple = (), build: bool = False):
     """The contact_forces kernel for one feature set (cached: one module per variant).
 
     dense: the grid also has a cell-start table over the device's window (a count per cell and
@@ -232,20 +409,23 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     and cells wrap and pair distances use the minimum image. A wrapped y row is searched afresh
     (rows are then out of key order); periodic z adds, per row, one run for the cell across the z
     faces; periodic x wraps the columns of one slab that holds them all (simulation.py).
+    build: instead of forces, the same search writes each owned particle's contact candidates
+    (neighbour.py): every particle within r_i + r_j + skin in partner-id order, then every wall
+    whose plane is nearer than r_i + skin (-2 - w, in wall order); each candidate's spring comes
+    from the particle's slots (zero for a new one), and x_build records where the list was built.
     """
     wrap_x = "x" in periodic
     wrap_y = "y" in periodic
     wrap_z = "z" in periodic
     parts = 2 if wrap_z else 1  # runs per (x, y) row: the z window, and (wrap_z) the cell across the z faces
-    # monitor slots (integrate.py imports this module, so not at the top)
-    from .integrate import CROSSED, CROSSED_STEP, CROSSED_WALL, WALL_STEP, WALL_STEP_ID
+    from .integrate import LIST_NEEDED, SLOTS_NEEDED  # monitor slots (integrate.py imports this module)
 
-    normal_law = hooke_normal if law == "hooke" else hertz_normal
-    coefficients = hooke_coefficients if law == "hooke" else hertz_coefficients
-    tangential_constants = hooke_tangential_constants if law == "hooke" else hertz_tangential_constants
     history = friction and slots > 0
-    viscous = friction and slots == 0
     rolling = friction and rolling
+    respond = contact_response(law, friction, history, rolling)
+    own_constants, pair_constants, wall_constants = law_constants(law, tables)
+    wall_overlap, wall_too_fast = wall_geometry()
+    image = minimum_image_of(periodic)
     SlotIds = wp.types.vector(length=max(slots, 1), dtype=wp.int32)
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -289,10 +469,18 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         period: wp.vec3,
         hist_id: wp.array[wp.int32],
         hist_xi: wp.array[wp.vec3],
+        skin: float,
+        row_stride: int,
+        col_stride: int,
+        cap: int,
         f: wp.array[wp.vec3],
         torque: wp.array[wp.vec3],
         hist_id_next: wp.array[wp.int32],
         hist_xi_next: wp.array[wp.vec3],
+        cand: wp.array[wp.int32],
+        cand_count: wp.array[wp.int32],
+        cand_xi: wp.array[wp.vec3],
+        x_build: wp.array[wp.vec3],
         monitor: wp.array[wp.float32],
     ):
         i = wp.tid()
@@ -302,29 +490,18 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         xi_pos = x[i]
         vi = v[i]
         ri = radius[i]
-        # the particle's own pair constants (tables: its material with itself)
-        own_law = TableRow(stiffness, zeta, ln_e, modulus_pair, mu, shear_pair, mu_r, 0.0)
-        mat_i = int(0)
-        if wp.static(tables):
-            mat_i = material[i]
-            own_law = pair_table[mat_i * n_materials + mat_i]
-            mi = sphere_mass(ri, densities[mat_i])
-        else:
-            mi = sphere_mass(ri, density)
+        own_law, mat_i, mi, coef_same, ct_same = own_constants(
+            i, ri, material, n_materials, densities, pair_table, density, stiffness, zeta, ln_e, modulus_pair, mu,
+            shear_pair, mu_r, kt_ratio, dt)
         wi = wp.vec3()
         if wp.static(friction):
             wi = omega[i]
         fi = wp.vec3()
         ti = wp.vec3()
         max_overlap = float(0.0)
-        # a partner of the same radius (every pair of a monodisperse bed): m*, R* and the law's
-        # coefficients once per particle, not once per contact
-        m_same = 0.5 * mi
-        r_same = 0.5 * ri
-        coef_same = coefficients(m_same, r_same, own_law[MODULUS], own_law[K_N], own_law[ZETA], own_law[LN_E], dt)
-        ct_pair = tangential_constants(own_law[SHEAR], own_law[MODULUS], kt_ratio, own_law[ZETA])
         base = i * slots
         used = int(0)
+        row = i * row_stride  # build: this particle's candidate row
         own = SlotIds()
         if wp.static(history):
             for k in range(slots):
@@ -363,9 +540,9 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                         j_end = live
                         key_end = cell_key(cx, cy, zb, shift_x, shift_y) + wp.int64(1)
                         if wp.static(dense):
-                            row = ((cx - window_lo) * dims[1] + cy) * dims[2]
-                            j = cell_start[row + za]
-                            j_end = cell_start[row + zb + 1]
+                            cells = ((cx - window_lo) * dims[1] + cy) * dims[2]
+                            j = cell_start[cells + za]
+                            j_end = cell_start[cells + zb + 1]
                         else:
                             key_begin = cell_key(cx, cy, za, shift_x, shift_y)
                             if j < 0:
@@ -377,127 +554,102 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                 if keys[j] >= key_end:
                                     break
                             if j != i:
-                                d = xi_pos - x[j]
-                                if wp.static(wrap_x):
-                                    d = wp.vec3(minimum_image(d[0], period[0]), d[1], d[2])
-                                if wp.static(wrap_y):
-                                    d = wp.vec3(d[0], minimum_image(d[1], period[1]), d[2])
-                                if wp.static(wrap_z):
-                                    d = wp.vec3(d[0], d[1], minimum_image(d[2], period[2]))
+                                d = image(xi_pos - x[j], period)
                                 rj = radius[j]
                                 rsum = ri + rj
                                 dist2 = wp.dot(d, d)
-                                if dist2 < rsum * rsum and dist2 > 0.0:
+                                if wp.static(build):
+                                    reach = rsum + skin
+                                    if dist2 < reach * reach:
+                                        used = insert_candidate(cand, pid, row, col_stride, used, cap, j)
+                                if wp.static(not build) and dist2 < rsum * rsum and dist2 > 0.0:
                                     dist = wp.sqrt(dist2)
                                     n = d / dist
                                     delta = rsum - dist
-                                    m_eff = m_same
-                                    r_eff = r_same
-                                    coef = coef_same
-                                    k_c = own_law[K_N]
-                                    zeta_c = own_law[ZETA]
-                                    mu_c = own_law[MU]
-                                    mu_r_c = own_law[MU_R]
-                                    ct_c = ct_pair
-                                    if wp.static(tables):
-                                        mat_j = material[j]
-                                        if mat_j != mat_i or rj != ri:
-                                            pair_row = pair_table[mat_i * n_materials + mat_j]
-                                            mj = sphere_mass(rj, densities[mat_j])
-                                            if mj != mi:
-                                                m_eff = mi * mj / (mi + mj)
-                                            if rj != ri:
-                                                r_eff = ri * rj / rsum
-                                            k_c = pair_row[K_N]
-                                            zeta_c = pair_row[ZETA]
-                                            mu_c = pair_row[MU]
-                                            mu_r_c = pair_row[MU_R]
-                                            coef = coefficients(m_eff, r_eff, pair_row[MODULUS], k_c, zeta_c, pair_row[LN_E], dt)
-                                            ct_c = tangential_constants(pair_row[SHEAR], pair_row[MODULUS], kt_ratio, zeta_c)
-                                    else:
-                                        if rj != ri:
-                                            mj = sphere_mass(rj, density)
-                                            m_eff = mi * mj / (mi + mj)
-                                            r_eff = ri * rj / rsum
-                                            coef = coefficients(m_eff, r_eff, modulus_pair, stiffness, zeta, ln_e, dt)
+                                    m_eff, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_constants(
+                                        own_law, mat_i, mi, ri, coef_same, ct_same, j, rj, rsum, material,
+                                        n_materials, densities, pair_table, density, stiffness, zeta, ln_e,
+                                        modulus_pair, kt_ratio, dt)
                                     vrel = vi - v[j]
-                                    fk = normal_law(delta, wp.dot(vrel, n), coef, k_c, zeta_c)
-                                    fi = fi + n * fk[0]
+                                    vc = vrel
+                                    w_rel = wi
                                     if wp.static(friction):
                                         wj = omega[j]
-                                        vrel = vrel - wp.cross(wi * ri + wj * rj, n)
-                                        ft = wp.vec3()
-                                        if wp.static(viscous):
-                                            ft = coulomb_friction(vrel, n, fk[0], fk[2], mu_c, zeta_t)
-                                        if wp.static(history):
-                                            kg = tangential_spring(fk, ct_c)
-                                            partner = pid[j]
-                                            xi_old = wp.vec3()
-                                            for k in range(slots):  # a constant bound: unrolled, own in registers
-                                                if own[k] == partner:
-                                                    xi_old = hist_xi[base + k]
-                                            ft = history_contact(xi_old, hist_id_next, hist_xi_next, base, slots,
-                                                                 used, partner, vrel, n, fk[0], kg, mu_c, dt)
-                                            used += 1
-                                        fi = fi + ft
-                                        ti = ti + wp.cross(n * (-ri), ft)
-                                        if wp.static(rolling):
-                                            ti = ti + rolling_torque(wi - wj, fk[0], r_eff, mu_r_c)
+                                        vc = vrel - wp.cross(wi * ri + wj * rj, n)
+                                        w_rel = wi - wj
+                                    xi_old = wp.vec3()
+                                    partner = int(0)
+                                    if wp.static(history):
+                                        partner = pid[j]
+                                        for k in range(slots):  # a constant bound: unrolled, own in registers
+                                            if own[k] == partner:
+                                                xi_old = hist_xi[base + k]
+                                    fi, ti, xi_new = respond(fi, ti, n, delta, wp.dot(vrel, n), vc, w_rel, ri, r_eff,
+                                                             coef, k_c, zeta_c, mu_c, mu_r_c, ct_c, zeta_t, xi_old, dt)
+                                    if wp.static(history):
+                                        if used < slots:
+                                            hist_id_next[base + used] = partner
+                                            hist_xi_next[base + used] = xi_new
+                                        used += 1
                                     max_overlap = wp.max(max_overlap, delta / wp.min(ri, rj))
                             j += 1
         if wp.static(walls):
-            step_r = wp.length(vi) * dt / ri
-            reach = float(0.0)  # how far in front of a contact a step is checked: only when it is too long
-            if step_r > WALL_STEP_LIMIT:
-                reach = WALL_REACH_STEPS * step_r * ri
-            for w in range(wall_point.shape[0]):
-                plane_n = wall_normal[w]
-                h = wp.dot(xi_pos - wall_point[w], plane_n)
-                nw = plane_n
-                delta = float(0.0)
-                if h > 0.0 and h < ri + reach:
-                    # nearest point of the (bounded) plane: its edges and corners act like rims
-                    q = wp.min(wp.max(xi_pos - plane_n * h, wall_lo[w]), wall_hi[w])
-                    gap = xi_pos - q
-                    dist = wp.length(gap)
-                    if dist < ri and dist > 0.0:
-                        nw = gap / dist
-                        delta = ri - dist
-                    if reach > 0.0 and dist < ri + reach:  # too fast this close to a wall
-                        wp.atomic_max(monitor, WALL_STEP, step_r)
-                        wp.atomic_max(monitor, WALL_STEP_ID, float(pid[i]) + 1.0)
-                elif h <= 0.0:
-                    if crossed_plane(xi_pos, vi, dt, h, plane_n, wall_lo[w], wall_hi[w], CROSSING_TOLERANCE * ri):
-                        delta = ri - h  # >= r: pushed back out, and the monitor stops the run
-                        wp.atomic_max(monitor, CROSSED, float(pid[i]) + 1.0)
-                        wp.atomic_max(monitor, CROSSED_WALL, float(w) + 1.0)
-                        wp.atomic_max(monitor, CROSSED_STEP, wp.length(vi) * dt / ri)
-                if delta > 0.0:
-                    wall_law = TableRow(stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, 0.0)
-                    if wp.static(tables):
-                        wall_law = wall_table[mat_i * wall_point.shape[0] + w]
-                    coef = coefficients(mi, ri, wall_law[MODULUS], wall_law[K_N], wall_law[ZETA], wall_law[LN_E], dt)
-                    fk = normal_law(delta, wp.dot(vi, nw), coef, wall_law[K_N], wall_law[ZETA])
-                    fi = fi + nw * fk[0]
-                    if wp.static(friction):
-                        vrel = vi - wp.cross(wi * ri, nw)
-                        ft = wp.vec3()
-                        if wp.static(viscous):
-                            ft = coulomb_friction(vrel, nw, fk[0], fk[2], wall_law[MU], zeta_t)
+            if wp.static(build):
+                for w in range(wall_point.shape[0]):
+                    if wp.dot(xi_pos - wall_point[w], wall_normal[w]) < ri + skin:
+                        if used < cap:
+                            cand[row + used * col_stride] = -2 - w
+                        used += 1
+            else:
+                step_r = wp.length(vi) * dt / ri
+                reach = float(0.0)  # how far in front of a contact a step is checked: only when it is too long
+                if step_r > WALL_STEP_LIMIT:
+                    reach = WALL_REACH_STEPS * step_r * ri
+                for w in range(wall_point.shape[0]):
+                    if reach > 0.0:
+                        wall_too_fast(xi_pos, ri, reach, step_r, w, wall_point, wall_normal, wall_lo, wall_hi, pid[i],
+                                      monitor)
+                    delta, nw = wall_overlap(xi_pos, vi, ri, dt, w, wall_point, wall_normal, wall_lo, wall_hi, pid[i],
+                                             monitor)
+                    if delta > 0.0:
+                        coef, k_w, zeta_w, mu_w, mu_r_w, ct_w = wall_constants(
+                            mat_i, mi, ri, w, wall_point.shape[0], wall_table, stiffness, zeta, ln_e, modulus_wall,
+                            mu, shear_wall, mu_r, kt_ratio, dt)
+                        vc = vi
+                        if wp.static(friction):
+                            vc = vi - wp.cross(wi * ri, nw)
+                        xi_old = wp.vec3()
                         if wp.static(history):
-                            kg = tangential_spring(fk, tangential_constants(wall_law[SHEAR], wall_law[MODULUS], kt_ratio, wall_law[ZETA]))
-                            xi_old = wp.vec3()
                             for k in range(slots):
                                 if own[k] == -2 - w:
                                     xi_old = hist_xi[base + k]
-                            ft = history_contact(xi_old, hist_id_next, hist_xi_next, base, slots,
-                                                 used, -2 - w, vrel, nw, fk[0], kg, wall_law[MU], dt)
+                        fi, ti, xi_new = respond(fi, ti, nw, delta, wp.dot(vi, nw), vc, wi, ri, ri, coef, k_w, zeta_w,
+                                                 mu_w, mu_r_w, ct_w, zeta_t, xi_old, dt)
+                        if wp.static(history):
+                            if used < slots:
+                                hist_id_next[base + used] = -2 - w
+                                hist_xi_next[base + used] = xi_new
                             used += 1
-                        fi = fi + ft
-                        ti = ti + wp.cross(nw * (-ri), ft)
-                        if wp.static(rolling):
-                            ti = ti + rolling_torque(wi, fk[0], ri, wall_law[MU_R])
-                    max_overlap = wp.max(max_overlap, delta / ri)
+                        max_overlap = wp.max(max_overlap, delta / ri)
+        if wp.static(build):
+            x_build[i] = xi_pos
+            cand_count[i] = wp.min(used, cap)
+            if used > cap:
+                wp.atomic_max(monitor, LIST_NEEDED, float(used))
+            if wp.static(history):  # each candidate's spring from the slots the sort carried here
+                for k in range(wp.min(used, cap)):
+                    e = cand[row + k * col_stride]
+                    partner = -1
+                    if e >= 0:
+                        partner = pid[e]
+                    else:
+                        partner = e
+                    xi_old = wp.vec3()
+                    for s in range(slots):
+                        if own[s] == partner:
+                            xi_old = hist_xi[base + s]
+                    cand_xi[row + k * col_stride] = xi_old
+            return
         f[i] = fi
         if wp.static(friction):
             torque[i] = ti
@@ -506,9 +658,187 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                 hist_id_next[base + k] = -1
                 hist_xi_next[base + k] = wp.vec3()
             if used > slots:
-                wp.atomic_max(monitor, 3, float(used))
+                wp.atomic_max(monitor, SLOTS_NEEDED, float(used))
         # Read before the atomic: after the first few particles almost none need one.
         if max_overlap > monitor[1]:
             wp.atomic_max(monitor, 1, max_overlap)
 
     return contact_forces
+
+
+@functools.cache
+def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False,
+                      tables: bool = False, periodic: tuple = ()):
+    """Forces from the contact candidates (neighbour.py) instead of the grid: for each owned i,
+    its row of candidates in partner-id order (so the force sum does not depend on when the list
+    was built, nor on the array order), each a pair or a wall with the laws of contact_kernel;
+    with history the spring lives in the candidate's own entry, read and written in place (only
+    thread i touches row i; a candidate out of contact gets zero, as a slot that is dropped)."""
+    history = friction and slots > 0
+    rolling = friction and rolling
+    from .integrate import SLOTS_NEEDED
+
+    respond = contact_response(law, friction, history, rolling)
+    own_constants, pair_constants, wall_constants = law_constants(law, tables)
+    wall_overlap, wall_too_fast = wall_geometry()
+    image = minimum_image_of(periodic)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def list_forces(
+        x: wp.array[wp.vec3],
+        v: wp.array[wp.vec3],
+        omega: wp.array[wp.vec3],
+        radius: wp.array[wp.float32],
+        pid: wp.array[wp.int32],
+        bounds: wp.array[wp.int32],
+        density: float,
+        stiffness: float,
+        zeta: float,
+        ln_e: float,
+        dt: float,
+        modulus_pair: float,
+        modulus_wall: float,
+        mu: float,
+        zeta_t: float,
+        shear_pair: float,
+        shear_wall: float,
+        kt_ratio: float,
+        mu_r: float,
+        wall_point: wp.array[wp.vec3],
+        wall_normal: wp.array[wp.vec3],
+        wall_lo: wp.array[wp.vec3],
+        wall_hi: wp.array[wp.vec3],
+        material: wp.array[wp.int32],
+        n_materials: int,
+        densities: wp.array[wp.float32],
+        pair_table: wp.array[TableRow],
+        wall_table: wp.array[TableRow],
+        period: wp.vec3,
+        cand: wp.array[wp.int32],
+        cand_count: wp.array[wp.int32],
+        row_stride: int,
+        col_stride: int,
+        slots_cap: int,
+        cand_xi: wp.array[wp.vec3],
+        f: wp.array[wp.vec3],
+        torque: wp.array[wp.vec3],
+        monitor: wp.array[wp.float32],
+    ):
+        i = wp.tid()
+        if i < bounds[0] or i >= bounds[1]:
+            return
+        xi_pos = x[i]
+        vi = v[i]
+        ri = radius[i]
+        own_law, mat_i, mi, coef_same, ct_same = own_constants(
+            i, ri, material, n_materials, densities, pair_table, density, stiffness, zeta, ln_e, modulus_pair, mu,
+            shear_pair, mu_r, kt_ratio, dt)
+        wi = wp.vec3()
+        if wp.static(friction):
+            wi = omega[i]
+        fi = wp.vec3()
+        ti = wp.vec3()
+        max_overlap = float(0.0)
+        used = int(0)
+        row = i * row_stride
+        if wp.static(walls):
+            step_r = wp.length(vi) * dt / ri
+            if step_r > WALL_STEP_LIMIT:  # too fast near any wall (rare: checked against all of them)
+                for w in range(wall_point.shape[0]):
+                    wall_too_fast(xi_pos, ri, WALL_REACH_STEPS * step_r * ri, step_r, w, wall_point, wall_normal,
+                                  wall_lo, wall_hi, pid[i], monitor)
+        for k in range(cand_count[i]):
+            e = row + k * col_stride
+            c = cand[e]
+            xi_old = wp.vec3()
+            if wp.static(history):
+                xi_old = cand_xi[e]
+            xi_new = wp.vec3()
+            if c >= 0:
+                d = image(xi_pos - x[c], period)
+                rj = radius[c]
+                rsum = ri + rj
+                dist2 = wp.dot(d, d)
+                if dist2 < rsum * rsum and dist2 > 0.0:
+                    dist = wp.sqrt(dist2)
+                    n = d / dist
+                    delta = rsum - dist
+                    m_eff, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_constants(
+                        own_law, mat_i, mi, ri, coef_same, ct_same, c, rj, rsum, material, n_materials, densities,
+                        pair_table, density, stiffness, zeta, ln_e, modulus_pair, kt_ratio, dt)
+                    vrel = vi - v[c]
+                    vc = vrel
+                    w_rel = wi
+                    if wp.static(friction):
+                        wj = omega[c]
+                        vc = vrel - wp.cross(wi * ri + wj * rj, n)
+                        w_rel = wi - wj
+                    fi, ti, xi_new = respond(fi, ti, n, delta, wp.dot(vrel, n), vc, w_rel, ri, r_eff, coef, k_c,
+                                             zeta_c, mu_c, mu_r_c, ct_c, zeta_t, xi_old, dt)
+                    used += 1
+                    max_overlap = wp.max(max_overlap, delta / wp.min(ri, rj))
+            elif wp.static(walls):
+                w = -2 - c
+                delta, nw = wall_overlap(xi_pos, vi, ri, dt, w, wall_point, wall_normal, wall_lo, wall_hi, pid[i],
+                                         monitor)
+                if delta > 0.0:
+                    coef, k_w, zeta_w, mu_w, mu_r_w, ct_w = wall_constants(
+                        mat_i, mi, ri, w, wall_point.shape[0], wall_table, stiffness, zeta, ln_e, modulus_wall, mu,
+                        shear_wall, mu_r, kt_ratio, dt)
+                    vc = vi
+                    if wp.static(friction):
+                        vc = vi - wp.cross(wi * ri, nw)
+                    fi, ti, xi_new = respond(fi, ti, nw, delta, wp.dot(vi, nw), vc, wi, ri, ri, coef, k_w, zeta_w,
+                                             mu_w, mu_r_w, ct_w, zeta_t, xi_old, dt)
+                    used += 1
+                    max_overlap = wp.max(max_overlap, delta / ri)
+            if wp.static(history):
+                cand_xi[e] = xi_new
+        f[i] = fi
+        if wp.static(friction):
+            torque[i] = ti
+        if wp.static(history):
+            if used > slots_cap:  # the slots a rebuild carries the springs in (pack_springs)
+                wp.atomic_max(monitor, SLOTS_NEEDED, float(used))
+        if max_overlap > monitor[1]:
+            wp.atomic_max(monitor, 1, max_overlap)
+
+    return list_forces
+
+
+@wp.kernel(enable_backward=False)
+def pack_springs(
+    pid: wp.array[wp.int32],
+    bounds: wp.array[wp.int32],
+    cand: wp.array[wp.int32],
+    cand_count: wp.array[wp.int32],
+    cand_xi: wp.array[wp.vec3],
+    row_stride: int,
+    col_stride: int,
+    slots: int,
+    hist_id: wp.array[wp.int32],
+    hist_xi: wp.array[wp.vec3],
+):
+    """Before a rebuild: each owned particle's springs (candidates with xi != 0, in row order)
+    into its slots (partner id, xi), which the sort and the exchange carry; the list build reads
+    them back. A contact whose spring is exactly zero needs no slot: a new one starts at zero."""
+    i = wp.tid()
+    if i < bounds[0] or i >= bounds[1]:
+        return
+    base = i * slots
+    used = int(0)
+    row = i * row_stride
+    for k in range(cand_count[i]):
+        e = row + k * col_stride
+        xi = cand_xi[e]
+        if used < slots and (xi[0] != 0.0 or xi[1] != 0.0 or xi[2] != 0.0):
+            c = cand[e]
+            partner = c
+            if c >= 0:
+                partner = pid[c]
+            hist_id[base + used] = partner
+            hist_xi[base + used] = xi
+            used += 1
+    for k in range(used, slots):
+        hist_id[base + k] = -1
+        hist_xi[base + k] = wp.vec3()

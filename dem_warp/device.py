@@ -5,8 +5,11 @@ Layout of the state arrays after the grid build (sorted by (cell, id), x outermo
     [owned_start, owned_end)  owned particles (one contiguous run: the slab's columns)
     [owned_end, live)         ghosts of the right ghost column
     [live, n)                 dead entries, then whatever neighbours append after the step
-`bounds` holds (owned_start, owned_end, live, left_send_end, right_send_start); the next key
-pass reads it to kill this step's ghosts, so merging arrivals costs no kernel of its own.
+`bounds` holds (owned_start, owned_end, live, left_send_end, right_send_start, first_column_end,
+last_column_start); the next key pass reads it to kill this step's ghosts, so merging arrivals
+costs no kernel of its own. With contact candidates (neighbour.py) the layout holds from one
+rebuild to the next: the left ghosts are the left neighbour's last column in the same (cell, id)
+order, the right ghosts the right neighbour's first column, so a ghost refresh is two run copies.
 A Device knows its slab and nothing about how many devices exist.
 """
 
@@ -20,13 +23,15 @@ import warp as wp
 
 from . import grid as grid_mod
 from .census import CENSUS_SIZE, owned_census
-from .contact import TableRow, contact_kernel
+from .contact import TableRow, contact_kernel, list_force_kernel, pack_springs
 from .exchange import PrefixSelector
-from .integrate import MONITOR_SIZE, integrate_kernel
+from .integrate import DISPLACEMENT, LIST_NEEDED, MONITOR_SIZE, REMOVED, integrate_kernel
+from .neighbour import FIRST_WIDTH, CandidateList
 from .outlets import UNBOUNDED, empty_tallies, remove_in_outlets
 from .state import State, move
 
-OWNED_START, OWNED_END, LIVE, LEFT_SEND_END, RIGHT_SEND_START = range(5)
+OWNED_START, OWNED_END, LIVE, LEFT_SEND_END, RIGHT_SEND_START, FIRST_COLUMN_END, LAST_COLUMN_START = range(7)
+N_BOUNDS = 7
 
 
 def _capacity_for(n: int) -> int:
@@ -41,11 +46,12 @@ class Device:
         self.stream = wp.Stream(self.device) if self.device.is_cuda else None
         n = len(particles["id"])
         self.n = n
-        self.host_bounds = np.array([0, n, n, 0, 0])
+        self.host_bounds = np.array([0, n, n, 0, 0, 0, 0])
         self.host_census = np.zeros(CENSUS_SIZE, np.uint64)
         self.host_send_counts = np.zeros(2, np.int64)
         self.outlets = outlets
         self.pending_inserted = 0  # inserted into the slab since the last grid build (not migrations)
+        self.merging = False  # arrivals wait at the tail for the next grid build (receive)
         self.host_tallies = empty_tallies(len(outlets) if outlets else 0)
         self.times = defaultdict(float)
         self.counts = defaultdict(int)
@@ -56,12 +62,15 @@ class Device:
             cap = _capacity_for(n)
             self.state = State(cap, model.rotation, self.device, model.slots, model.tables is not None)
             self._allocate_scratch(cap)
-            self.bounds = wp.array(np.array([0, n, n, 0, 0], np.int32), device=self.device)
-            self.queries = wp.zeros(5, dtype=wp.int64, device=self.device)
+            self.bounds = wp.array(np.array([0, n, n, 0, 0, 0, 0], np.int32), device=self.device)
+            self.queries = wp.zeros(N_BOUNDS, dtype=wp.int64, device=self.device)
+            # contact candidates (one-element arrays, never read, without a list)
+            self.lists = CandidateList(self.device, model.rotation and model.slots > 0)
             self.monitor = wp.zeros(MONITOR_SIZE, dtype=wp.float32, device=self.device)
             self.census = wp.zeros(CENSUS_SIZE, dtype=wp.uint64, device=self.device)
             if self.stream is not None:  # page-locked mirrors: the read-back is async copies and one sync
-                self.pinned_bounds = wp.zeros(5, dtype=wp.int32, device="cpu", pinned=True)
+                self.pinned_bounds = wp.zeros(N_BOUNDS, dtype=wp.int32, device="cpu", pinned=True)
+                self.pinned_flags = wp.zeros(2, dtype=wp.float32, device="cpu", pinned=True)
                 self.pinned_monitor = wp.zeros(MONITOR_SIZE, dtype=wp.float32, device="cpu", pinned=True)
                 self.pinned_census = wp.zeros(CENSUS_SIZE, dtype=wp.uint64, device="cpu", pinned=True)
                 self.pinned_counts = wp.zeros(2, dtype=wp.int32, device="cpu", pinned=True)
@@ -96,7 +105,8 @@ class Device:
         g = self.model.grid
         cells = g.window_cells(window) + 1 if g.dense else 1
         lo, hi = slab
-        q = [g.column_key(lo), g.column_key(hi), g.dead_key, g.column_key(min(lo + 2, hi)), g.column_key(max(hi - 2, lo))]
+        q = [g.column_key(lo), g.column_key(hi), g.dead_key, g.column_key(min(lo + 2, hi)), g.column_key(max(hi - 2, lo)),
+             g.column_key(min(lo + 1, hi)), g.column_key(max(hi - 1, lo))]
         with self.scoped():
             if self.cell_start is None or self.cell_start.shape[0] != cells:
                 self.cell_start = wp.zeros(cells, dtype=wp.int32, device=self.device)
@@ -145,41 +155,99 @@ class Device:
                   outputs=[self.by_id])
         move(self.state, self.spare, n, "gather", index=self.by_id)
         self.state, self.spare = self.spare, self.state
-        wp.launch(grid_mod.search_keys, dim=5, inputs=[self.keys, n, self.queries], outputs=[self.bounds])
+        wp.launch(grid_mod.search_keys, dim=N_BOUNDS, inputs=[self.keys, n, self.queries], outputs=[self.bounds])
         if g.dense:
             self.cell_count.zero_()
             wp.launch(grid_mod.count_cells, dim=n, inputs=[self.state.x, self.bounds, self.window[0], lower, inv_voxel, dims],
                       outputs=[self.cell_count])
             wp.utils.array_scan(self.cell_count, self.cell_start, inclusive=False)
+        self.merging = False
         self._timed("grid", t0)
+
+    def _contact_args(self, build: bool) -> tuple:
+        """(inputs, outputs) of contact_kernel: the grid search for forces, or for the list build."""
+        m, s, c, cl = self.model, self.state, self.model.contact, self.lists
+        lower, inv_voxel, dims, shift_x, shift_y = self.grid_args
+        inputs = [s.x, s.v, s.omega, s.radius, s.id, self.keys, self.bounds, self.cell_start, self.window[0],
+                  lower, inv_voxel, dims,
+                  shift_x, shift_y, c.density, c.stiffness, c.damping_ratio, c.log_restitution, m.dt,
+                  c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping, c.shear_pair, c.shear_wall,
+                  c.tangential_ratio, c.rolling_friction, *self.walls,
+                  s.material, len(m.densities), self.densities, *self.tables, self.period[1], s.hist_id, s.hist_xi,
+                  m.skin, *cl.strides, cl.width]
+        outputs = [s.f, s.torque, s.hist_id_next, s.hist_xi_next, cl.cand, cl.count, cl.xi, cl.x_build, self.monitor]
+        return inputs, outputs
+
+    def build_list(self):
+        """The contact candidates of every owned particle (neighbour.py), after the grid build;
+        a row too short is grown and the list built again at once (one read-back per rebuild on
+        a GPU), so no candidate is ever dropped."""
+        t0 = time.perf_counter()
+        cl = self.lists
+        if cl.width == 1:
+            cl.width = FIRST_WIDTH
+        cl.ensure(self.state.capacity)
+        self.monitor[DISPLACEMENT:REMOVED + 1].zero_()  # the rebuild criterion starts afresh
+        while True:
+            inputs, outputs = self._contact_args(build=True)
+            wp.launch(contact_kernel(*self.model.features, build=True), dim=self.n, inputs=inputs, outputs=outputs)
+            needed = int(self.monitor[LIST_NEEDED:LIST_NEEDED + 1].numpy()[0])
+            if needed <= cl.width:
+                break
+            cl.ensure(self.state.capacity, cl.grow_to(needed))
+            self.counts["list_grows"] += 1
+        self.counts["rebuilds"] += 1
+        self._timed("list", t0)
 
     def compute_forces(self):
         t0 = time.perf_counter()
-        m, s, c = self.model, self.state, self.model.contact
-        lower, inv_voxel, dims, shift_x, shift_y = self.grid_args
-        wp.launch(
-            contact_kernel(*m.features),
-            dim=self.n,
-            inputs=[s.x, s.v, s.omega, s.radius, s.id, self.keys, self.bounds, self.cell_start, self.window[0],
-                    lower, inv_voxel, dims,
-                    shift_x, shift_y, c.density, c.stiffness, c.damping_ratio, c.log_restitution, m.dt,
-                    c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping, c.shear_pair, c.shear_wall,
-                    c.tangential_ratio, c.rolling_friction, *self.walls,
-                    s.material, len(m.densities), self.densities, *self.tables, self.period[1], s.hist_id, s.hist_xi],
-            outputs=[s.f, s.torque, s.hist_id_next, s.hist_xi_next, self.monitor],
-        )
-        if m.slots:
-            s.swap_history()
+        m, s, c, cl = self.model, self.state, self.model.contact, self.lists
+        if m.listed:
+            law, friction, walls, slots, rolling, _, tables, periodic = m.features
+            wp.launch(
+                list_force_kernel(law, friction, walls, slots, rolling, tables, periodic),
+                dim=self.n,
+                inputs=[s.x, s.v, s.omega, s.radius, s.id, self.bounds, c.density, c.stiffness, c.damping_ratio,
+                        c.log_restitution, m.dt, c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping,
+                        c.shear_pair, c.shear_wall, c.tangential_ratio, c.rolling_friction, *self.walls,
+                        s.material, len(m.densities), self.densities, *self.tables, self.period[1],
+                        cl.cand, cl.count, *cl.strides, m.slots, cl.xi],
+                outputs=[s.f, s.torque, self.monitor],
+            )
+        else:
+            inputs, outputs = self._contact_args(build=False)
+            wp.launch(contact_kernel(*m.features), dim=self.n, inputs=inputs, outputs=outputs)
+            if m.slots:
+                s.swap_history()
         self._timed("force", t0)
+
+    def pack_springs(self):
+        """Before a rebuild (and a gather): the candidates' springs into the slots that the sort,
+        the exchange and checkpoints carry (neighbour.py)."""
+        if self.model.listed and self.lists.history and self.lists.rows > 1:
+            cl = self.lists
+            with self.scoped():
+                wp.launch(pack_springs, dim=self.n, inputs=[self.state.id, self.bounds, cl.cand, cl.count, cl.xi,
+                                                            *cl.strides, self.model.slots],
+                          outputs=[self.state.hist_id, self.state.hist_xi])
+
+    def read_flags(self) -> np.ndarray:
+        """(DISPLACEMENT, REMOVED) of the monitor: the rebuild criterion, a small read every step."""
+        if self.stream is None:
+            return self.monitor.numpy()[DISPLACEMENT:REMOVED + 1].copy()
+        wp.copy(self.pinned_flags, self.monitor, src_offset=DISPLACEMENT, count=2, stream=self.stream)
+        wp.synchronize_stream(self.stream)
+        return self.pinned_flags.numpy().copy()
 
     def integrate(self):
         t0 = time.perf_counter()
         m, s = self.model, self.state
         wp.launch(
-            integrate_kernel(m.rotation, m.tables is not None, m.periodic),
+            integrate_kernel(m.rotation, m.tables is not None, m.periodic, m.listed),
             dim=self.n,
             inputs=[s.x, s.v, s.omega, s.f, s.torque, s.radius, s.id, self.bounds, wp.vec3(*m.gravity),
-                    m.dt, m.contact.density, s.material, self.densities, m.dt / m.grid.voxel, *self.box, *self.period],
+                    m.dt, m.contact.density, s.material, self.densities, m.dt / m.grid.voxel, *self.box, *self.period,
+                    self.lists.x_build],
             outputs=[self.monitor],
         )
         self._timed("integrate", t0)
@@ -190,7 +258,7 @@ class Device:
         wp.launch(remove_in_outlets, dim=self.n,
                   inputs=[self.state.x, self.state.id, self.state.radius, self.bounds, *self.outlet_arrays,
                           1.0 / self.outlets.radius_max, self.state.material],
-                  outputs=[self.tallies])
+                  outputs=[self.tallies, self.monitor])
         self._timed("integrate", t0)
 
     def take_census(self):
@@ -198,10 +266,14 @@ class Device:
         after the outlets, so removed entries (id -1) are not counted."""
         wp.launch(owned_census, dim=self.n, inputs=[self.state.id, self.bounds], outputs=[self.census])
 
-    def compute(self, census: bool = False):
-        """Grid, forces, integration and outlets: everything before the exchange."""
+    def compute(self, census: bool = False, rebuild: bool = True):
+        """Grid, forces, integration and outlets: everything before the exchange. With contact
+        candidates the grid and the list are built only on a rebuild step."""
         with self.scoped():
-            self.build_grid()
+            if rebuild or not self.model.listed:
+                self.build_grid()
+                if self.model.listed:
+                    self.build_list()
             self.compute_forces()
             self.integrate()
             if self.outlets:
@@ -283,23 +355,54 @@ class Device:
                 offset += count
         self.counts["received"] += incoming
         self.n = offset
+        self.merging = True
+        self._timed("transfer", t0)
+
+    def ghost_runs(self) -> dict:
+        """Between list rebuilds: {"left": run, "right": run} of what the neighbours' ghosts are,
+        this slab's first and last column at the last build, in the same order (module doc)."""
+        b = self.host_bounds
+        return {"left": (self.state, int(b[OWNED_START]), int(b[FIRST_COLUMN_END] - b[OWNED_START])),
+                "right": (self.state, int(b[LAST_COLUMN_START]), int(b[OWNED_END] - b[LAST_COLUMN_START]))}
+
+    def refresh_ghosts(self, left, right, copy_run):
+        """Copy the neighbours' runs (x, v, omega) over this slab's left and right ghosts."""
+        t0 = time.perf_counter()
+        b = self.host_bounds
+        with self.scoped():
+            for run, offset, count in ((left, 0, int(b[OWNED_START])), (right, int(b[OWNED_END]), int(b[LIVE] - b[OWNED_END]))):
+                if run is None:
+                    continue
+                if run[2] != count:
+                    raise RuntimeError(f"device {self.index}: a neighbour's column holds {run[2]} particles, this slab "
+                                       f"has {count} ghosts of it (the list rebuild's ghost layout broke)")
+                self.counts["bytes_received"] += copy_run(*run, self.state, offset, stream=self.stream,
+                                                          fields=self.state.dynamic)
         self._timed("transfer", t0)
 
     def held(self) -> dict:
-        """Host copy of what the next grid build keeps (owned + ghosts), with "cols" added.
+        """Host copy of what the next grid build keeps (owned + ghosts), with "cols" and "owned"
+        (a mask) added.
 
         Mirrors compute_cell_keys: this step's owned entries and the arrivals, within the window.
+        Between list rebuilds (no arrivals waiting) the owned run alone: its particles stay owned
+        by this slab wherever they moved (neighbour.py), and the tail holds only stale entries.
         """
         self.read_back()
+        self.pack_springs()
         b = self.host_bounds
+        between = self.model.listed and not self.merging
         with self.scoped():
-            spans = [(int(b[OWNED_START]), int(b[OWNED_END])), (int(b[LIVE]), self.n)]  # owned, arrivals
+            spans = [(int(b[OWNED_START]), int(b[OWNED_END]))] + ([] if between else [(int(b[LIVE]), self.n)])
             # (a Warp slice may not start at the array's end: empty spans are not read)
             parts = [self.state.read(a, e) for a, e in spans if e > a] or [self.state.read(0, 0)]
         held = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         held["cols"] = self.model.grid.columns_of(held["x"])
         keep = (held["cols"] >= self.window[0]) & (held["cols"] <= self.window[1]) & (held["id"] >= 0)
-        return {k: v[keep] for k, v in held.items()}
+        held = {k: v[keep] for k, v in held.items()}
+        held["owned"] = np.ones(len(held["id"]), bool) if between else (
+            (held["cols"] >= self.slab[0]) & (held["cols"] < self.slab[1]))
+        return held
 
     def owned_in_box(self, lo, hi) -> dict:
         """x (local), radius and id of the particles this device owns after the exchange (as

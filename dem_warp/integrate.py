@@ -18,7 +18,7 @@ import functools
 
 import warp as wp
 
-from .contact import sphere_mass
+from .contact import minimum_image_of, sphere_mass
 
 #: monitor slots, one float32 array per device (every slot is combined by max, across devices
 #: and ranks too, except NONFINITE, a count; an id slot holds id + 1, 0 meaning none)
@@ -29,7 +29,11 @@ CROSSED, CROSSED_WALL, CROSSED_STEP = 6, 7, 8  # a centre that crossed a wall pl
 #   its id + 1, the wall's index + 1, and how far it moved in that step (|v| dt / r)
 EXIT = 9  # EXIT + f: an owned particle whose centre left the domain through face f (FACES[f])
 FACES = ("x-", "x+", "y-", "y+", "z-", "z+")
-MONITOR_SIZE = EXIT + len(FACES)
+#: contact candidates (neighbour.py): the largest displacement of an owned centre since the list
+#: was built (m), an outlet removal this step (1), and the row length a list build needed when
+#: its rows were too short; the first two decide the next rebuild (zeroed at each list build)
+DISPLACEMENT, REMOVED, LIST_NEEDED = EXIT + len(FACES), EXIT + len(FACES) + 1, EXIT + len(FACES) + 2
+MONITOR_SIZE = LIST_NEEDED + 1
 
 
 @wp.func
@@ -56,13 +60,16 @@ def wrap_coordinate(x: float, lower: float, length: float):
 
 
 @functools.cache
-def integrate_kernel(rotation: bool, materials: bool = False, periodic: tuple = ()):
+def integrate_kernel(rotation: bool, materials: bool = False, periodic: tuple = (), listed: bool = False):
     """materials: several materials, the mass from the density of each particle's material.
     periodic: the axes ("x", "y", "z") whose coordinates are wrapped into the box after the move (the
-    exit check's box is unbounded on them: device.py)."""
+    exit check's box is unbounded on them: device.py).
+    listed: contact candidates (neighbour.py): the largest |x - x_build| (minimum image on the
+    wrapped axes, so a wrap is no displacement) goes to the DISPLACEMENT slot."""
     wrap_x = "x" in periodic
     wrap_y = "y" in periodic
     wrap_z = "z" in periodic
+    image = minimum_image_of(periodic)
 
     @wp.kernel(enable_backward=False, module="unique")
     def integrate_symplectic(
@@ -84,6 +91,7 @@ def integrate_kernel(rotation: bool, materials: bool = False, periodic: tuple = 
         box_hi: wp.vec3,
         wrap_lo: wp.vec3,
         period: wp.vec3,
+        x_build: wp.array[wp.vec3],
         monitor: wp.array[wp.float32],
     ):
         i = wp.tid()
@@ -112,6 +120,10 @@ def integrate_kernel(rotation: bool, materials: bool = False, periodic: tuple = 
         courant = wp.length(vi) * dt_over_voxel
         if courant > monitor[COURANT]:  # read before the atomic: almost no particle needs one
             wp.atomic_max(monitor, COURANT, courant)
+        if wp.static(listed):
+            moved = wp.length(image(xi - x_build[i], period))
+            if moved > monitor[DISPLACEMENT]:
+                wp.atomic_max(monitor, DISPLACEMENT, moved)
         note_exit(xi, box_lo, box_hi, pid, i, monitor)
         if not finite:
             wp.atomic_add(monitor, NONFINITE, 1.0)

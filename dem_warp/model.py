@@ -94,6 +94,7 @@ class Model:
     faces: tuple = ()  # domain.walls: the box faces that are walls (the first len(faces) of `walls`)
     tables: ContactTables | None = None  # several materials: per-pair constants (None: `contact` is all)
     periodic: tuple = ()  # domain.periodic: the axes ("x", "y", "z") that wrap around (x: one slab only)
+    skin: float = 0.0  # neighbor.list = "skin": the candidate list's skin (m; the voxel is d_max + skin); 0: none
 
     @property
     def law(self) -> str:
@@ -103,6 +104,11 @@ class Model:
     def rotation(self) -> bool:
         """Spin is simulated only when friction can create torque."""
         return self.contact.friction > 0.0
+
+    @property
+    def listed(self) -> bool:
+        """Contacts come from a candidate list rebuilt when needed (neighbour.py), not the grid every step."""
+        return self.skin > 0.0
 
     @property
     def has_walls(self) -> bool:
@@ -168,6 +174,7 @@ class Model:
             box=(tuple(float(v) for v in lower), tuple(float(v) for v in upper)),
             faces=tuple(scene.domain.walls),
             periodic=tuple(scene.domain.periodic),
+            skin=float(scene.skin * 2.0 * scene.radius_max),
         )
 
     def local_box(self) -> tuple:

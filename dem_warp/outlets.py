@@ -20,6 +20,7 @@ import numpy as np
 
 from ._warp import wp  # Warp with dem_warp's settings, before the first kernel is defined
 from .census import mix_id
+from .integrate import REMOVED
 
 BOX, CYLINDER = 0, 1
 COUNT, CHECKSUM, MASS = 0, 1, 2
@@ -55,6 +56,7 @@ def remove_in_outlets(
     inv_radius_max: float,
     material: wp.array[wp.int32],
     tallies: wp.array[wp.uint64],
+    monitor: wp.array[wp.float32],
 ):
     i = wp.tid()
     if i < bounds[0] or i >= bounds[1] or pid[i] < 0:
@@ -70,6 +72,7 @@ def remove_in_outlets(
             wp.atomic_add(tallies, TALLY * k + CHECKSUM, mix_id(pid[i]))
             wp.atomic_add(tallies, TALLY * k + MASS, wp.uint64(s3 * wp.float64(MASS_SCALE) + wp.float64(0.5)))
             pid[i] = -1
+            monitor[REMOVED] = 1.0  # the particle set changed: contact candidates are rebuilt
             return
 
 

@@ -54,6 +54,7 @@ FRACTIONS_OF = ("number", "mass")
 DEVICE_KINDS = ("auto", "cpu", "cuda")
 TANGENTIAL_LAWS = ("viscous", "history")
 SELECTIONS = ("grid", "prefix")
+NEIGHBOR_LISTS = ("every_step", "skin")
 SPLIT_AXES = ("x",)
 INSERTION_KINDS = ("box", "cylinder")
 OUTLET_KINDS = ("face", "box", "cylinder")
@@ -229,6 +230,12 @@ class DeviceSpec:
 
 
 @dataclass(frozen=True)
+class NeighborSpec:
+    list: str = "every_step"  # "skin": contact candidates rebuilt when needed (dem_warp/neighbour.py)
+    skin: float = 0.1  # fraction of the largest diameter
+
+
+@dataclass(frozen=True)
 class OutputSpec:
     dir: str | None = None  # None: runs/<scene file stem>
     checkpoint_every: int = 0  # frames between checkpoints; 0: at the end only
@@ -284,9 +291,10 @@ class OutletSpec:
     height: float | None = None
 
 
-_SECTIONS = ("simulation", "domain", "material", "materials", "contact", "particles", "devices", "output", "insertions",
+_SECTIONS = ("simulation", "domain", "material", "materials", "contact", "particles", "devices", "neighbor", "output",
+             "insertions",
              "outlets")
-_OPTIONAL_SECTIONS = ("simulation", "devices", "output")
+_OPTIONAL_SECTIONS = ("simulation", "devices", "neighbor", "output")
 
 
 @dataclass(frozen=True)
@@ -536,6 +544,16 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("courant_guard", "boolean", "On steps where a particle moves a voxel or more, send every particle "
             "within reach of a neighbour (keeps no particle lost).", "courant_guard = false", True),
     ),
+    "neighbor": (
+        Key("list", "choice", "How contacts are found: every_step (the grid rebuilt and searched every step, "
+            "the method's baseline) or skin (a list of contact candidates within r_i + r_j + skin, built from "
+            "a grid of voxel d (1 + skin) and rebuilt only when a particle has moved skin / 2 since the build, "
+            "or the particle set changed; the same trajectory to float32 round-off).", 'list = "skin"',
+            "every_step", choices=NEIGHBOR_LISTS),
+        Key("skin", "number", "The skin as a fraction of the largest diameter (skin list only): larger means "
+            "fewer rebuilds but more candidates per particle and wider voxels.", "skin = 0.2", 0.1, "",
+            {"gt": 0, "le": 1}),
+    ),
     "output": (
         Key("dir", "string", "Run folder (relative to the working directory); --out wins.",
             'dir = "runs/my_run"', None, default_text="runs/ + the scene file's name (runs/settle)", allowed="a non-empty path"),
@@ -613,6 +631,7 @@ _SECTION_TEXT = {
                       "its radii are drawn from (seeded by the block's seed). The kinds column names the "
                       "distributions that use a key; any other key is refused.",
     "devices": "How the domain is split and where the slabs run.",
+    "neighbor": "How contacts are found each step (README: what one step does).",
     "output": "The run folder (see README: what a run writes).",
     "insertions": "Zero or more regions (`[[insertions]]`) that add spheres during the run at a rate, never "
                   "overlapping spheres or walls; ids continue after the largest so far, drawn in one global order "
@@ -665,6 +684,7 @@ class Scene:
     contact: ContactSpec | None = None  # [contact], with [[materials]]
     simulation: SimulationSpec = SimulationSpec()
     devices: DeviceSpec = DeviceSpec()
+    neighbor: NeighborSpec = NeighborSpec()
     output: OutputSpec = OutputSpec()
     insertions: tuple[InsertionSpec, ...] = ()
     outlets: tuple[OutletSpec, ...] = ()
@@ -716,6 +736,7 @@ class Scene:
             contact=contact,
             particles=tuple(_block(source, f"particles[{i}]", b) for i, b in enumerate(blocks)),
             devices=_devices(source, root.data.get("devices", {})),
+            neighbor=_neighbor(source, root.data.get("neighbor", {})),
             output=_output(source, root.data.get("output", {})),
             insertions=tuple(_insertion(source, f"insertions[{i}]", d) for i, d in enumerate(lifecycle["insertions"])),
             outlets=tuple(_outlet(source, f"outlets[{i}]", d, i) for i, d in enumerate(lifecycle["outlets"])),
@@ -753,6 +774,7 @@ class Scene:
                else {"material": _plain(self.material)}),
             "particles": [_plain(b) for b in self.particles],
             "devices": _plain(self.devices),
+            "neighbor": _plain(self.neighbor),
             "output": _plain(self.output),
             **{name: [_plain(x) for x in getattr(self, name)] for name in ("insertions", "outlets")
                if getattr(self, name)},
@@ -791,7 +813,13 @@ class Scene:
 
     @property
     def voxel_size(self) -> float:
-        return 2.0 * self.radius_max
+        """The largest diameter, plus the skin with a candidate list (interaction range + skin)."""
+        return 2.0 * self.radius_max * (1.0 + self.skin)
+
+    @property
+    def skin(self) -> float:
+        """The candidate list's skin as a fraction of the largest diameter (0: no list)."""
+        return self.neighbor.skin if self.neighbor.list == "skin" else 0.0
 
     @property
     def material_names(self) -> tuple[str, ...]:
@@ -918,7 +946,7 @@ class Scene:
         if self.devices.count > columns // 2:
             raise SceneError(src, "devices.count", self.devices.count,
                              f"the domain's x extent {extent:g} holds {columns} voxel columns of {self.voxel_size:g} "
-                             f"(2 * radius_max) and each device needs >= 2, so at most {columns // 2} device(s)")
+                             f"(2 * radius_max, times 1 + skin with a skin list) and each device needs >= 2, so at most {columns // 2} device(s)")
         if "x" in dom.periodic and self.devices.count > 1:
             raise SceneError(src, "devices.count", self.devices.count, "periodic x (domain.periodic) runs on one "
                              "device for now (the ring of slabs is not built): use 1, or make x non-periodic")
@@ -1365,6 +1393,11 @@ def _list_block(src, key, t: _Table) -> ParticleBlock:
 def _devices(src, data) -> DeviceSpec:
     t = _Table(src, "devices", data, "devices")
     return DeviceSpec(**{name: t.read(name) for name in _keys_of("devices")})
+
+
+def _neighbor(src, data) -> NeighborSpec:
+    t = _Table(src, "neighbor", data, "neighbor")
+    return NeighborSpec(**{name: t.read(name) for name in _keys_of("neighbor")})
 
 
 def _output(src, data) -> OutputSpec:

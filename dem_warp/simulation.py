@@ -41,7 +41,7 @@ from .lifecycle import Inserter
 from .outlets import OutletArrays, combine_tallies, COUNT as T_COUNT, CHECKSUM as T_CHECKSUM, MASS as T_MASS, TALLY
 from .domain import MIN_SLAB_COLUMNS, Decomposition
 from .exchange import SELECTIONS
-from .integrate import COURANT, OVERLAP
+from .integrate import COURANT, DISPLACEMENT, OVERLAP, REMOVED
 from .model import Model, check_precision
 from .state import EMPTY_SLOT, GATHERED
 from .transport import LocalTransport, copy_run
@@ -141,6 +141,8 @@ class Simulation:
         self.step_count = step
         self.counters = {"fallbacks": 0, "rebalances": 0, "courant_violations": 0, "max_courant": 0.0}
         self._peak_overlap = 0.0
+        self._rebuild_next = True  # contact candidates (neighbour.py): the first step builds them
+        self._merged = None  # the last monitor values judged (all devices and ranks)
         self._warned_unguarded = False
         self.wall_time = 0.0
         self._steps_run = 0
@@ -356,7 +358,7 @@ class Simulation:
         per_device = []
         for d in self.devices:
             held = d.held()
-            owned = int(np.count_nonzero((held["cols"] >= d.slab[0]) & (held["cols"] < d.slab[1])))
+            owned = int(np.count_nonzero(held["owned"]))
             per_device.append({
                 "device": str(d.device), "slab": list(d.slab), "owned": owned, "ghosts": len(held["id"]) - owned,
                 "times": dict(d.times), "migrated": int(d.migrated.numpy()[0]) - d.counts["inserted"],
@@ -398,7 +400,77 @@ class Simulation:
         if self.inserter and self.inserter.due(self.time):
             self._insert()
 
+    def _rebuild_due(self, flags) -> bool:
+        """Whether the next step rebuilds the contact candidates: a centre moved more than skin / 2
+        since the build, an outlet removed a particle, or this step inserts or rebalances."""
+        return bool(flags[0] > 0.5 * self.model.skin or flags[1] > 0
+                    or (self.inserter and self.inserter.due(self.time))
+                    or (self.rebalance_every and self.step_count % self.rebalance_every == 0))
+
+    def _step_listed(self):
+        """One step with contact candidates (neighbour.py): the grid, the exchange of migrants and
+        the list only on a rebuild step; else forces from the list and a ghost refresh."""
+        rebuild = self._rebuild_next
+        k = self.n_slabs
+        take = k > 1 and self._census_due()
+        if k == 1:
+            d = self.devices[0]
+            d.compute(rebuild=rebuild)
+            if d.device.is_cpu or self.step_count % CUDA_MONITOR_EVERY == 0:
+                self._judge([d.read_back()], take)
+                flags = self._merged[[DISPLACEMENT, REMOVED]]
+            else:
+                flags = d.read_flags()
+            self._rebuild_next = self._rebuild_due(flags)
+            if self._rebuild_next:
+                d.pack_springs()
+            return
+        prefix = self.selection == "prefix"
+
+        def enqueue(d):
+            d.compute(take, rebuild=rebuild)
+            if prefix:
+                d.compact_sends()
+
+        if self._pool is None:  # GPUs: enqueue every device's work before the first sync
+            for d in self.devices:
+                enqueue(d)
+
+        def local(d):
+            if self._pool is not None:
+                enqueue(d)
+            return d.read_back()
+
+        self._judge(self._map(local), take)
+        self._rebuild_next = self._rebuild_due(self._merged[[DISPLACEMENT, REMOVED]])
+        if not self._rebuild_next:
+            self._refresh_ghosts()
+            return
+        self._map(lambda d: d.pack_springs())
+        # Harada's columns are those of the grid at the last build: what matters is the largest
+        # displacement since then, in voxels
+        self._exchange(float(self._merged[DISPLACEMENT]) / self.model.grid.voxel)
+
+    def _refresh_ghosts(self):
+        """Between list rebuilds: every ghost's x, v, omega from its owner, whose first or last
+        column at the build it is, in the same order (device.py)."""
+        k = self.n_slabs
+        outgoing = {}
+        for d in self.devices:
+            runs = d.ghost_runs()
+            if d.index > 0:
+                outgoing[(d.index, d.index - 1)] = runs["left"]
+            if d.index < k - 1:
+                outgoing[(d.index, d.index + 1)] = runs["right"]
+        expected = [(src, d.index) for d in self.devices for src in (d.index - 1, d.index + 1) if 0 <= src < k]
+        fields = self.devices[0].state.dynamic
+        incoming = self.transport.exchange(outgoing, expected, self._by_index, fields=fields)
+        self._map(lambda d: d.refresh_ghosts(incoming.get((d.index - 1, d.index)), incoming.get((d.index + 1, d.index)),
+                                             copy_run))
+
     def _step_and_exchange(self):
+        if self.model.listed:
+            return self._step_listed()
         take = self.n_slabs > 1 and self._census_due()
         if self.n_slabs == 1:
             d = self.devices[0]
@@ -423,7 +495,12 @@ class Simulation:
                 enqueue(d)
             return d.read_back()
 
-        courant = self._judge(self._map(local), take)
+        self._exchange(self._judge(self._map(local), take))
+
+    def _exchange(self, courant: float):
+        """Rebalance, or send what the neighbours need: a fallback within reach when a particle may
+        have moved `courant` voxels or more, else the selection's runs."""
+        k = self.n_slabs
         rebalance = bool(self.rebalance_every) and self.step_count % self.rebalance_every == 0
         if rebalance:
             self._rebalance(courant)
@@ -469,6 +546,7 @@ class Simulation:
         """Apply the monitor (and the census) to this step's values, all ranks; returns the
         Courant number."""
         merged = self.transport.allreduce_max(np.max(np.stack(values), axis=0))
+        self._merged = merged
         courant = float(merged[COURANT])
         self.counters["max_courant"] = max(self.counters["max_courant"], courant)
         self._peak_overlap = max(self._peak_overlap, float(merged[OVERLAP]))
@@ -546,5 +624,4 @@ class Simulation:
 
     def _owned_now(self, d: Device) -> dict:
         held = d.held()
-        keep = (held["cols"] >= d.slab[0]) & (held["cols"] < d.slab[1])
-        return {k: v[keep] for k, v in held.items() if k != "cols"}
+        return {k: v[held["owned"]] for k, v in held.items() if k not in ("cols", "owned")}

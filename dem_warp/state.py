@@ -50,6 +50,11 @@ class State:
     def _dtype(name):
         return {"id": wp.int32, "radius": wp.float32, "hist_id": wp.int32, "material": wp.int32}.get(name, wp.vec3)
 
+    @property
+    def dynamic(self) -> tuple:
+        """The fields a step changes (x, v, omega): what a ghost refresh between list rebuilds copies."""
+        return ("x", "v") + (("omega",) if self.rotation else ())
+
     def width(self, name) -> int:
         """Array elements per particle entry."""
         return self.slots if name.startswith("hist") else 1
@@ -77,19 +82,20 @@ class State:
         self.hist_id, self.hist_id_next = self.hist_id_next, self.hist_id
         self.hist_xi, self.hist_xi_next = self.hist_xi_next, self.hist_xi
 
-    def load(self, arrays: dict, offset: int = 0):
-        """Write host arrays (keys as in `carried`; slots (n, slots[, 3])) at `offset`."""
-        n = len(arrays["id"])
-        for name in self.carried:
+    def load(self, arrays: dict, offset: int = 0, fields: tuple | None = None):
+        """Write host arrays (keys as in `carried`, or `fields` of them; slots (n, slots[, 3])) at `offset`."""
+        fields = fields or self.carried
+        n = len(arrays[fields[0]])
+        for name in fields:
             w = self.width(name)
             host = np.ascontiguousarray(arrays[name]).reshape((n * w, 3) if self._dtype(name) == wp.vec3 else (n * w,))
             src = wp.array(host, dtype=self._dtype(name), device=self.device)
             wp.copy(getattr(self, name), src, dest_offset=offset * w, count=n * w)
 
-    def read(self, begin: int, end: int) -> dict:
-        """Host copies of entries [begin, end) of every carried field (slots as (n, slots[, 3]))."""
+    def read(self, begin: int, end: int, fields: tuple | None = None) -> dict:
+        """Host copies of entries [begin, end) of every carried field, or of `fields` (slots as (n, slots[, 3]))."""
         out = {}
-        for name in self.carried:
+        for name in fields or self.carried:
             w = self.width(name)
             a = getattr(self, name)[begin * w:end * w].numpy()
             out[name] = a.reshape((end - begin, w) + a.shape[1:]) if w > 1 else a

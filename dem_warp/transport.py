@@ -22,18 +22,20 @@ import warp as wp
 from .state import State, move
 
 
-def copy_run(src, begin: int, count: int, dst, offset: int, stream=None) -> int:
+def copy_run(src, begin: int, count: int, dst, offset: int, stream=None, fields: tuple | None = None) -> int:
     """Copy entries [begin, begin + count) of `src` to `dst` at `offset`; returns bytes moved.
 
-    Within one device (partitions) one kernel copies every field; between devices each field is
-    one wp.copy (a peer copy between GPUs)."""
+    Within one device (partitions) one kernel copies every field; between devices, or for a
+    subset `fields` (a ghost refresh: State.dynamic), each field is one wp.copy (a peer copy
+    between GPUs)."""
     if count <= 0:
         return 0
-    moved = sum(count * src.width(n) * wp.types.type_size_in_bytes(getattr(src, n).dtype) for n in dst.carried)
-    if src.device == dst.device:
+    names = fields or dst.carried
+    moved = sum(count * src.width(n) * wp.types.type_size_in_bytes(getattr(src, n).dtype) for n in names)
+    if src.device == dst.device and fields is None:
         move(src, dst, count, "copy", begin=begin, offset=offset)
         return moved
-    for name in dst.carried:
+    for name in names:
         w = src.width(name)
         wp.copy(getattr(dst, name), getattr(src, name), dest_offset=offset * w, src_offset=begin * w, count=count * w,
                 stream=stream)
@@ -60,7 +62,7 @@ class LocalTransport:
                     wp.set_peer_access_enabled(db, da, True)
                 self.peer_pairs[(str(da), str(db))] = ok
 
-    def exchange(self, outgoing: dict, expected: list, devices: dict) -> dict:
+    def exchange(self, outgoing: dict, expected: list, devices: dict, fields: tuple | None = None) -> dict:
         return {pair: outgoing[pair] for pair in expected}
 
     def allgather(self, value) -> list:
@@ -97,20 +99,21 @@ class MpiTransport:
                 self.abort(f"no answer from a neighbour rank within {self.timeout:g} s")
             time.sleep(1e-4)
 
-    def exchange(self, outgoing: dict, expected: list, devices: dict) -> dict:
+    def exchange(self, outgoing: dict, expected: list, devices: dict, fields: tuple | None = None) -> dict:
         """outgoing: {(src, dst): run} for local src; expected: the (src, dst) pairs local
         destinations receive. Returns {(src, dst): run}; remote arrivals are staged in a State on
-        the receiving device (`devices` maps local slab -> Device)."""
+        the receiving device (`devices` maps local slab -> Device). fields: only these of the
+        carried fields travel (a ghost refresh), else all."""
         incoming, sends = {}, []
         for (src, dst), (state, begin, count) in sorted(outgoing.items()):
             peer = self.owner(dst)
             if peer == self.rank:
                 continue
             with devices[src].scoped():
-                host = state.read(begin, begin + count)
+                host = state.read(begin, begin + count, fields)
             tag = src * self.n_slabs + dst
             sends.append(self.comm.isend(count, dest=peer, tag=2 * tag))
-            for name in state.carried:
+            for name in fields or state.carried:
                 sends.append(self.comm.Isend(np.ascontiguousarray(host[name]), dest=peer, tag=2 * tag + 1))
         for src, dst in expected:
             if self.owner(src) == self.rank:
@@ -122,7 +125,7 @@ class MpiTransport:
             dev = devices[dst]
             staged = State(max(count, 1), dev.model.rotation, dev.device, dev.model.slots, dev.model.tables is not None)
             host, reqs = {}, []
-            for name in staged.carried:
+            for name in fields or staged.carried:
                 w = staged.width(name)
                 shape = (count,) + ((w,) if w > 1 else ()) + ((3,) if name in ("x", "v", "omega", "hist_xi") else ())
                 host[name] = np.empty(shape, dtype=np.int32 if name in ("id", "hist_id", "material") else np.float32)
@@ -130,7 +133,7 @@ class MpiTransport:
             self._wait(reqs)
             if count:
                 with dev.scoped():
-                    staged.load(host)
+                    staged.load(host, fields=fields)
             incoming[(src, dst)] = (staged, 0, count)
         self._wait(sends)
         return incoming
