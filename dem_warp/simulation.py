@@ -425,20 +425,13 @@ class Simulation:
             if self._rebuild_next:
                 d.pack_springs()
             return
-        prefix = self.selection == "prefix"
-
-        def enqueue(d):
-            d.compute(take, rebuild=rebuild)
-            if prefix:
-                d.compact_sends()
-
         if self._pool is None:  # GPUs: enqueue every device's work before the first sync
             for d in self.devices:
-                enqueue(d)
+                d.compute(take, rebuild=rebuild)
 
         def local(d):
             if self._pool is not None:
-                enqueue(d)
+                d.compute(take, rebuild=rebuild)
             return d.read_back()
 
         self._judge(self._map(local), take)
@@ -446,7 +439,14 @@ class Simulation:
         if not self._rebuild_next:
             self._refresh_ghosts()
             return
-        self._map(lambda d: d.pack_springs())
+
+        def pack(d):  # the springs into the slots before anything is sent (prefix compacts them: after)
+            d.pack_springs()
+            if self.selection == "prefix":
+                d.compact_sends()
+                d.read_back()
+
+        self._map(pack)
         # Harada's columns are those of the grid at the last build: what matters is the largest
         # displacement since then, in voxels
         self._exchange(float(self._merged[DISPLACEMENT]) / self.model.grid.voxel)
