@@ -94,6 +94,7 @@ class Model:
     faces: tuple = ()  # domain.walls: the box faces that are walls (the first len(faces) of `walls`)
     tables: ContactTables | None = None  # several materials: per-pair constants (None: `contact` is all)
     periodic: tuple = ()  # domain.periodic: the axes ("x", "y", "z") that wrap around (x: one slab only)
+    radius_max: float = 0.0  # the largest radius, initial or inserted (the voxel is its diameter, + skin)
     skin: float = 0.0  # neighbor.list = "skin": the candidate list's skin (m; the voxel is d_max + skin); 0: none
 
     @property
@@ -174,6 +175,7 @@ class Model:
             box=(tuple(float(v) for v in lower), tuple(float(v) for v in upper)),
             faces=tuple(scene.domain.walls),
             periodic=tuple(scene.domain.periodic),
+            radius_max=float(scene.radius_max),
             skin=float(scene.skin * 2.0 * scene.radius_max),
         )
 

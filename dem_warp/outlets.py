@@ -107,7 +107,7 @@ class OutletArrays:
             "axis": np.array([r[3] for r in rows], np.int32),
             "cyl_radius": np.array([r[4] for r in rows], np.float32),
         }
-        self.radius_max = float(np.float32(0.5 * model.grid.voxel))
+        self.radius_max = float(np.float32(model.radius_max))
         self.density = float(max(model.densities))  # a MASS tally counts r^3 rho / (r_max^3 rho_max)
         self.host["mass_scale"] = np.array(model.densities, np.float64) / self.density
 
