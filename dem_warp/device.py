@@ -51,7 +51,7 @@ class Device:
         self.host_send_counts = np.zeros(2, np.int64)
         self.outlets = outlets
         self.pending_inserted = 0  # inserted into the slab since the last grid build (not migrations)
-        self.merging = False  # arrivals wait at the tail for the next grid build (receive)
+        self.merging = True  # entries wait for the next grid build (the loaded ones, arrivals: receive)
         self.host_tallies = empty_tallies(len(outlets) if outlets else 0)
         self.times = defaultdict(float)
         self.counts = defaultdict(int)

@@ -72,6 +72,6 @@ class CandidateList:
 
     def mean_count(self, begin: int, end: int) -> float:
         """Candidates per particle of the owned run [begin, end) (host read; stats only)."""
-        if end <= begin:
+        if end <= begin or end > self.rows:  # nothing built yet
             return 0.0
         return float(np.mean(self.count[begin:end].numpy()))

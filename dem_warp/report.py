@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-PHASES = ("grid", "force", "integrate", "select", "transfer")
+PHASES = ("grid", "list", "force", "integrate", "select", "transfer")
 
 
 def _table(rows: list[list[str]], header: list[str]) -> str:
@@ -35,6 +35,9 @@ def run_summary(stats: dict, n_particles: int, frames: int, run_dir) -> str:
     rows.append(["slab (columns)"] + [f"{d['slab'][0]}-{d['slab'][1]}" for d in devices] + [""])
     rows.append(["migrated in"] + [str(d["migrated"]) for d in devices] + [str(sum(d["migrated"] for d in devices))])
     rows.append(["received"] + [str(d["received"]) for d in devices] + [str(sum(d["received"] for d in devices))])
+    if "rebuilds" in devices[0]:  # contact candidates (neighbour.py)
+        rows.append(["list rebuilds"] + [str(d["rebuilds"]) for d in devices] + [""])
+        rows.append(["candidates"] + [f"{d['candidates_per_particle']:.1f}" for d in devices] + [""])
     lines.append(_indent(_table(rows, header)))
     planes = ", ".join(f"{p:.4g}" for p in stats.get("split_planes", [])) or "none"
     lines.append(f"  selection {stats['selection']}; split planes x = {planes}; fallbacks {stats['fallbacks']}, "

@@ -364,12 +364,16 @@ class Simulation:
                 "times": dict(d.times), "migrated": int(d.migrated.numpy()[0]) - d.counts["inserted"],
                 "received": d.counts["received"], "bytes_received": d.counts["bytes_received"],
                 "grows": d.counts["grows"],
+                **({"rebuilds": d.counts["rebuilds"],
+                    "candidates_per_particle": d.lists.mean_count(int(d.host_bounds[0]), int(d.host_bounds[1]))}
+                   if self.model.listed else {}),
             })
         return {
             "steps": self.step_count, "time": self.time, "dt": self.dt, "wall_time": self.wall_time,
             "particle_steps": self._particle_steps,
             "particle_steps_per_s": self._particle_steps / self.wall_time if self.wall_time else 0.0,
             "selection": self.selection,
+            "neighbor": {"list": "skin", "skin": self.model.skin} if self.model.listed else {"list": "every_step"},
             "split_planes": (self.decomposition.planes(self.model.grid.lower[0], self.model.grid.voxel)
                              + self.model.origin[0]).tolist(),
             "devices": per_device, **self.counters,
