@@ -522,6 +522,7 @@ from dem_warp import scene as scene_mod  # noqa: E402
 
 SPECS = {"simulation": scene_mod.SimulationSpec, "domain": scene_mod.DomainSpec, "domain.planes": Plane,
          "material": scene_mod.Material, "particles": scene_mod.ParticleBlock, "devices": scene_mod.DeviceSpec,
+         "neighbor": scene_mod.NeighborSpec,
          "output": scene_mod.OutputSpec, "particles.size": scene_mod.SizeDistribution,
          "insertions": scene_mod.InsertionSpec, "outlets": scene_mod.OutletSpec,
          "materials": scene_mod.MaterialSpec, "contact": scene_mod.ContactSpec, "contact.pairs": scene_mod.PairSpec}
