@@ -14,13 +14,17 @@ Two scenes (--scenes):
   dem_warp runs the same particles (positions, radius, mass, k, gravity, floor, dt), hooke.
 Three dem_warp variants: frictionless (no spin), with Coulomb friction mu = 0.5 (spin + torque),
 which is the like-for-like one (the example has friction too: viscous k_f = 1 capped by
-k_mu |F_n|, and no spin), and with tangential history (12 contact slots per particle).
+k_mu |F_n|, and no spin), and with tangential history (12 contact slots per particle); each
+with the every-step grid (the method's baseline) and with contact candidates (`_list`,
+neighbor.list = "skin", --skin of the largest diameter; --neighbor picks which), with the
+rebuild interval and candidates per particle of the timed steps.
 
 Also: a per-phase breakdown of one dem_warp step (synchronised after each phase), the radix sort
 alone, the device's measured copy bandwidth, the bytes a step moves per particle and the floor
 that bandwidth implies.
 
-    python bench/throughput.py [--device cuda:0] [--scenes bed,lattice] [--sizes N,...] [--quick]
+    python bench/throughput.py [--device cuda:0] [--scenes bed,lattice] [--sizes N,...] [--neighbor every_step,skin]
+                               [--skin 0.1] [--quick]
 """
 
 from __future__ import annotations
@@ -258,6 +262,23 @@ def bytes_per_particle(key_bits: int, friction: bool, slots: int = 0) -> dict:
     return b
 
 
+def bytes_per_particle_list(friction: bool, candidates: float, history: bool, rebuild: dict, interval: float) -> dict:
+    """The same for a step from the contact candidates (neighbour.py), between rebuilds: the force
+    kernel reads own x, v, r (+omega), the count and `candidates` entries (int32; history: + the
+    spring vec3, read and written) and writes f (+torque); integrate also reads x_build. A rebuild
+    (the grid's keys, sort, gather, then the list: its entries and x_build written) is amortised
+    over the rebuild interval."""
+    hist = 24 * candidates if history else 0.0
+    b = {
+        "contact": 12 + 12 + 4 + (12 if friction else 0) + 4 + 4 * candidates + hist + 12 + (12 if friction else 0),
+        "integrate": 12 + 12 + 12 + 4 + 24 + (12 + 12 + 12 if friction else 0) + 12,
+        "rebuild": (rebuild["keys"] + rebuild["sort"] + rebuild["gather"] + 4 * candidates + hist / 2 + 12) / interval,
+    }
+    b["total"] = sum(b.values())
+    b["history"] = hist
+    return b
+
+
 def choose_steps(step_fn, device, target_s, lo=3, hi=200):
     C.sync(device)
     t0 = time.perf_counter()
@@ -273,13 +294,16 @@ def time_dem(sim, device, target_s):
     return C.timed_steps(sim, n, device) / n, n
 
 
-def dem_phases(sim, device, steps):
-    """Per-phase time of a one-device step, synchronised after each phase."""
+def dem_phases(sim, device, steps, interval: float = 1.0):
+    """Per-phase time of a one-device step, synchronised after each phase. With contact
+    candidates "grid" is a rebuild (grid and list) over the rebuild interval of the timed run."""
     d = sim.devices[0]
     t = {"grid": 0.0, "force": 0.0, "integrate": 0.0}
+    listed = sim.model.listed
+    rebuild = (lambda: (d.pack_springs(), d.build_grid(), d.build_list())) if listed else d.build_grid
     for _ in range(steps):
         with d.scoped():
-            for name, fn in (("grid", d.build_grid), ("force", d.compute_forces), ("integrate", d.integrate)):
+            for name, fn in (("grid", rebuild), ("force", d.compute_forces), ("integrate", d.integrate)):
                 C.sync(device)
                 t0 = time.perf_counter()
                 fn()
@@ -296,6 +320,7 @@ def dem_phases(sim, device, steps):
         wp.utils.radix_sort_pairs(keys, order, n, end_bit=end_bit)
     C.sync(device)
     t["sort (in grid)"] = time.perf_counter() - t0
+    t["grid"] /= interval
     return {k: v / steps for k, v in t.items()}
 
 
@@ -348,6 +373,8 @@ def main():
     ap = C.parser(__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="", help="comma-separated N for every scene (default: by device and scene)")
     ap.add_argument("--scenes", default="bed,lattice", help="comma-separated: bed (settled dense bed), lattice")
+    ap.add_argument("--neighbor", default="every_step,skin", help="comma-separated neighbor.list modes to time")
+    ap.add_argument("--skin", type=float, default=0.1, help="neighbor.skin of the skin rows (fraction of d)")
     args = ap.parse_args()
     wp.init()
     cuda = wp.get_device(args.device).is_cuda
@@ -382,13 +409,28 @@ def main():
                            ratio_vs_example_5r=t_5r / row["s_per_step"])
                 res.add(row)
                 rows.append(row)
-            for label, mu, tangential in (("dem_warp_frictionless", 0.0, "viscous"), ("dem_warp_friction", 0.5, "viscous"),
-                                          ("dem_warp_history", 0.5, "history")):
+            variants = [(label + ("_list" if mode == "skin" else ""), mu, tangential, mode)
+                        for label, mu, tangential in (("dem_warp_frictionless", 0.0, "viscous"),
+                                                      ("dem_warp_friction", 0.5, "viscous"),
+                                                      ("dem_warp_history", 0.5, "history"))
+                        for mode in args.neighbor.split(",")]
+            for label, mu, tangential, mode in variants:
                 sc, initial = case["dem"](mu, tangential)
+                sc = sc.with_overrides([f"neighbor.list='{mode}'", f"neighbor.skin={args.skin}"])
                 sim = dw.Simulation(sc, devices=[args.device], initial=initial)
+                d = sim.devices[0]
+                sim.step(2)
+                r0, s0 = d.counts["rebuilds"], sim.step_count
                 t_step, k = time_dem(sim, args.device, target)
-                phases = dem_phases(sim, args.device, max(2, min(k, 10)))
+                listing = {}
                 bpp = bytes_per_particle(sim.model.grid.key_bits, mu > 0, sim.model.slots)
+                if sim.model.listed:
+                    steps_run = sim.step_count - s0
+                    interval = steps_run / max(1, d.counts["rebuilds"] - r0)
+                    cands = d.lists.mean_count(int(d.host_bounds[0]), int(d.host_bounds[1]))
+                    listing = {"skin": args.skin, "rebuild_interval": interval, "candidates_per_particle": cands}
+                    bpp = bytes_per_particle_list(mu > 0, cands, tangential == "history", bpp, interval)
+                phases = dem_phases(sim, args.device, max(2, min(k, 10)), listing.get("rebuild_interval", 1.0))
                 floor = n_real * bpp["total"] / bw
                 row = {**common, "method": label, "steps": k, "s_per_step": t_step,
                        "particle_steps_per_s": n_real / t_step, "ratio_vs_example": t_ex / t_step,
@@ -396,7 +438,7 @@ def main():
                        "phases_s": phases, "bytes_per_particle_step": bpp, "bandwidth_floor_s": floor,
                        "floor_particle_steps_per_s": n_real / floor, "x_above_floor": t_step / floor,
                        "key_bits": sim.model.grid.key_bits, "max_courant": sim.counters["max_courant"],
-                       "ghosts": sim.stats["devices"][0]["ghosts"]}
+                       "ghosts": sim.stats["devices"][0]["ghosts"], **listing}
                 res.add(row)
                 rows.append(row)
                 sim.close()
@@ -412,9 +454,11 @@ def main():
         if "bytes_per_particle_step" in r:
             r["B/p"] = r["bytes_per_particle_step"]["total"]
             r["floor Mps/s"] = r["floor_particle_steps_per_s"] / 1e6
+        r["rebuild every"] = r.get("rebuild_interval", "")
+        r["cand/p"] = r.get("candidates_per_particle", "")
     res.doc["table"] = C.table(rows, ["scene", "N", "c/p", "method", "steps", "ms/step", "Mps/s", "ratio_vs_example",
                                       "ratio_vs_example_5r", "phases ms (grid/force/int)", "sort ms", "B/p",
-                                      "floor Mps/s", "x_above_floor"],
+                                      "floor Mps/s", "x_above_floor", "rebuild every", "cand/p"],
                                f"throughput on {args.device} ({res.doc['machine']['device_name']})")
     res.save()
     plot(res, rows)
@@ -425,7 +469,8 @@ def plot(res, rows):
     plt = C.plt()
     fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5))
     colors = {"warp_example": "k", "warp_example_5r": "gray", "dem_warp_frictionless": "C0", "dem_warp_friction": "C1",
-              "dem_warp_history": "C2"}
+              "dem_warp_history": "C2", "dem_warp_frictionless_list": "C3", "dem_warp_friction_list": "C4",
+              "dem_warp_history_list": "C5"}
     for scene, style in (("bed", "o-"), ("lattice", "s--")):
         for m, color in colors.items():
             rs = [r for r in rows if r["method"] == m and r["scene"] == scene]
