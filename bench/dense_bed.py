@@ -13,9 +13,12 @@ time on). dem_warp settles once on 2 devices; its 1- and 2-device windows start 
 settled state (positions, velocities, spins and contact springs), interleaved `--repeats`
 times. The beds are compared by contacts per particle (pair overlaps / N x 2) and the mean
 centre height, both measured on the final positions by the same NumPy function.
-Without LIGGGHTS installed the ratios use the figures quoted in issue 14.
+Without LIGGGHTS installed the ratios use the figures quoted in issue 14. dem_warp runs both ways
+of finding contacts: the every-step grid (`dem_warp`, the method's baseline) and contact
+candidates with a skin (`dem_warp list`, neighbor.list = "skin", --skin of the diameter; its own
+settle too), with the list's rebuild interval and candidates per particle.
 
-    python bench/dense_bed.py [--n 20,20,25] [--window 2000] [--quick]
+    python bench/dense_bed.py [--n 20,20,25] [--window 2000] [--skin 0.1] [--quick]
 """
 
 from __future__ import annotations
@@ -156,27 +159,44 @@ def liggghts_version(binary: str) -> str:
 
 
 # ---- dem_warp --------------------------------------------------------------------------------
-def dem_settle(dims, positions, devices: int, settle: int, warm: int):
-    """Settle the lattice on `devices` CPU devices; (snapshot, seconds of the steps after `warm`)."""
-    scene = B.scene(B.lattice_box(dims), len(positions), devices)
+def dem_scene(dims, n: int, devices: int, skin: float | None):
+    """The settle's scene; skin: contact candidates with that skin (None: the every-step grid)."""
+    scene = B.scene(B.lattice_box(dims), n, devices)
+    return scene if skin is None else scene.with_overrides(["neighbor.list='skin'", f"neighbor.skin={skin}"])
+
+
+def list_stats(sim, steps: int) -> dict:
+    """Rebuild interval and candidates per particle of a list run (empty for the grid)."""
+    if not sim.model.listed:
+        return {}
+    per = sim.stats["devices"]
+    return {"rebuild_interval": steps / max(1, per[0]["rebuilds"]),
+            "candidates_per_particle": float(np.mean([d["candidates_per_particle"] for d in per]))}
+
+
+def dem_settle(dims, positions, devices: int, settle: int, warm: int, skin: float | None = None):
+    """Settle the lattice on `devices` CPU devices; (snapshot, seconds of the steps after `warm`, list stats)."""
+    scene = dem_scene(dims, len(positions), devices, skin)
     sim = dw.Simulation(scene, devices=["cpu"] * devices, initial=B.state(positions, True, scene.material.contact_slots))
     sim.step(warm)  # compiles every kernel variant
     t = C.timed_steps(sim, settle - warm, "cpu")
     snap = sim.gather()
+    stats = list_stats(sim, settle)
     sim.close()
-    return snap, t
+    return snap, t, stats
 
 
-def dem_window(dims, snap: dict, devices: int, window: int, warm: int) -> tuple:
-    """(seconds, process CPU seconds) of `window` steps from the settled snapshot."""
-    scene = B.scene(B.lattice_box(dims), len(snap["id"]), devices)
+def dem_window(dims, snap: dict, devices: int, window: int, warm: int, skin: float | None = None) -> tuple:
+    """(seconds, process CPU seconds, list stats) of `window` steps from the settled snapshot."""
+    scene = dem_scene(dims, len(snap["id"]), devices, skin)
     sim = dw.Simulation(scene, devices=["cpu"] * devices, initial=B.as_initial(snap))
     sim.step(warm)
     c0 = time.process_time()
     t = C.timed_steps(sim, window, "cpu")
     cpu = time.process_time() - c0
+    stats = list_stats(sim, window + warm)
     sim.close()
-    return t, cpu
+    return t, cpu, stats
 
 
 def relative(a: float, b: float) -> float:
@@ -196,6 +216,7 @@ def main():
     ap.add_argument("--window", type=int, default=0, help="timed steps on the settled bed (default 2000)")
     ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats of every window")
     ap.add_argument("--no-liggghts", action="store_true", help="skip LIGGGHTS even if installed")
+    ap.add_argument("--skin", type=float, default=0.1, help="neighbor.skin of the list rows (fraction of d)")
     args = ap.parse_args()
     if args.device != "cpu":
         raise SystemExit(f"--device {args.device}: this benchmark is the CPU comparison (gpu_dense.sh is the GPU one)")
@@ -222,14 +243,18 @@ def main():
                 out = lig.settle(ranks, settle)
                 rows[("liggghts", ranks)] = {"code": "liggghts", "procs": ranks, "settle_pss": n * settle / out["settle_s"],
                                             **out, "window_s_all": [], "cores_all": []}
-        snap, t_settle = dem_settle(dims, positions, 2, settle, warm)
+        snap, t_settle, _ = dem_settle(dims, positions, 2, settle, warm)
         bed = B.metrics(snap["position"], snap["radius"])
         if not args.quick and dims == (20, 20, 25):
             B.save_settled(snap, B.lattice_box(dims))  # the bed throughput.py and gpu_dense.sh tile
-        for k in (1, 2):
-            rows[("dem_warp", k)] = {"code": "dem_warp", "procs": k, "n_final": len(snap["id"]), "window_s_all": [],
-                                     "cores_all": []}
+        list_snap, t_list, settle_list = dem_settle(dims, positions, 2, settle, warm, args.skin)
+        for code, skin in (("dem_warp", None), ("dem_warp list", args.skin)):
+            for k in (1, 2):
+                rows[(code, k)] = {"code": code, "procs": k, "n_final": len(snap["id"]), "window_s_all": [],
+                                   "cores_all": [], "skin": skin}
         rows[("dem_warp", 2)].update(settle_s=t_settle, settle_pss=n * (settle - warm) / t_settle, bed=bed)
+        rows[("dem_warp list", 2)].update(settle_s=t_list, settle_pss=n * (settle - warm) / t_list,
+                                          bed=B.metrics(list_snap["position"], list_snap["radius"]), settle_list=settle_list)
         for _ in range(repeats):
             for (code, k), row in rows.items():
                 if code == "liggghts":
@@ -237,8 +262,9 @@ def main():
                     t = lig.window(k, window)
                     cores = (children_cpu() - c0) / (time.perf_counter() - t0)  # the process, start-up included
                 else:
-                    t, cpu = dem_window(dims, snap, k, window, warm)
+                    t, cpu, stats = dem_window(dims, snap, k, window, warm, row["skin"])
                     cores = cpu / t
+                    row.update(stats)
                 row["window_s_all"].append(t)
                 row["cores_all"].append(cores)
     for row in rows.values():
@@ -247,8 +273,19 @@ def main():
                    cores=row["cores_all"][row["window_s_all"].index(best)])
         res.add(row)
     dem = {k: r for (c, k), r in rows.items() if c == "dem_warp"}
+    lst = {k: r for (c, k), r in rows.items() if c == "dem_warp list"}
     peer = {k: r for (c, k), r in rows.items() if c == "liggghts"}
-    summary = {"speedup_2_vs_1": dem[2]["window_pss"] / dem[1]["window_pss"]}
+    summary = {"speedup_2_vs_1": dem[2]["window_pss"] / dem[1]["window_pss"],
+               "list_speedup_2_vs_1": lst[2]["window_pss"] / lst[1]["window_pss"]}
+    for k in (1, 2):
+        summary[f"list_vs_grid_window_{k}dev"] = lst[k]["window_pss"] / dem[k]["window_pss"]
+        summary[f"list_ratio_window_vs_quoted_np{k}"] = lst[k]["window_pss"] / QUOTED[k]
+        if k in peer:
+            summary[f"list_ratio_window_vs_liggghts_np{k}"] = lst[k]["window_pss"] / peer[k]["window_pss"]
+    summary["list_ratio_settle_2dev_vs_quoted_np2"] = lst[2]["settle_pss"] / QUOTED[2]
+    summary["list_rebuild_interval_window"] = lst[1].get("rebuild_interval")
+    summary["list_rebuild_interval_settle"] = rows[("dem_warp list", 2)]["settle_list"].get("rebuild_interval")
+    summary["list_candidates_per_particle"] = lst[1].get("candidates_per_particle")
     if peer:
         summary["liggghts_speedup_2_vs_1"] = peer[2]["window_pss"] / peer[1]["window_pss"]
     for k in (1, 2):
@@ -273,8 +310,10 @@ def main():
         if b:
             r["contacts/particle"] = b["contacts_per_particle"]
             r["mean z mm"] = b["mean_height"] * 1e3
+        r["rebuild every"] = r.get("rebuild_interval", "")
+        r["cand/p"] = r.get("candidates_per_particle", "")
     res.doc["table"] = C.table(table_rows, ["code", "procs", "settle Mps/s", "window Mps/s", "spread %", "cores",
-                                            "contacts/particle", "mean z mm", "n_final"],
+                                            "contacts/particle", "mean z mm", "n_final", "rebuild every", "cand/p"],
                                f"dense bed, {n} spheres, {settle} + {window} steps, {res.doc['machine']['cpu']}")
     for k, v in summary.items():
         print(f"{k:36s} {v:.3f}" if isinstance(v, float) else f"{k:36s} {v}")
