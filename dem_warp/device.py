@@ -52,6 +52,7 @@ class Device:
         self.outlets = outlets
         self.pending_inserted = 0  # inserted into the slab since the last grid build (not migrations)
         self.merging = True  # entries wait for the next grid build (the loaded ones, arrivals: receive)
+        self._recorded = {}  # launches replayed between list rebuilds (_replay)
         self.host_tallies = empty_tallies(len(outlets) if outlets else 0)
         self.times = defaultdict(float)
         self.counts = defaultdict(int)
@@ -119,6 +120,7 @@ class Device:
         if n <= self.state.capacity:
             return
         cap = _capacity_for(n)
+        self._recorded = {}
         with self.scoped():  # ordered before the arrivals' copies and the next grid build
             self.state.grow(cap, keep=int(self.host_bounds[LIVE]) if keep is None else keep)
             self._allocate_scratch(cap)
@@ -130,6 +132,21 @@ class Device:
         self.keys = wp.zeros(2 * cap, dtype=wp.int64, device=self.device)
         self.order = wp.zeros(2 * cap, dtype=wp.int32, device=self.device)
         self.by_id = wp.zeros(cap, dtype=wp.int32, device=self.device)
+
+    def _replay(self, key: str, make):
+        """Launch make() -> (kernel, dim, inputs, outputs). With contact candidates the launch is
+        recorded after each grid build and replayed until the next: between rebuilds the arrays
+        are the same objects, and packing a force kernel's 40 arguments costs more host time
+        than the launch itself (0.3 ms of a 2 ms step at 10k on the CPU)."""
+        if not self.model.listed:
+            kernel, dim, inputs, outputs = make()
+            wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs)
+            return
+        cmd = self._recorded.get(key)
+        if cmd is None:
+            kernel, dim, inputs, outputs = make()
+            cmd = self._recorded[key] = wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, record_cmd=True)
+        cmd.launch()
 
     def _timed(self, phase: str, t0: float):
         self.times[phase] += time.perf_counter() - t0
@@ -155,6 +172,7 @@ class Device:
                   outputs=[self.by_id])
         move(self.state, self.spare, n, "gather", index=self.by_id)
         self.state, self.spare = self.spare, self.state
+        self._recorded = {}
         wp.launch(grid_mod.search_keys, dim=N_BOUNDS, inputs=[self.keys, n, self.queries], outputs=[self.bounds])
         if g.dense:
             self.cell_count.zero_()
@@ -204,16 +222,14 @@ class Device:
         m, s, c, cl = self.model, self.state, self.model.contact, self.lists
         if m.listed:
             law, friction, walls, slots, rolling, _, tables, periodic = m.features
-            wp.launch(
-                list_force_kernel(law, friction, walls, slots, rolling, tables, periodic),
-                dim=self.n,
-                inputs=[s.x, s.v, s.omega, s.radius, s.id, self.bounds, c.density, c.stiffness, c.damping_ratio,
-                        c.log_restitution, m.dt, c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping,
-                        c.shear_pair, c.shear_wall, c.tangential_ratio, c.rolling_friction, *self.walls,
-                        s.material, len(m.densities), self.densities, *self.tables, self.period[1],
-                        cl.cand, cl.count, *cl.strides, m.slots, cl.xi],
-                outputs=[s.f, s.torque, self.monitor],
-            )
+            self._replay("force", lambda: (
+                list_force_kernel(law, friction, walls, slots, rolling, tables, periodic), self.n,
+                [s.x, s.v, s.omega, s.radius, s.id, self.bounds, c.density, c.stiffness, c.damping_ratio,
+                 c.log_restitution, m.dt, c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping,
+                 c.shear_pair, c.shear_wall, c.tangential_ratio, c.rolling_friction, *self.walls,
+                 s.material, len(m.densities), self.densities, *self.tables, self.period[1],
+                 cl.cand, cl.count, *cl.strides, m.slots, cl.xi],
+                [s.f, s.torque, self.monitor]))
         else:
             inputs, outputs = self._contact_args(build=False)
             wp.launch(contact_kernel(*m.features), dim=self.n, inputs=inputs, outputs=outputs)
@@ -242,14 +258,12 @@ class Device:
     def integrate(self):
         t0 = time.perf_counter()
         m, s = self.model, self.state
-        wp.launch(
-            integrate_kernel(m.rotation, m.tables is not None, m.periodic, m.listed),
-            dim=self.n,
-            inputs=[s.x, s.v, s.omega, s.f, s.torque, s.radius, s.id, self.bounds, wp.vec3(*m.gravity),
-                    m.dt, m.contact.density, s.material, self.densities, m.dt / m.grid.voxel, *self.box, *self.period,
-                    self.lists.x_build],
-            outputs=[self.monitor],
-        )
+        self._replay("integrate", lambda: (
+            integrate_kernel(m.rotation, m.tables is not None, m.periodic, m.listed), self.n,
+            [s.x, s.v, s.omega, s.f, s.torque, s.radius, s.id, self.bounds, wp.vec3(*m.gravity),
+             m.dt, m.contact.density, s.material, self.densities, m.dt / m.grid.voxel, *self.box, *self.period,
+             self.lists.x_build],
+            [self.monitor]))
         self._timed("integrate", t0)
 
     def remove_outgoing(self):
