@@ -445,6 +445,7 @@ class Device:
         with self.scoped():
             self.state.load(particles, offset=self.n)
         self.n += k
+        self.merging = True
         self.pending_inserted += int(np.count_nonzero(
             (self.model.grid.columns_of(particles["x"]) >= self.slab[0])
             & (self.model.grid.columns_of(particles["x"]) < self.slab[1])))

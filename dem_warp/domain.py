@@ -53,6 +53,8 @@ class Decomposition:
         """
         counts = np.asarray(counts, dtype=np.int64)
         n_cols = len(counts)
+        if n_devices == 1:  # one slab holds every column, however few
+            return Decomposition((0, n_cols))
         if n_cols < MIN_SLAB_COLUMNS * n_devices:
             raise ValueError(
                 f"{n_devices} devices need at least {MIN_SLAB_COLUMNS * n_devices} voxel columns along x, "

@@ -943,7 +943,7 @@ class Scene:
                              "simulation.dt_fraction or set simulation.force_dt = true")
         extent = dom.upper[0] - dom.lower[0]
         columns = math.floor(extent / self.voxel_size + _TOL)
-        if self.devices.count > columns // 2:
+        if self.devices.count > 1 and self.devices.count > columns // 2:
             raise SceneError(src, "devices.count", self.devices.count,
                              f"the domain's x extent {extent:g} holds {columns} voxel columns of {self.voxel_size:g} "
                              f"(2 * radius_max, times 1 + skin with a skin list) and each device needs >= 2, so at most {columns // 2} device(s)")
