@@ -142,11 +142,11 @@ class Device:
             kernel, dim, inputs, outputs = make()
             wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs)
             return
-        cmd = self._recorded.get(key)
-        if cmd is None:
-            kernel, dim, inputs, outputs = make()
-            cmd = self._recorded[key] = wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, record_cmd=True)
-        cmd.launch()
+        if key not in self._recorded:
+            kernel, dim, inputs, outputs = make()  # (a launch of no threads records nothing: None)
+            self._recorded[key] = wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, record_cmd=True)
+        if self._recorded[key] is not None:
+            self._recorded[key].launch()
 
     def _timed(self, phase: str, t0: float):
         self.times[phase] += time.perf_counter() - t0
@@ -399,23 +399,29 @@ class Device:
         (a mask) added.
 
         Mirrors compute_cell_keys: this step's owned entries and the arrivals, within the window.
-        Between list rebuilds (no arrivals waiting) the owned run alone: its particles stay owned
-        by this slab wherever they moved (neighbour.py), and the tail holds only stale entries.
+        Between list rebuilds (no arrivals waiting) the live entries instead: the owned run, whose
+        particles stay owned by this slab wherever they moved (neighbour.py), and the ghosts; the
+        tail then holds only stale entries.
         """
         self.read_back()
         self.pack_springs()
         b = self.host_bounds
         between = self.model.listed and not self.merging
         with self.scoped():
-            spans = [(int(b[OWNED_START]), int(b[OWNED_END]))] + ([] if between else [(int(b[LIVE]), self.n)])
+            spans = [(0, int(b[LIVE]))] if between else [(int(b[OWNED_START]), int(b[OWNED_END])), (int(b[LIVE]), self.n)]
             # (a Warp slice may not start at the array's end: empty spans are not read)
             parts = [self.state.read(a, e) for a, e in spans if e > a] or [self.state.read(0, 0)]
         held = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         held["cols"] = self.model.grid.columns_of(held["x"])
-        keep = (held["cols"] >= self.window[0]) & (held["cols"] <= self.window[1]) & (held["id"] >= 0)
+        if between:  # the live entries [0, live): the owned run by its place
+            keep = held["id"] >= 0
+            index = np.arange(len(keep))
+            owned = (index >= b[OWNED_START]) & (index < b[OWNED_END])
+        else:
+            keep = (held["cols"] >= self.window[0]) & (held["cols"] <= self.window[1]) & (held["id"] >= 0)
+            owned = (held["cols"] >= self.slab[0]) & (held["cols"] < self.slab[1])
         held = {k: v[keep] for k, v in held.items()}
-        held["owned"] = np.ones(len(held["id"]), bool) if between else (
-            (held["cols"] >= self.slab[0]) & (held["cols"] < self.slab[1]))
+        held["owned"] = owned[keep]
         return held
 
     def owned_in_box(self, lo, hi) -> dict:
