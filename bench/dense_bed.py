@@ -245,7 +245,7 @@ def main():
                                             **out, "window_s_all": [], "cores_all": []}
         snap, t_settle, _ = dem_settle(dims, positions, 2, settle, warm)
         bed = B.metrics(snap["position"], snap["radius"])
-        if not args.quick and dims == (20, 20, 25):
+        if not args.quick and dims == (20, 20, 25) and settle >= 25000:  # only the whole settle
             B.save_settled(snap, B.lattice_box(dims))  # the bed throughput.py and gpu_dense.sh tile
         list_snap, t_list, settle_list = dem_settle(dims, positions, 2, settle, warm, args.skin)
         for code, skin in (("dem_warp", None), ("dem_warp list", args.skin)):

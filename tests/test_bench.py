@@ -14,13 +14,18 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
 
 
 @pytest.mark.parametrize("script,check", [
-    # both scenes, each method timed against the example at its interaction range in the same run
+    # both scenes, each method (every-step grid and contact candidates) timed against the example at
+    # its interaction range in the same run; the list rows say how often they rebuilt
     ("throughput", lambda d: {(r["scene"], r["method"]) for r in d["rows"] if r["ratio_vs_example"] > 0}
-     == {(s, m) for s in ("bed", "lattice") for m in ("warp_example", "warp_example_5r", "dem_warp_frictionless",
-                                                     "dem_warp_friction", "dem_warp_history")}),
-    # 1 and 2 devices timed, the 2-device bed counted against the same lattice (no particle lost)
-    ("dense_bed", lambda d: {r["procs"] for r in d["rows"] if r["code"] == "dem_warp"} == {1, 2}
-     and all(r["n_final"] == d["n"] for r in d["rows"]) and d["summary"]["ratio_window_vs_quoted_np1"] > 0),
+     == {(s, m) for s in ("bed", "lattice") for m in ("warp_example", "warp_example_5r") + tuple(
+         v + suffix for v in ("dem_warp_frictionless", "dem_warp_friction", "dem_warp_history") for suffix in ("", "_list"))}
+     and all(r["rebuild_interval"] >= 1 for r in d["rows"] if r["method"].endswith("_list"))),
+    # 1 and 2 devices timed, both ways of finding contacts, the 2-device bed counted against the same
+    # lattice (no particle lost)
+    ("dense_bed", lambda d: {(r["code"], r["procs"]) for r in d["rows"]}
+     == {(c, k) for c in ("dem_warp", "dem_warp list") for k in (1, 2)}
+     and all(r["n_final"] == d["n"] for r in d["rows"]) and d["summary"]["ratio_window_vs_quoted_np1"] > 0
+     and d["summary"]["list_vs_grid_window_1dev"] > 0),
     # the phases of 1 and 2 devices account for every owned particle
     ("cpu_work", lambda d: {r["K"] for r in d["rows"]} == {1, 2} and all(sum(r["owned"]) == d["n"] for r in d["rows"])),
     ("exchange", lambda d: {r["selection"] for r in d["rows"]} == {"grid", "prefix"}),
