@@ -182,8 +182,8 @@ class Device:
         self.merging = False
         self._timed("grid", t0)
 
-    def _contact_args(self, build: bool) -> tuple:
-        """(inputs, outputs) of contact_kernel: the grid search for forces, or for the list build."""
+    def _contact_args(self) -> tuple:
+        """(inputs, outputs) of contact_kernel, for forces and for the list build alike."""
         m, s, c, cl = self.model, self.state, self.model.contact, self.lists
         lower, inv_voxel, dims, shift_x, shift_y = self.grid_args
         inputs = [s.x, s.v, s.omega, s.radius, s.id, self.keys, self.bounds, self.cell_start, self.window[0],
@@ -207,7 +207,7 @@ class Device:
         cl.ensure(self.state.capacity)
         self.monitor[DISPLACEMENT:REMOVED + 1].zero_()  # the rebuild criterion starts afresh
         while True:
-            inputs, outputs = self._contact_args(build=True)
+            inputs, outputs = self._contact_args()
             wp.launch(contact_kernel(*self.model.features, build=True), dim=self.n, inputs=inputs, outputs=outputs)
             needed = int(self.monitor[LIST_NEEDED:LIST_NEEDED + 1].numpy()[0])
             if needed <= cl.width:
@@ -231,7 +231,7 @@ class Device:
                  cl.cand, cl.count, *cl.strides, m.slots, cl.xi],
                 [s.f, s.torque, self.monitor]))
         else:
-            inputs, outputs = self._contact_args(build=False)
+            inputs, outputs = self._contact_args()
             wp.launch(contact_kernel(*m.features), dim=self.n, inputs=inputs, outputs=outputs)
             if m.slots:
                 s.swap_history()

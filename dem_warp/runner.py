@@ -440,7 +440,8 @@ def execute(opts: RunOptions) -> int:
             f"  {scene.source} -> {run_dir}/\n"
             f"  {_count_text(scene, sim)}, {scene.material.model} law, dt = {sim.dt:.4g} s, "
             f"steps {start_step} -> {scene.n_steps}, frame every {scene.simulation.output_every} steps, "
-            f"selection {sim.selection}")
+            f"selection {sim.selection}"
+            + (f", contact candidates (skin {scene.neighbor.skin:g} d)" if sim.model.listed else ""))
     if ck is not None:
         head += f"\n  restarted from {opts.restart} at step {start_step}" + (" (appending)" if append else "")
     log.info(head)

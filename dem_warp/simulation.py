@@ -16,6 +16,12 @@ same way on every step, since a particle entering one can be a ghost of the slab
 then proves it: owned counts and an id checksum over all devices must equal the expected ones
 at every monitor read, or the run stops.
 
+With contact candidates (neighbour.py) the grid, the exchange of migrants and the list are
+built only on a rebuild step, which the monitor calls for after integration (a centre moved
+skin / 2 since the build, an outlet removed one, or this step inserts or rebalances: decided for
+every device and rank together). The steps between refresh the ghosts instead: each copies its
+owner's x, v, omega, from the neighbour's first or last column at the build (device.py).
+
 Particles come and go: after integration each device's outlets (outlets.py) mark the owned
 particles in an outlet region dead and tally them; on an insertion event, after the exchange,
 the particles near the regions are gathered from every device (and rank), lifecycle.Inserter
