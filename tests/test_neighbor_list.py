@@ -224,3 +224,31 @@ def test_bad_neighbor_keys_are_one_line(override, match):
     with pytest.raises(dw.SceneError, match=match) as e:
         dam_break().with_overrides([override])
     assert "\n" not in str(e.value)
+
+
+def test_fast_particles_across_narrow_slabs_equal_one_device():
+    """test_fast_exchange's lanes (speeds up to 3 voxels per step, colliding pairs) with contact
+    candidates: 20 random decompositions (K = 2..4, slabs down to one column, both selections,
+    rebalancing every 1-3 steps or never) give the one-device run bitwise; fast steps rebuild and
+    send within reach (the fallback's Courant number is the displacement since the build)."""
+    from test_fast_exchange import assert_same, lanes_state
+
+    rng = np.random.default_rng(5)
+    fallbacks = 0
+    for state in range(4):
+        sc = listed(lanes_state(100 + state, rng.uniform(0.3, 3.0)))
+        one = dw.Simulation(sc)
+        one.step(4)
+        columns = one.model.grid.n_columns
+        for _ in range(5):
+            k = int(rng.integers(2, 5))
+            splits = (0, *sorted(int(c) for c in rng.choice(np.arange(11, columns - 11), size=k - 1, replace=False)),
+                      columns)
+            selection = str(rng.choice(["grid", "prefix"]))
+            sim = dw.Simulation(sc.with_overrides([f"devices.count={k}"]), selection=selection, splits=splits,
+                                rebalance_every=int(rng.choice([0, 0, 1, 2, 3])))
+            sim.step(4)
+            assert_same(one.gather(), sim.gather(), (state, splits, selection))
+            fallbacks += sim.stats["fallbacks"]
+            sim.close()
+    assert fallbacks > 10
