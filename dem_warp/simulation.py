@@ -16,6 +16,12 @@ same way on every step, since a particle entering one can be a ghost of the slab
 then proves it: owned counts and an id checksum over all devices must equal the expected ones
 at every monitor read, or the run stops.
 
+With contact candidates (neighbour.py) the grid, the exchange of migrants and the list are
+built only on a rebuild step, which the monitor calls for after integration (a centre moved
+skin / 2 since the build, an outlet removed one, or this step inserts or rebalances: decided for
+every device and rank together). The steps between refresh the ghosts instead: each copies its
+owner's x, v, omega, from the neighbour's first or last column at the build (device.py).
+
 Particles come and go: after integration each device's outlets (outlets.py) mark the owned
 particles in an outlet region dead and tally them; on an insertion event, after the exchange,
 the particles near the regions are gathered from every device (and rank), lifecycle.Inserter
@@ -41,10 +47,11 @@ from .lifecycle import Inserter
 from .outlets import OutletArrays, combine_tallies, COUNT as T_COUNT, CHECKSUM as T_CHECKSUM, MASS as T_MASS, TALLY
 from .domain import MIN_SLAB_COLUMNS, Decomposition
 from .exchange import SELECTIONS
-from .integrate import COURANT, OVERLAP
+from .integrate import COURANT, DISPLACEMENT, OVERLAP, REMOVED
 from .model import Model, check_precision
 from .state import EMPTY_SLOT, GATHERED
 from .transport import LocalTransport, copy_run
+from .walls import wall_displacement
 
 CUDA_MONITOR_EVERY = 10  # a monitor read is a host sync; on one GPU check every few steps
 
@@ -141,8 +148,11 @@ class Simulation:
         self.step_count = step
         self.counters = {"fallbacks": 0, "rebalances": 0, "courant_violations": 0, "max_courant": 0.0}
         self._peak_overlap = 0.0
+        self._rebuild_next = True  # contact candidates (neighbour.py): the first step builds them
+        self._merged = None  # the last monitor values judged (all devices and ranks)
         self._warned_unguarded = False
         self._loads_step = -1  # want_loads: the step whose wall loads are computed
+        self._build_time = 0.0  # contact candidates: the time of the last build (moving walls' displacement)
         self.wall_time = 0.0
         self._steps_run = 0
         self._particle_steps = 0
@@ -357,18 +367,22 @@ class Simulation:
         per_device = []
         for d in self.devices:
             held = d.held()
-            owned = int(np.count_nonzero((held["cols"] >= d.slab[0]) & (held["cols"] < d.slab[1])))
+            owned = int(np.count_nonzero(held["owned"]))
             per_device.append({
                 "device": str(d.device), "slab": list(d.slab), "owned": owned, "ghosts": len(held["id"]) - owned,
                 "times": dict(d.times), "migrated": int(d.migrated.numpy()[0]) - d.counts["inserted"],
                 "received": d.counts["received"], "bytes_received": d.counts["bytes_received"],
                 "grows": d.counts["grows"],
+                **({"rebuilds": d.counts["rebuilds"],
+                    "candidates_per_particle": d.lists.mean_count(int(d.host_bounds[0]), int(d.host_bounds[1]))}
+                   if self.model.listed else {}),
             })
         return {
             "steps": self.step_count, "time": self.time, "dt": self.dt, "wall_time": self.wall_time,
             "particle_steps": self._particle_steps,
             "particle_steps_per_s": self._particle_steps / self.wall_time if self.wall_time else 0.0,
             "selection": self.selection,
+            "neighbor": {"list": "skin", "skin": self.model.skin} if self.model.listed else {"list": "every_step"},
             "split_planes": (self.decomposition.planes(self.model.grid.lower[0], self.model.grid.voxel)
                              + self.model.origin[0]).tolist(),
             "devices": per_device, **self.counters,
@@ -420,7 +434,85 @@ class Simulation:
             total += part
         return {"force": total[:, 0], "torque": total[:, 1]}
 
+    def _rebuild_due(self, flags) -> bool:
+        """Whether the next step rebuilds the contact candidates: a centre moved more than skin / 2
+        since the build, a moving wall did (walls.py: its motion is known in advance), an outlet
+        removed a particle, or this step inserts or rebalances."""
+        walls_moved = 0.0
+        if self.model.moving_walls:
+            walls_moved = wall_displacement(self.model.wall_motion(), self._build_time, self.time)
+        return bool(flags[0] > 0.5 * self.model.skin or flags[1] > 0 or walls_moved > 0.5 * self.model.skin
+                    or (self.inserter and self.inserter.due(self.time))
+                    or (self.rebalance_every and self.step_count % self.rebalance_every == 0))
+
+    def _step_listed(self):
+        """One step with contact candidates (neighbour.py): the grid, the exchange of migrants and
+        the list only on a rebuild step; else forces from the list and a ghost refresh."""
+        rebuild = self._rebuild_next
+        k = self.n_slabs
+        take = k > 1 and self._census_due()
+        t = (self.step_count - 1) * self.model.dt  # the step's start (step_count counts it already)
+        loads = self.step_count == self._loads_step
+        if rebuild:
+            self._build_time = t
+        if k == 1:
+            d = self.devices[0]
+            d.compute(rebuild=rebuild, t=t, loads=loads)
+            if d.device.is_cpu or self.step_count % CUDA_MONITOR_EVERY == 0:
+                self._judge([d.read_back()], take)
+                flags = self._merged[[DISPLACEMENT, REMOVED]]
+            else:
+                flags = d.read_flags()
+            self._rebuild_next = self._rebuild_due(flags)
+            if self._rebuild_next:
+                d.pack_springs()
+            return
+        if self._pool is None:  # GPUs: enqueue every device's work before the first sync
+            for d in self.devices:
+                d.compute(take, rebuild=rebuild, t=t, loads=loads)
+
+        def local(d):
+            if self._pool is not None:
+                d.compute(take, rebuild=rebuild, t=t, loads=loads)
+            return d.read_back()
+
+        self._judge(self._map(local), take)
+        self._rebuild_next = self._rebuild_due(self._merged[[DISPLACEMENT, REMOVED]])
+        if not self._rebuild_next:
+            self._refresh_ghosts()
+            return
+
+        def pack(d):  # the springs into the slots before anything is sent (prefix compacts them: after)
+            d.pack_springs()
+            if self.selection == "prefix":
+                d.compact_sends()
+                d.read_back()
+
+        self._map(pack)
+        # Harada's columns are those of the grid at the last build: what matters is the largest
+        # displacement since then, in voxels
+        self._exchange(float(self._merged[DISPLACEMENT]) / self.model.grid.voxel)
+
+    def _refresh_ghosts(self):
+        """Between list rebuilds: every ghost's x, v, omega from its owner, whose first or last
+        column at the build it is, in the same order (device.py)."""
+        k = self.n_slabs
+        outgoing = {}
+        for d in self.devices:
+            runs = d.ghost_runs()
+            if d.index > 0:
+                outgoing[(d.index, d.index - 1)] = runs["left"]
+            if d.index < k - 1:
+                outgoing[(d.index, d.index + 1)] = runs["right"]
+        expected = [(src, d.index) for d in self.devices for src in (d.index - 1, d.index + 1) if 0 <= src < k]
+        fields = self.devices[0].state.dynamic
+        incoming = self.transport.exchange(outgoing, expected, self._by_index, fields=fields)
+        self._map(lambda d: d.refresh_ghosts(incoming.get((d.index - 1, d.index)), incoming.get((d.index + 1, d.index)),
+                                             copy_run))
+
     def _step_and_exchange(self):
+        if self.model.listed:
+            return self._step_listed()
         take = self.n_slabs > 1 and self._census_due()
         t = (self.step_count - 1) * self.model.dt  # the step's start (step_count counts it already)
         loads = self.step_count == self._loads_step
@@ -434,7 +526,7 @@ class Simulation:
         prefix = self.selection == "prefix"
 
         def enqueue(d):
-            d.compute(take, t, loads)
+            d.compute(take, t=t, loads=loads)
             if prefix:
                 d.compact_sends()
 
@@ -447,7 +539,12 @@ class Simulation:
                 enqueue(d)
             return d.read_back()
 
-        courant = self._judge(self._map(local), take)
+        self._exchange(self._judge(self._map(local), take))
+
+    def _exchange(self, courant: float):
+        """Rebalance, or send what the neighbours need: a fallback within reach when a particle may
+        have moved `courant` voxels or more, else the selection's runs."""
+        k = self.n_slabs
         rebalance = bool(self.rebalance_every) and self.step_count % self.rebalance_every == 0
         if rebalance:
             self._rebalance(courant)
@@ -493,6 +590,7 @@ class Simulation:
         """Apply the monitor (and the census) to this step's values, all ranks; returns the
         Courant number."""
         merged = self.transport.allreduce_max(np.max(np.stack(values), axis=0))
+        self._merged = merged
         courant = float(merged[COURANT])
         self.counters["max_courant"] = max(self.counters["max_courant"], courant)
         self._peak_overlap = max(self._peak_overlap, float(merged[OVERLAP]))
@@ -570,5 +668,4 @@ class Simulation:
 
     def _owned_now(self, d: Device) -> dict:
         held = d.held()
-        keep = (held["cols"] >= d.slab[0]) & (held["cols"] < d.slab[1])
-        return {k: v[keep] for k, v in held.items() if k != "cols"}
+        return {k: v[held["owned"]] for k, v in held.items() if k not in ("cols", "owned")}

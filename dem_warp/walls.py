@@ -69,6 +69,14 @@ class WallMotion:
                   outputs=[point, lo, hi, self.surface_velocity])
 
 
+def wall_displacement(motion: dict, t0: float, t1: float) -> float:
+    """The largest distance any wall moved between times t0 and t1 (Model.wall_motion, float64):
+    with contact candidates a rebuild is due when it exceeds skin / 2, like a particle's."""
+    def offset(t):
+        return motion["velocity"] * t + motion["amplitude"] * np.sin(TWO_PI * motion["frequency"] * t)[:, None]
+    return float(np.max(np.linalg.norm(offset(t1) - offset(t0), axis=1), initial=0.0))
+
+
 def sum_loads(load_force, load_torque, stride: int, n_walls: int, begin: int, end: int) -> np.ndarray:
     """(n_walls, 2, 3) float64: the force and torque rows' sums over the owned range [begin, end)."""
     out = np.zeros((n_walls, 2, 3), np.float64)

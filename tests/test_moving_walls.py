@@ -52,8 +52,9 @@ def test_sphere_on_a_belt_slips_at_the_coulomb_limit_then_rolls_at_two_sevenths(
     assert abs(v[1]) < 1e-6 and abs(v[2]) < 1e-3
 
 
-def shaker_scene(devices=1, amplitude=0.002, frequency=10.0, selection="grid"):
+def shaker_scene(devices=1, amplitude=0.002, frequency=10.0, selection="grid", neighbor="every_step"):
     return dw.Scene.from_dict({
+        "neighbor": {"list": neighbor},
         "simulation": {"gravity": [0, 0, -G], "dt_fraction": 0.1, "duration": 0.2},
         "domain": {"lower": [0, 0, 0], "upper": [0.2, 0.07, 0.2], "walls": ["x-", "x+", "y-", "y+", "z-"],
                    "planes": [{"point": [0, 0, 0.01], "normal": [0, 0, 1], "load_point": [0.1, 0.035, 0.0],
@@ -82,12 +83,13 @@ def hooke_wall_force(g, sim, point, normal, surface_velocity):
     return fn[:, None] * normal[None]
 
 
-def test_vibrating_floor_loads_match_a_numpy_reference_and_the_momentum_balance():
+@pytest.mark.parametrize("neighbor", ["every_step", "skin"])
+def test_vibrating_floor_loads_match_a_numpy_reference_and_the_momentum_balance(neighbor):
     """At a step with contacts on the moving floor: (1) the floor's force and torque (about its
     load point) equal a NumPy brute force of the hooke law with the floor's analytic position and
     velocity at that time; (2) all walls' forces add up to minus what the particles' momentum change
     says the walls did: sum m dv/dt - M g (pair forces cancel)."""
-    sc = shaker_scene()
+    sc = shaker_scene(neighbor=neighbor)
     sim = dw.Simulation(sc)
     amplitude, f = 0.002, 10.0
     sim.step(int(0.1 / sim.dt))  # spheres have landed on the vibrating floor
@@ -135,22 +137,53 @@ def test_resting_bed_on_a_still_floor_weighs_its_weight():
     assert np.abs(loads["force"][:, :2].sum(0)).max() < 1e-3 * weight  # ... in balance
 
 
-@pytest.mark.parametrize("selection", ["grid", "prefix"])
-def test_moving_walls_two_devices_and_restart_are_bitwise(selection):
+@pytest.mark.parametrize("selection, neighbor", [("grid", "every_step"), ("prefix", "every_step"), ("grid", "skin")])
+def test_moving_walls_two_devices_and_restart_are_bitwise(selection, neighbor):
+    """With contact candidates the floor's own displacement since the build also triggers a rebuild
+    (else a sphere resting on a rising floor would lose it as a candidate)."""
     steps = int(0.15 / shaker_scene().dt)
-    one = dw.Simulation(shaker_scene(1))
+    one = dw.Simulation(shaker_scene(1, neighbor=neighbor))
     one.step(steps)
-    two = dw.Simulation(shaker_scene(2, selection=selection))
+    two = dw.Simulation(shaker_scene(2, selection=selection, neighbor=neighbor))
     two.step(steps // 2)
     snap = two.gather()
-    again = dw.Simulation(shaker_scene(2, selection=selection), step=steps // 2, splits=two.decomposition.splits,
-                          initial={k: snap[v] for k, v in GATHERED.items() if v in snap})
+    again = dw.Simulation(shaker_scene(2, selection=selection, neighbor=neighbor), step=steps // 2,
+                          splits=two.decomposition.splits, initial={k: snap[v] for k, v in GATHERED.items() if v in snap})
     two.step(steps - steps // 2)
     again.step(steps - steps // 2)
     a, b, c = one.gather(), two.gather(), again.gather()
     for key in a:
         assert np.array_equal(a[key], b[key]), key
         assert np.array_equal(a[key], c[key]), key
+
+
+def test_candidates_follow_a_moving_floor_as_the_every_step_grid_does():
+    """The floor rises 4 mm per cycle, far more than skin / 2 (1 mm): the list mode's trajectory
+    equals the every-step grid's to float32 round-off (summation order differs: 1e-6 m, 1e-4 m/s)."""
+    steps = int(0.15 / shaker_scene().dt)
+    a, b = dw.Simulation(shaker_scene()), dw.Simulation(shaker_scene(neighbor="skin"))
+    a.step(steps)
+    b.step(steps)
+    ga, gb = a.gather(), b.gather()
+    assert np.abs(ga["position"] - gb["position"]).max() < 1e-6
+    assert np.abs(ga["velocity"] - gb["velocity"]).max() < 1e-4
+    assert b.stats["devices"][0]["rebuilds"] > steps / 200  # the floor's motion forced rebuilds
+
+
+@pytest.mark.parametrize("neighbor", ["every_step", "skin"])
+def test_a_piston_hits_a_sphere_at_rest(neighbor):
+    """A floor rising at u towards a free sphere at rest (no gravity) 10 skins away: it must not pass
+    through (with contact candidates the sphere never moves, so only the wall's own displacement
+    since the build makes the rebuild that lists it), and the sphere leaves at (1 + e) u, e = 0.5
+    (an infinitely heavy wall; the discrete-matched hooke contact: 1 %)."""
+    u = 0.05
+    sc = belt_scene().with_overrides([f"neighbor.list={neighbor!r}".replace("'", '"'), "simulation.gravity=[0,0,0]",
+                                      "domain.planes[0].velocity=[0.0,0.0,0.05]", "material.friction=0.0",
+                                      "particles[0].positions=[[0.0,0.0,0.014]]"])
+    sim = dw.Simulation(sc)
+    sim.step(int(0.1 / sim.dt))  # the 4 mm gap closes at 0.08 s; the contact lasts ~3 ms
+    v = sim.gather()["velocity"][0]
+    assert v[2] == pytest.approx(1.5 * u, rel=0.01)
 
 
 def test_vibration_needs_a_frequency():
