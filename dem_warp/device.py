@@ -23,6 +23,7 @@ from .census import CENSUS_SIZE, owned_census
 from .contact import TableRow, contact_kernel
 from .exchange import PrefixSelector
 from .integrate import MONITOR_SIZE, integrate_kernel
+from .mesh_contact import MeshWalls
 from .outlets import UNBOUNDED, empty_tallies, remove_in_outlets
 from .state import State, move
 
@@ -52,9 +53,11 @@ class Device:
         self.cell_start = None
         self.grid_args = model.grid.kernel_args()
         with self.scoped():  # every allocation and fill on this device's own stream
-            self.prefix = PrefixSelector(model.rotation, model.slots, self.device, model.tables is not None)
+            self.prefix = PrefixSelector(model.rotation, model.slots, self.device, model.tables is not None,
+                                         model.extra_fields)
             cap = _capacity_for(n)
-            self.state = State(cap, model.rotation, self.device, model.slots, model.tables is not None)
+            self.state = State(cap, model.rotation, self.device, model.slots, model.tables is not None, model.extra_fields)
+            self.meshes = MeshWalls(model, self.device) if model.meshes is not None else None
             self._allocate_scratch(cap)
             self.bounds = wp.array(np.array([0, n, n, 0, 0], np.int32), device=self.device)
             self.queries = wp.zeros(5, dtype=wp.int64, device=self.device)
@@ -116,7 +119,8 @@ class Device:
 
     def _allocate_scratch(self, cap: int):
         """The sort's double buffer, keys and permutations for `cap` entries (radix sort needs 2x)."""
-        self.spare = State(cap, self.model.rotation, self.device, self.model.slots, self.model.tables is not None)
+        self.spare = State(cap, self.model.rotation, self.device, self.model.slots, self.model.tables is not None,
+                           self.model.extra_fields)
         self.keys = wp.zeros(2 * cap, dtype=wp.int64, device=self.device)
         self.order = wp.zeros(2 * cap, dtype=wp.int32, device=self.device)
         self.by_id = wp.zeros(cap, dtype=wp.int32, device=self.device)
@@ -170,6 +174,8 @@ class Device:
         )
         if m.slots:
             s.swap_history()
+        if self.meshes is not None:  # mesh walls (mesh_contact.py): added to f and torque
+            self.meshes.apply(s, self.bounds, self.n, self.monitor)
         self._timed("force", t0)
 
     def integrate(self):

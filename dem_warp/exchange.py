@@ -68,8 +68,9 @@ class PrefixSelector:
     right after integration with no sync of their own, and the two send counts come back with
     the monitor's read-back (the sync every step has anyway), so selecting costs no extra sync."""
 
-    def __init__(self, rotation: bool, slots: int, device, materials: bool = False):
+    def __init__(self, rotation: bool, slots: int, device, materials: bool = False, extra: tuple = ()):
         self.rotation = rotation
+        self.extra = extra
         self.slots = slots
         self.materials = materials
         self.device = device
@@ -84,7 +85,7 @@ class PrefixSelector:
         self.capacity = max(n, 2 * self.capacity, 16)
         self.flags = [wp.zeros(self.capacity, dtype=wp.int32, device=self.device) for _ in range(2)]
         self.scans = [wp.zeros(self.capacity, dtype=wp.int32, device=self.device) for _ in range(2)]
-        self.out = {side: State(self.capacity, self.rotation, self.device, self.slots, self.materials) for side in ("left", "right")}
+        self.out = {side: State(self.capacity, self.rotation, self.device, self.slots, self.materials, self.extra) for side in ("left", "right")}
 
     def enqueue(self, state: State, bounds, n: int, slab, grid_args):
         """Flag the owned particles by their new column, scan, compact into the send buffers,

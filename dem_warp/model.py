@@ -94,6 +94,7 @@ class Model:
     faces: tuple = ()  # domain.walls: the box faces that are walls (the first len(faces) of `walls`)
     tables: ContactTables | None = None  # several materials: per-pair constants (None: `contact` is all)
     periodic: tuple = ()  # domain.periodic: the axes ("x", "y", "z") that wrap around (x: one slab only)
+    meshes: object = None  # mesh.MeshSet of the domain's triangle-mesh walls (None: no mesh code at all)
 
     @property
     def law(self) -> str:
@@ -119,6 +120,15 @@ class Model:
         dense cell table, per-pair material tables, periodic axes)."""
         return (self.law, self.rotation, self.has_walls, self.slots, self.contact.rolling_friction > 0, self.grid.dense,
                 self.tables is not None, self.periodic)
+
+    @property
+    def extra_fields(self) -> tuple:
+        """Carried per-particle fields beyond the core ones (state.State extra): mesh contact slots."""
+        if self.meshes is None or not self.slots:
+            return ()
+        from .mesh_contact import SLOT_FIELDS
+
+        return SLOT_FIELDS
 
     @property
     def densities(self) -> tuple:
@@ -168,6 +178,7 @@ class Model:
             box=(tuple(float(v) for v in lower), tuple(float(v) for v in upper)),
             faces=tuple(scene.domain.walls),
             periodic=tuple(scene.domain.periodic),
+            meshes=scene.mesh_set,
         )
 
     def local_box(self) -> tuple:

@@ -114,6 +114,7 @@ class DomainSpec:
     planes: tuple[Plane, ...] = ()
     wall_material: str | dict | None = None  # a name for every box face, or {face: name}; None: rigid
     periodic: tuple[str, ...] = ()  # axes ("x", "y", "z") that wrap around
+    meshes: tuple = ()  # mesh.MeshSpec: triangle-mesh walls
 
 
 @dataclass(frozen=True)
@@ -420,6 +421,37 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
             "may be a wall or an outlet face, and its length must span at least 3 voxels (3 largest diameters). "
             "Periodic x (the slab axis) runs on one device for now.", 'periodic = ["y", "z"]', (),
             allowed="a list of distinct names from 'x', 'y', 'z'"),
+        Key("meshes", "other", "Triangle-mesh walls read from STL (binary or ASCII) or OBJ files, each a table of "
+            "the keys in [domain.meshes] below (`[[domain.meshes]]`).", '[[domain.meshes]] file = "meshes/plate.stl"',
+            (), allowed="an array of tables (file, name, scale, rotate, translate, material, motion keys)"),
+    ),
+    "domain.meshes": (
+        Key("file", "string", "The mesh file: binary or ASCII STL, or OBJ (read with trimesh; shared vertices are "
+            "merged). A relative path is relative to the scene file's folder.", 'file = "meshes/silo_plate.stl"'),
+        Key("name", "string", "Names the mesh's load observables (mesh_<name>_force, mesh_<name>_torque).",
+            'name = "floor"', None, default_text='"mesh<index>"', allowed="letters, digits and _, unique"),
+        Key("scale", "number", "Factor on the file's coordinates (a CAD file in mm: 0.001); applied first.",
+            "scale = 0.001", 1.0, "", {"gt": 0}),
+        Key("rotate", "vector", "Rotation applied after scale, about the file's origin, as a rotation vector: its "
+            "direction is the axis and its length the angle in degrees (right hand).", "rotate = [90.0, 0.0, 0.0]",
+            (0.0, 0.0, 0.0), "deg"),
+        Key("translate", "vector", "Shift applied last.", "translate = [0.1, 0.0, 0.05]", (0.0, 0.0, 0.0), "m"),
+        Key("material", "string", "The mesh's material: a [[materials]] name, or \"rigid\".", 'material = "steel"',
+            None, default_text="domain.wall_material"),
+        Key("velocity", "vector", "Motion: constant translation velocity of the whole mesh.", "velocity = [0.0, 0.0, 0.1]",
+            (0.0, 0.0, 0.0), "m/s"),
+        Key("point", "vector", "A point of the rotation axis (placed, at t = 0), moving with the translation; the "
+            "mesh's torque observable is about it.", "point = [0.0, 0.05, 0.05]", None, "m",
+            default_text="centre of the placed mesh's bounding box"),
+        Key("axis", "vector", "Direction of the rotation axis.", "axis = [0.0, 1.0, 0.0]", (0.0, 0.0, 1.0),
+            allowed="non-zero"),
+        Key("angular_velocity", "number", "Motion: rotation rate about axis through point (right hand).",
+            "angular_velocity = 3.14", 0.0, "rad/s"),
+        Key("ramp", "number", "Time over which the rotation rate rises linearly from 0 to angular_velocity.",
+            "ramp = 0.2", 0.0, "s", {"ge": 0}),
+        Key("amplitude", "vector", "Motion: sinusoidal vibration s = amplitude sin(2 pi frequency t) (a vector: its "
+            "direction is that of the vibration).", "amplitude = [0.0, 0.0, 0.001]", (0.0, 0.0, 0.0), "m"),
+        Key("frequency", "number", "Frequency of the vibration.", "frequency = 50.0", 0.0, "Hz", {"ge": 0}),
     ),
     "domain.planes": (
         Key("point", "vector", "A point on the plane.", "point = [0.0, 0.0, 0.0]", unit="m"),
@@ -598,6 +630,13 @@ _SECTION_TEXT = {
     "simulation": "Time stepping and output cadence.",
     "domain": "The box and its walls.",
     "domain.planes": "Each entry of domain.planes (`planes = [{...}, ...]` inside [domain]).",
+    "domain.meshes": "Each triangle-mesh wall (`[[domain.meshes]]`): placed as translate + R(rotate) (scale p) for "
+                     "every file vertex p, then moved rigidly during the run by its motion keys "
+                     "(p(t) = R(angle(t)) (p - point) + point + velocity t + amplitude sin(2 pi frequency t)). "
+                     "Spheres touch either side of a triangle; one smooth surface gives one contact however it is "
+                     "triangulated (dem_warp/mesh_contact.py). The mesh must reach into the domain, hold no "
+                     "zero-area triangle, and be neither smaller than the smallest radius nor 100 domain "
+                     "diagonals across.",
     "material": "One material for every particle and wall (named \"default\"); or give [[materials]] and "
                 "[contact] instead.",
     "materials": "Several named materials (instead of [material]), each with its own density, stiffness and "
@@ -931,6 +970,14 @@ class Scene:
                                  f"{self.voxel_size:g} (2 * radius_max); lengthen it to at least "
                                  f"{3 * self.voxel_size:g} m or make it non-periodic")
         _check_lifecycle(self, tol)
+        self.mesh_set  # reads and checks the mesh files
+
+    @cached_property
+    def mesh_set(self):
+        """The domain's meshes as one dem_warp.mesh.MeshSet (None without meshes)."""
+        from dem_warp import mesh
+
+        return mesh.from_scene(self)
 
 
 def load_scene(path: str | Path, overrides: Sequence = ()) -> Scene:
@@ -1142,8 +1189,33 @@ def _domain(src, data) -> DomainSpec:
     elif wall_material is not None and not isinstance(wall_material, str):
         raise SceneError(src, "domain.wall_material", wall_material,
                          'must be a material name or "rigid", or a table {face = name}')
+    meshes = tuple(_mesh(src, f"domain.meshes[{i}]", m, i)
+                   for i, m in enumerate(_array(src, "domain.meshes", data.get("meshes", ()))))
+    if len({m.name for m in meshes}) != len(meshes):
+        raise SceneError(src, "domain.meshes", [m.name for m in meshes], "mesh names must be unique")
     return DomainSpec(lower=lower, upper=upper, walls=walls, planes=planes, wall_material=wall_material,
-                      periodic=tuple(sorted(periodic)))
+                      periodic=tuple(sorted(periodic)), meshes=meshes)
+
+
+def _mesh(src, key, data, index):
+    """One [[domain.meshes]] entry (dem_warp.mesh.MeshSpec); the file is read by Scene._validate."""
+    from dem_warp.mesh import MeshSpec
+
+    t = _Table(src, key, data, "domain.meshes")
+    path = Path(t.read("file"))
+    if not path.is_absolute():
+        base = Path(src).parent if src and not src.startswith("<") else Path.cwd()
+        path = base / path
+    name = t.read("name") or f"mesh{index}"
+    if not re.fullmatch(r"\w+", name):
+        raise SceneError(src, f"{key}.name", name, "must be letters, digits and _ (it names observables)")
+    axis = t.read("axis")
+    if not any(axis):
+        raise SceneError(src, f"{key}.axis", data["axis"], "must be a non-zero vector")
+    return MeshSpec(file=str(path.resolve()), name=name, scale=t.read("scale"), rotate=t.read("rotate"),
+                    translate=t.read("translate"), material=t.read("material"), velocity=t.read("velocity"),
+                    point=t.read("point"), axis=axis, angular_velocity=t.read("angular_velocity"),
+                    ramp=t.read("ramp"), amplitude=t.read("amplitude"), frequency=t.read("frequency"))
 
 
 def _periodic_axis(src, key, axis, walls) -> str:
@@ -1462,6 +1534,9 @@ def _check_material_names(scene: Scene):
     for i, p in enumerate(scene.domain.planes):
         if p.material is not None:
             _material_name(src, f"domain.planes[{i}].material", p.material, names, rigid=True)
+    for i, m in enumerate(scene.domain.meshes):
+        if m.material is not None:
+            _material_name(src, f"domain.meshes[{i}].material", m.material, names, rigid=True)
 
 
 def _check_lifecycle(scene: Scene, tol: float):

@@ -179,6 +179,9 @@ class Simulation:
             part = {key: v[mask] for key, v in particles.items()}
             self.devices.append(Device(self.model, i, name, self.decomposition.slab(i), (lo, hi), part, self.outlets))
         self._by_index = {d.index: d for d in self.devices}
+        for d in self.devices:  # mesh walls stand where their motion has them at this step
+            if d.meshes is not None:
+                d.meshes.step = step
         if isinstance(self.transport, LocalTransport):
             self.transport.connect(self.devices)
         self._pool = None

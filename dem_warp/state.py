@@ -4,8 +4,9 @@ Carried fields travel with a particle through sorting, exchange and migration: p
 velocity v, global id, radius; spin omega only when the model rotates (has friction); the
 material index only when the scene has several materials (model.tables); and, with tangential
 history, `slots` contact slots per particle (partner id, tangential spring
-displacement) laid out as entry i's slots at [i * slots, (i + 1) * slots). Scratch fields
-(force, torque, the next step's slots) are recomputed each step and never travel.
+displacement) laid out as entry i's slots at [i * slots, (i + 1) * slots). `extra` fields are
+carried fields a feature module adds (mesh_contact.SLOT_FIELDS: (name, dtype, width, fill)).
+Scratch fields (force, torque, the next step's slots) are recomputed each step and never travel.
 """
 
 from __future__ import annotations
@@ -20,20 +21,22 @@ EMPTY_SLOT = -1  # partner id of an unused slot; walls are -2 - wall index
 
 #: carried field -> its name in Simulation.gather(); renamed back, gathered arrays restart a run
 GATHERED = {"x": "position", "v": "velocity", "id": "id", "radius": "radius", "omega": "angular_velocity",
-            "material": "material", "hist_id": "contact_partner", "hist_xi": "contact_displacement"}
+            "material": "material", "hist_id": "contact_partner", "hist_xi": "contact_displacement",
+            "mesh_tag": "mesh_contact_mesh", "mesh_normal": "mesh_contact_normal", "mesh_xi": "mesh_contact_displacement"}
 
 
 class State:
     """Particle arrays of one device, with room for `capacity` entries."""
 
-    def __init__(self, capacity: int, rotation: bool, device, slots: int = 0, materials: bool = False):
+    def __init__(self, capacity: int, rotation: bool, device, slots: int = 0, materials: bool = False, extra: tuple = ()):
         self.rotation = rotation
+        self.extra = {name: (dtype, width, fill) for name, dtype, width, fill in extra}
         self.slots = slots
         self.materials = materials
         self.device = device
         self.capacity = 0
         self.carried = ("x", "v", "id", "radius") + (("omega",) if rotation else ()) + (
-            ("material",) if materials else ()) + (("hist_id", "hist_xi") if slots else ())
+            ("material",) if materials else ()) + (("hist_id", "hist_xi") if slots else ()) + tuple(self.extra)
         self.omega = self.material = self.torque = self.hist_id = self.hist_xi = self.hist_id_next = self.hist_xi_next = None
         self.grow(capacity, keep=0)
         # The fields a model does not use are one element, never read, rather than None: an array
@@ -46,21 +49,30 @@ class State:
             if not used:
                 setattr(self, name, wp.zeros(1, dtype=dtype, device=device))
 
-    @staticmethod
-    def _dtype(name):
+    def _dtype(self, name):
+        if name in self.extra:
+            return self.extra[name][0]
         return {"id": wp.int32, "radius": wp.float32, "hist_id": wp.int32, "material": wp.int32}.get(name, wp.vec3)
 
     def width(self, name) -> int:
         """Array elements per particle entry."""
+        if name in self.extra:
+            return self.extra[name][1]
         return self.slots if name.startswith("hist") else 1
+
+    def _new(self, name, count: int):
+        """A fresh field: empty slots (partner -1, or the extra field's fill), zeros elsewhere."""
+        fill = EMPTY_SLOT if name == "hist_id" else self.extra[name][2] if name in self.extra else 0
+        if fill:
+            return wp.full(count, fill, dtype=self._dtype(name), device=self.device)
+        return wp.zeros(count, dtype=self._dtype(name), device=self.device)
 
     def grow(self, capacity: int, keep: int):
         """Enlarge to `capacity`, keeping the first `keep` entries of every carried field."""
         if capacity <= self.capacity:
             return
         for name in self.carried:
-            new = wp.full(capacity * self.width(name), EMPTY_SLOT, dtype=wp.int32, device=self.device) \
-                if name == "hist_id" else wp.zeros(capacity * self.width(name), dtype=self._dtype(name), device=self.device)
+            new = self._new(name, capacity * self.width(name))
             if keep:
                 wp.copy(new, getattr(self, name), count=keep * self.width(name))
             setattr(self, name, new)
@@ -82,6 +94,10 @@ class State:
         n = len(arrays["id"])
         for name in self.carried:
             w = self.width(name)
+            if name not in arrays and name in self.extra:  # new particles: empty extra fields
+                if n:
+                    wp.copy(getattr(self, name), self._new(name, n * w), dest_offset=offset * w, count=n * w)
+                continue
             host = np.ascontiguousarray(arrays[name]).reshape((n * w, 3) if self._dtype(name) == wp.vec3 else (n * w,))
             src = wp.array(host, dtype=self._dtype(name), device=self.device)
             wp.copy(getattr(self, name), src, dest_offset=offset * w, count=n * w)
@@ -220,3 +236,22 @@ def move(src: State, dst: State, count: int, mode: str, index=None, flags=None, 
         wp.launch(move_slots_kernel(mode, cpu), dim=count if cpu else count * src.slots,
                   inputs=args + [src.slots, src.hist_id, src.hist_xi], outputs=[dst.hist_id, dst.hist_xi],
                   device=dst.device)
+    for name, (dtype, width, _) in src.extra.items():
+        wp.launch(move_field_kernel(mode, dtype), dim=count, inputs=args + [width, getattr(src, name)],
+                  outputs=[getattr(dst, name)], device=dst.device)
+
+
+@functools.cache
+def move_field_kernel(mode: str, dtype):
+    """An extra carried field (width elements per particle) follows its particles, (s, d) as move_kernel."""
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def move_field(index: wp.array[wp.int32], flags: wp.array[wp.int32], begin: int, offset: int, width: int,
+                   src: wp.array[dtype], dst: wp.array[dtype]):
+        sd = wp.static(source_and_destination(mode))(wp.tid(), index, flags, begin, offset)
+        if sd[2] == 0:
+            return
+        for j in range(width):
+            dst[sd[1] * width + j] = src[sd[0] * width + j]
+
+    return move_field

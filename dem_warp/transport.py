@@ -120,7 +120,8 @@ class MpiTransport:
             req = self.comm.irecv(source=self.owner(src), tag=2 * tag)
             count = self._wait_value(req)
             dev = devices[dst]
-            staged = State(max(count, 1), dev.model.rotation, dev.device, dev.model.slots, dev.model.tables is not None)
+            staged = State(max(count, 1), dev.model.rotation, dev.device, dev.model.slots, dev.model.tables is not None,
+                           dev.model.extra_fields)
             host, reqs = {}, []
             for name in staged.carried:
                 w = staged.width(name)

@@ -1,0 +1,43 @@
+"""Prescribed rigid motion of a wall: where it is and how fast its surface moves at time t.
+
+A motion (a mesh entry's velocity, axis / point / angular_velocity / ramp, amplitude / frequency)
+moves a rest point p0 to
+    p(t) = R(theta(t)) (p0 - c) + c + s(t),   s(t) = u t + A sin(2 pi f t),
+a rotation about the axis through c by theta(t), then a translation at constant velocity u and a
+sinusoidal vibration of amplitude vector A. The spin ramps linearly from 0 to w over `ramp`:
+theta = w t^2 / (2 ramp) before, w (t - ramp / 2) after. The surface velocity at a point q on the
+moved wall is s'(t) + w(t) axis x (q - c - s(t)).
+
+Everything is a function of the simulation time t = step * dt, evaluated in float64 on the host
+when a step starts (a restart at step k puts the wall exactly where the uninterrupted run had it).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .mesh import rotation_matrix
+
+
+def spin(spec, t: float) -> tuple:
+    """(angle theta [rad], angular speed [rad/s]) of the rotation at time t."""
+    w, ramp = spec.angular_velocity, spec.ramp
+    if ramp > 0.0 and t < ramp:
+        return 0.5 * w * t * t / ramp, w * t / ramp
+    return w * (t - 0.5 * ramp), w
+
+
+def pose(spec, t: float, centre) -> dict:
+    """The wall's placement at t (float64): rotation R, the moved axis point c + s(t) ("centre"),
+    the angular velocity vector ("omega") and the translation velocity s'(t) ("velocity")."""
+    axis = np.asarray(spec.axis, np.float64)
+    axis = axis / np.linalg.norm(axis)
+    theta, speed = spin(spec, t)
+    phase = 2.0 * math.pi * spec.frequency * t
+    amplitude = np.asarray(spec.amplitude, np.float64)
+    shift = np.asarray(spec.velocity, np.float64) * t + amplitude * math.sin(phase)
+    velocity = np.asarray(spec.velocity, np.float64) + amplitude * (2.0 * math.pi * spec.frequency * math.cos(phase))
+    return {"rotation": rotation_matrix(axis * math.degrees(theta)), "centre": np.asarray(centre, np.float64) + shift,
+            "omega": axis * speed, "velocity": velocity, "shift": shift}
