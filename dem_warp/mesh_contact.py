@@ -47,6 +47,10 @@ MESH_SLOTS = 6
 #: a contact continues a slot whose normal is within 60 degrees of its own (the nearest one)
 MATCH_COS = 0.5
 FACE, VERTEX, EDGE = 0, 1, 2
+#: a face point this close to an edge (barycentric) may be the face point of the triangle across
+#: too (rounding): of two such within COINCIDE radii of each other the smaller triangle reports it
+EDGE_BAND = 1e-5
+COINCIDE = 1e-4
 EMPTY = -1
 
 SlotTags = wp.types.vector(length=MESH_SLOTS, dtype=wp.int32)
@@ -105,9 +109,10 @@ def triangle_region(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
 
 @wp.func
 def nearest_on_triangle(p: wp.vec3, t: int, points: wp.array[wp.vec3], indices: wp.array[wp.int32]):
-    """(q, feature) of triangle t: q its point nearest to p, feature (FACE, -1, -1), (VERTEX, v, -1)
-    or (EDGE, lower vertex, higher vertex) in global vertex indices; feature points computed
-    from the feature alone (bitwise alike for every triangle sharing it)."""
+    """(q, feature) of triangle t: q its point nearest to p, feature (VERTEX, v, -1) or (EDGE, lower
+    vertex, higher vertex) in global vertex indices, with the feature point computed from the
+    feature alone (bitwise alike for every triangle sharing it); or (FACE, lo, hi) inside, naming
+    the edge the point is within EDGE_BAND of (barycentric), else (FACE, -1, -1)."""
     g = wp.vec3i(indices[3 * t], indices[3 * t + 1], indices[3 * t + 2])
     a = points[g[0]]
     b = points[g[1]]
@@ -117,10 +122,19 @@ def nearest_on_triangle(p: wp.vec3, t: int, points: wp.array[wp.vec3], indices: 
     k = int(region[1])
     q = a + (b - a) * region[1] + (c - a) * region[2]
     feature = wp.vec3i(FACE, -1, -1)
-    if kind == VERTEX:
+    if kind == FACE:  # the edge opposite the smallest barycentric coordinate, if it is that close
+        bary = wp.vec3(1.0 - region[1] - region[2], region[1], region[2])
+        k = 1  # bc: u small
+        if bary[2] < bary[0] and bary[2] <= bary[1]:
+            k = 0  # ab: w small
+        elif bary[1] < bary[0]:
+            k = 2  # ca: v small
+        if wp.min(bary) < EDGE_BAND:
+            feature = wp.vec3i(FACE, wp.min(g[k], g[(k + 1) % 3]), wp.max(g[k], g[(k + 1) % 3]))
+    elif kind == VERTEX:
         q = points[g[k]]
         feature = wp.vec3i(VERTEX, g[k], -1)
-    elif kind == EDGE:
+    else:
         lo = wp.min(g[k], g[(k + 1) % 3])
         hi = wp.max(g[k], g[(k + 1) % 3])
         q = on_segment(p, points[lo], points[hi])
@@ -129,24 +143,33 @@ def nearest_on_triangle(p: wp.vec3, t: int, points: wp.array[wp.vec3], indices: 
 
 
 @wp.func
-def reports_feature(p: wp.vec3, t: int, feature: wp.vec3i, dist: float, points: wp.array[wp.vec3],
-                    indices: wp.array[wp.int32], vertex_start: wp.array[wp.int32], vertex_tris: wp.array[wp.int32]):
-    """Whether triangle t reports its edge / vertex contact at distance dist: no triangle sharing
-    the feature is nearer, and none of smaller index is as near (module doc)."""
+def reports_feature(p: wp.vec3, t: int, q: wp.vec3, feature: wp.vec3i, dist: float, tol: float,
+                    points: wp.array[wp.vec3], indices: wp.array[wp.int32], vertex_start: wp.array[wp.int32],
+                    vertex_tris: wp.array[wp.int32]):
+    """Whether triangle t reports its contact at q (module doc): a face point always, unless it lies
+    on a shared edge within rounding (EDGE_BAND) where the triangle across, of smaller index, also
+    has it inside within tol; an edge / vertex point when no triangle sharing the feature has its
+    nearest point inside its face or nearer, and none of smaller index as near."""
     keep = bool(True)
-    if feature[0] != FACE:
+    if feature[1] >= 0:
         v = feature[1]
         for k in range(vertex_start[v], vertex_start[v + 1]):
             s = vertex_tris[k]
             shares = s != t
-            if feature[0] == EDGE and shares:
+            if feature[2] >= 0 and shares:  # an edge: s must hold its other vertex too
                 w = feature[2]
                 shares = indices[3 * s] == w or indices[3 * s + 1] == w or indices[3 * s + 2] == w
             if shares:
                 qs, fs = nearest_on_triangle(p, s, points, indices)
-                ds = wp.length(p - qs)
-                if ds < dist or (ds == dist and s < t):
+                if feature[0] == FACE:
+                    if fs[0] == FACE and s < t and wp.length(qs - q) <= tol:
+                        keep = False
+                elif fs[0] == FACE:
                     keep = False
+                else:
+                    ds = wp.length(p - qs)
+                    if ds < dist or (ds == dist and s < t):
+                        keep = False
     return keep
 
 
@@ -234,7 +257,7 @@ def mesh_kernel(law: str, friction: bool, history: bool, rolling: bool, tables: 
             gap = xi_pos - q
             dist = wp.length(gap)
             if dist < ri and dist > 0.0:
-                if reports_feature(xi_pos, t, feature, dist, points, indices, vertex_start, vertex_tris):
+                if reports_feature(xi_pos, t, q, feature, dist, COINCIDE * ri, points, indices, vertex_start, vertex_tris):
                     n = gap / dist
                     delta = ri - dist
                     m = tri_mesh[t]

@@ -245,13 +245,14 @@ def move(src: State, dst: State, count: int, mode: str, index=None, flags=None, 
 def move_field_kernel(mode: str, dtype):
     """An extra carried field (width elements per particle) follows its particles, (s, d) as move_kernel."""
 
-    @wp.kernel(enable_backward=False, module="unique")
-    def move_field(index: wp.array[wp.int32], flags: wp.array[wp.int32], begin: int, offset: int, width: int,
-                   src: wp.array[dtype], dst: wp.array[dtype]):
+    def move_field(index, flags, begin, offset, width, src, dst):
         sd = wp.static(source_and_destination(mode))(wp.tid(), index, flags, begin, offset)
         if sd[2] == 0:
             return
         for j in range(width):
             dst[sd[1] * width + j] = src[sd[0] * width + j]
 
-    return move_field
+    # annotations as objects: this module's postponed (string) annotations cannot name the closure's dtype
+    move_field.__annotations__ = {"index": wp.array(dtype=wp.int32), "flags": wp.array(dtype=wp.int32), "begin": int,
+                                  "offset": int, "width": int, "src": wp.array(dtype=dtype), "dst": wp.array(dtype=dtype)}
+    return wp.kernel(move_field, enable_backward=False, module="unique")
