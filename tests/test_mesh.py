@@ -129,3 +129,108 @@ def test_oblique_impact_across_a_triangle_edge_matches_the_plane(box_file, speed
     spin = np.abs(plane[-1, 6:]).max()
     assert spin > 1.0  # friction did act
     np.testing.assert_allclose(mesh[-1, 6:], plane[-1, 6:], rtol=0, atol=1e-5 * spin)
+
+
+def test_stl_binary_ascii_and_obj_load_the_same_triangles(tmp_path):
+    """The same box written by trimesh as binary STL, ASCII STL and OBJ gives the same set of
+    triangles (each a sorted triple of vertex coordinates to 1e-8 m: binary STL holds float32, 2e-9 m here)."""
+    box = trimesh.creation.box(extents=(0.06, 0.04, 0.02))
+    files = {"binary.stl": box.export(file_type="stl"), "ascii.stl": box.export(file_type="stl_ascii"),
+             "box.obj": box.export(file_type="obj")}
+    sets = []
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data if isinstance(data, bytes) else data.encode())
+        ms = box_scene(str(tmp_path / name), [[0, 0, 0]], [[0, 0, 0]]).mesh_set
+        assert len(ms.faces) == 12 and len(ms.vertices) == 8  # shared vertices merged: 8 corners
+        tris = np.sort(np.round(ms.vertices[ms.faces], 8).view([("x", float), ("y", float), ("z", float)])[..., 0],
+                       axis=1)
+        sets.append(sorted(map(tuple, tris.tolist())))
+    assert sets[0] == sets[1] == sets[2]
+
+
+def test_placement_scale_rotate_translate(tmp_path):
+    """scale, then the rotation vector (degrees), then translate: a unit-mm box 20 x 40 x 60 mm
+    turned 90 degrees about z spans 40 x 20 x 60 mm around its new centre."""
+    path = tmp_path / "mm.stl"
+    trimesh.creation.box(extents=(20.0, 40.0, 60.0)).export(path)
+    dom = {"meshes": [{"file": str(path), "scale": 0.001, "rotate": [0.0, 0.0, 90.0], "translate": [0.01, 0.0, 0.0]}]}
+    v = box_scene(str(path), [[-0.04, 0, 0]], [[0, 0, 0]], **dom).mesh_set.vertices
+    np.testing.assert_allclose(v.min(axis=0), [-0.01, -0.01, -0.03], atol=1e-15)
+    np.testing.assert_allclose(v.max(axis=0), [0.03, 0.01, 0.03], atol=1e-15)
+
+
+@pytest.mark.parametrize("case, match", [
+    ("missing", r"domain\.meshes\[0\]\.file = .*nope\.stl.*no such file"),
+    ("garbage", r"domain\.meshes\[0\]\.file = .*cannot be read as a triangle mesh"),
+    ("empty", r"domain\.meshes\[0\]\.file = .*holds no triangles"),
+    ("degenerate", r"domain\.meshes\[0\]\.file = .*1 degenerate \(zero-area\) triangle"),
+    ("outside", r"domain\.meshes\[0\]\.translate = \[1\.0, 0\.0, 0\.0\].*outside the domain"),
+    ("huge", r"domain\.meshes\[0\]\.scale = 1000\.0.*a unit mistake"),
+    ("tiny", r"domain\.meshes\[0\]\.scale = 1e-05.*smaller than the smallest particle radius"),
+    ("name", r'domain\.meshes\[0\]\.name = "a b".*letters, digits and _'),
+    ("axis", r"domain\.meshes\[0\]\.axis = \[0, 0, 0\].*non-zero"),
+])
+def test_bad_mesh_input_is_one_clear_line(tmp_path, case, match):
+    good = tmp_path / "good.stl"
+    trimesh.creation.box(extents=(0.02,) * 3).export(good)
+    entry = {"file": str(good)}
+    if case == "missing":
+        entry["file"] = str(tmp_path / "nope.stl")
+    elif case == "garbage":
+        (tmp_path / "bad.step").write_text("ISO-10303-21;\n")  # a CAD format trimesh does not read
+        entry["file"] = str(tmp_path / "bad.step")
+    elif case == "empty":
+        (tmp_path / "empty.obj").write_text("v 0 0 0\nv 1 0 0\n")
+        entry["file"] = str(tmp_path / "empty.obj")
+    elif case == "degenerate":
+        (tmp_path / "flat.obj").write_text("v 0 0 0\nv 0.01 0 0\nv 0 0.01 0\nv 0.02 0 0\nf 1 2 3\nf 1 2 4\n")
+        entry["file"] = str(tmp_path / "flat.obj")
+    elif case == "outside":
+        entry["translate"] = [1.0, 0.0, 0.0]
+    elif case == "huge":
+        entry["scale"] = 1000.0
+    elif case == "tiny":
+        entry["scale"] = 1e-5
+    elif case == "name":
+        entry["name"] = "a b"
+    elif case == "axis":
+        entry["axis"] = [0, 0, 0]
+    with pytest.raises(dw.SceneError, match=match) as err:
+        box_scene(str(good), [[-0.04, 0, 0]], [[0, 0, 0]], meshes=[entry])
+    assert "\n" not in str(err.value)
+
+
+def bed_scene(tmp_path, devices=1, rebalance_every=0, vibrate=False, steps=300):
+    """Spheres falling on a mesh plate (history), two slabs' worth of columns; the plate may vibrate."""
+    path = tmp_path / "plate.obj"
+    plate = trimesh.creation.box(extents=(0.12, 0.04, 0.004))
+    plate.apply_translation([0.06, 0.02, 0.004])
+    plate.subdivide().export(path)
+    mesh = {"file": str(path), "name": "plate"}
+    if vibrate:
+        mesh.update({"amplitude": [0.0, 0.0, 0.0005], "frequency": 40.0})
+    return dw.Scene.from_dict({
+        "simulation": {"gravity": [0, 0, -9.81], "steps": steps},
+        "domain": {"lower": [0, 0, 0], "upper": [0.12, 0.04, 0.06], "walls": ["x-", "x+", "y-", "y+"],
+                   "meshes": [mesh]},
+        "material": {**HISTORY, "stiffness": 1e3},
+        "particles": [{"kind": "lattice", "radius": 0.004, "lower": [0.005, 0.005, 0.012], "upper": [0.115, 0.035, 0.05],
+                       "count": [12, 3, 3], "spacing": 0.0092, "jitter": 0.1, "seed": 3,
+                       "velocity": [0.0, 0.0, -0.5]}],
+        "devices": {"kind": "cpu", "count": devices, "rebalance_every": rebalance_every},
+    })
+
+
+@pytest.mark.parametrize("vibrate", [False, True])
+def test_two_devices_equal_one_bitwise_with_a_mesh(tmp_path, vibrate):
+    """A bed landing on a (static / vibrating) mesh plate across the split plane: 2 devices with
+    rebalancing give bitwise one device's state, mesh contact slots included."""
+    one = dw.Simulation(bed_scene(tmp_path, vibrate=vibrate))
+    two = dw.Simulation(bed_scene(tmp_path, devices=2, rebalance_every=7, vibrate=vibrate))
+    for sim in (one, two):
+        sim.step(200)  # the bed's first landing
+    a, b = one.gather(), two.gather()
+    assert np.count_nonzero(a["mesh_contact_mesh"] >= 0) > 10  # the bed is on the plate
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
