@@ -419,3 +419,17 @@ def total_loads(parts: list) -> dict:
         values = np.concatenate([p[name] for p in parts]).astype(np.float64)[order]
         out[name] = np.sum(values, axis=0) if len(values) else np.zeros((0, 3))
     return out
+
+
+def gather_loads(sim) -> dict:
+    """{mesh name: (force, torque)} on each mesh at the last force evaluation, from every device's
+    owned particles (collective under MPI; total_loads sums them in id order)."""
+    parts = []
+    for d in sim.devices:
+        d.read_back()
+        state, begin, count = d.owned_run()
+        with d.scoped():
+            parts.append(d.meshes.owned_loads(state, begin, begin + count))
+    merged = sim._collect(parts)
+    total = total_loads([merged])
+    return {name: (total["load_force"][m], total["load_torque"][m]) for m, name in enumerate(sim.model.meshes.names)}

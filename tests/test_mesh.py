@@ -11,7 +11,7 @@ import pytest
 import trimesh
 
 import dem_warp as dw
-from dem_warp.mesh_contact import total_loads
+from dem_warp.mesh_contact import gather_loads
 
 HALF = 0.05  # the domain is [-HALF, HALF]^3
 R = 0.005
@@ -200,8 +200,9 @@ def test_bad_mesh_input_is_one_clear_line(tmp_path, case, match):
     assert "\n" not in str(err.value)
 
 
-def bed_scene(tmp_path, devices=1, rebalance_every=0, vibrate=False, steps=300):
-    """Spheres falling on a mesh plate (history), two slabs' worth of columns; the plate may vibrate."""
+def bed_scene(tmp_path, devices=1, rebalance_every=0, vibrate=False, steps=300, periodic=False):
+    """Spheres falling on a mesh plate (history), two slabs' worth of columns; the plate may
+    vibrate; periodic: x and y wrap instead of being walls."""
     path = tmp_path / "plate.obj"
     plate = trimesh.creation.box(extents=(0.12, 0.04, 0.004))
     plate.apply_translation([0.06, 0.02, 0.004])
@@ -211,8 +212,8 @@ def bed_scene(tmp_path, devices=1, rebalance_every=0, vibrate=False, steps=300):
         mesh.update({"amplitude": [0.0, 0.0, 0.0005], "frequency": 40.0})
     return dw.Scene.from_dict({
         "simulation": {"gravity": [0, 0, -9.81], "steps": steps},
-        "domain": {"lower": [0, 0, 0], "upper": [0.12, 0.04, 0.06], "walls": ["x-", "x+", "y-", "y+"],
-                   "meshes": [mesh]},
+        "domain": {"lower": [0, 0, 0], "upper": [0.12, 0.04, 0.06], "meshes": [mesh],
+                   **({"periodic": ["x", "y"]} if periodic else {"walls": ["x-", "x+", "y-", "y+"]})},
         "material": {**HISTORY, "stiffness": 1e3},
         "particles": [{"kind": "lattice", "radius": 0.004, "lower": [0.005, 0.005, 0.012], "upper": [0.115, 0.035, 0.05],
                        "count": [12, 3, 3], "spacing": 0.0092, "jitter": 0.1, "seed": 3,
@@ -234,3 +235,39 @@ def test_two_devices_equal_one_bitwise_with_a_mesh(tmp_path, vibrate):
     assert a.keys() == b.keys()
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_mesh_load_balances_the_particles_momentum(tmp_path):
+    """Over one step the plate's force is minus the sum of what the particles received from it:
+    pair forces cancel, so -sum m (dv/dt - g) (NumPy, from two gathered states; 2e-4 of the
+    weight: float32 velocities). Its torque about the plate's point likewise balances the
+    particles' angular momentum change, sum (x - c) x m (dv/dt - g) + I dw/dt (1e-3 of weight x size)."""
+    sim = dw.Simulation(bed_scene(tmp_path))
+    sim.step(180)
+    before = sim.gather()
+    sim.step(1)
+    after = sim.gather()
+    force, torque = gather_loads(sim)["plate"]
+    m = 2500.0 * 4 / 3 * np.pi * before["radius"].astype(np.float64) ** 3
+    g = np.array([0, 0, -9.81])
+    received = m[:, None] * ((after["velocity"] - before["velocity"]).astype(np.float64) / sim.dt - g)
+    weight = m.sum() * 9.81
+    assert np.abs(received.sum(axis=0)).max() > 0.5 * weight  # the bed is landing on the plate
+    np.testing.assert_allclose(force, -received.sum(axis=0), rtol=0, atol=2e-4 * weight)
+    c = sim.model.meshes.points[0]
+    spin = 0.4 * m * before["radius"].astype(np.float64) ** 2
+    moment = np.cross(before["position"] - c, received) + spin[:, None] * (
+        after["angular_velocity"] - before["angular_velocity"]).astype(np.float64) / sim.dt
+    np.testing.assert_allclose(torque, -moment.sum(axis=0), rtol=0, atol=1e-3 * weight * 0.12)
+
+
+def test_resting_bed_floor_force_is_its_weight(tmp_path):
+    """A bed settled on the mesh plate (x and y periodic: no side wall carries weight by friction):
+    the plate's vertical force equals the bed's weight within 1 % (the bed's residual motion)."""
+    sim = dw.Simulation(bed_scene(tmp_path, periodic=True))
+    sim.step(6000)
+    g = sim.gather()
+    weight = (2500.0 * 4 / 3 * np.pi * g["radius"].astype(np.float64) ** 3).sum() * 9.81
+    force, _ = gather_loads(sim)["plate"]
+    assert np.linalg.norm(g["velocity"], axis=1).mean() < 2e-3  # at rest (a sphere or two may still roll)
+    assert abs(-force[2] - weight) < 0.01 * weight, (force, weight)
