@@ -271,3 +271,67 @@ def test_resting_bed_floor_force_is_its_weight(tmp_path):
     force, _ = gather_loads(sim)["plate"]
     assert np.linalg.norm(g["velocity"], axis=1).mean() < 2e-3  # at rest (a sphere or two may still roll)
     assert abs(-force[2] - weight) < 0.01 * weight, (force, weight)
+
+
+DRUM_R = 0.04
+
+
+def drum_run(tmp_path, friction, ramp, seconds):
+    """One sphere resting at the bottom of a mesh drum (256 facets, axis y) that turns at 5 rad/s
+    (after `ramp`); returns the simulation, its time series of (t, gathered) and the drum's
+    inner distance below the axis."""
+    path = tmp_path / "drum.stl"
+    trimesh.creation.cylinder(radius=DRUM_R, height=0.06, sections=256).export(path)
+    r, k, rho = 0.003, 1e4, 2500.0
+    mass = rho * 4 / 3 * np.pi * r**3
+    # turned about x, the cylinder's vertex at angle -90 degrees is the bottom: the sphere rests in the
+    # crease of two facets tilted by pi / 256, each pushing k delta at its equilibrium overlap
+    tilt = np.cos(np.pi / 256)
+    delta = mass * 9.81 / (2 * k * tilt)
+    floor = DRUM_R - (r - delta) / tilt  # the centre's depth below the axis
+    z0 = -floor
+    scene = dw.Scene.from_dict({
+        "simulation": {"gravity": [0, 0, -9.81], "duration": seconds, "output_every": 50},
+        "domain": {"lower": [-0.05, -0.035, -0.05], "upper": [0.05, 0.035, 0.05],
+                   "meshes": [{"file": str(path), "name": "drum", "rotate": [90.0, 0.0, 0.0], "point": [0, 0, 0],
+                               "axis": [0.0, 1.0, 0.0], "angular_velocity": 5.0, "ramp": ramp}]},
+        "material": {"model": "hooke", "density": rho, "stiffness": k, "restitution": 0.5, "friction": friction,
+                     "tangential": "history"},
+        "particles": [{"kind": "list", "radius": r, "positions": [[0.0, 0.0, z0]], "velocities": [[0, 0, 0]]}],
+        "devices": {"kind": "cpu"},
+    })
+    sim = dw.Simulation(scene)
+    series = []
+    while sim.step_count < scene.n_steps:
+        sim.step(20)
+        series.append((sim.time, sim.gather()))
+    return sim, series, DRUM_R * tilt
+
+
+def test_rotating_drum_drags_a_resting_sphere_until_it_sticks(tmp_path):
+    """The drum (axis y, 5 rad/s: its wall moves at w x (0, 0, -R) = -0.2 m/s along x at the
+    bottom) drags the sphere. mu = 0.5 and a 0.05 s ramp: the contact sticks, so its point moves with the wall
+    (slip below 1 % of the wall speed at the end of the ramp; history). mu = 0.05 and no ramp:
+    it slides at the Coulomb limit: the sphere's acceleration is mu g along the wall and its spin-up
+    2.5 mu g / r (within 3 % and 2 %: the facets' corners lift it a little as they pass, which
+    modulates the normal force)."""
+    w = np.array([0.0, 5.0, 0.0])
+    sim, series, floor = drum_run(tmp_path, 0.5, 0.05, 0.05)
+    t, g = series[-1]
+    x, v, spin, r = g["position"][0], g["velocity"][0], g["angular_velocity"][0], g["radius"][0]
+    n = x / np.linalg.norm(x)  # outward, towards the contact
+    point = v + np.cross(spin, r * n)  # the sphere's contact point velocity
+    wall = np.cross(w, n * floor)
+    assert np.linalg.norm(wall) > 0.19
+    slip = point - wall
+    slip -= n * (slip @ n)  # tangential (the facet, flat, moves the surface along n too)
+    assert np.linalg.norm(slip) < 0.01 * np.linalg.norm(wall), (point, wall)
+    sim, series, _ = drum_run(tmp_path, 0.05, 0.0, 0.012)
+    (t1, g1), (t2, g2) = series[5], series[-1]
+    accel = (g2["velocity"][0] - g1["velocity"][0]) / (t2 - t1)
+    wall = np.cross(w, [0, 0, -floor])
+    assert np.dot(accel, wall) > 0  # dragged along the wall's motion
+    np.testing.assert_allclose(abs(accel[0]), 0.05 * 9.81, rtol=0.03)
+    # the friction torque mu m g r spins it up at 2.5 mu g / r (I = 0.4 m r^2), whatever the climb
+    spin_up = (g2["angular_velocity"][0, 1] - g1["angular_velocity"][0, 1]) / (t2 - t1)
+    np.testing.assert_allclose(spin_up * g1["radius"][0] / 2.5, 0.05 * 9.81, rtol=0.02)
