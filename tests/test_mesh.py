@@ -12,6 +12,7 @@ import trimesh
 
 import dem_warp as dw
 from dem_warp.mesh_contact import gather_loads
+from dem_warp.state import GATHERED
 
 HALF = 0.05  # the domain is [-HALF, HALF]^3
 R = 0.005
@@ -335,3 +336,20 @@ def test_rotating_drum_drags_a_resting_sphere_until_it_sticks(tmp_path):
     # the friction torque mu m g r spins it up at 2.5 mu g / r (I = 0.4 m r^2), whatever the climb
     spin_up = (g2["angular_velocity"][0, 1] - g1["angular_velocity"][0, 1]) / (t2 - t1)
     np.testing.assert_allclose(spin_up * g1["radius"][0] / 2.5, 0.05 * 9.81, rtol=0.02)
+
+
+def test_restart_with_a_moving_mesh_is_bitwise(tmp_path):
+    """The vibrating plate stands where its motion puts it at step k, so a run restarted from a
+    gathered state at step 100 continues bitwise (mesh contact slots included)."""
+    scene = bed_scene(tmp_path, vibrate=True)
+    whole = dw.Simulation(scene)
+    whole.step(200)
+    first = dw.Simulation(scene)
+    first.step(100)
+    g = first.gather(local=True)  # renamed back to the carried fields, as a checkpoint stores them
+    initial = {k: g[name] for k, name in GATHERED.items() if name in g} | {"origin": g["origin"]}
+    again = dw.Simulation(scene, initial=initial, step=100)
+    again.step(100)
+    a, b = whole.gather(), again.gather()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
