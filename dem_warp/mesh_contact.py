@@ -400,8 +400,10 @@ class MeshWalls:
         self.step += 1
 
     def owned_loads(self, state, begin: int, end: int) -> dict:
-        """Host copies of the owned particles' ids and their (force, torque) records per mesh."""
+        """Host copies of the owned particles' ids and their (force, torque) records per mesh (zero
+        before the first step)."""
         nm = self.set.n
+        self._grow(state.capacity)
         out = {"id": state.id[begin:end].numpy()}
         for name in ("load_force", "load_torque"):
             a = getattr(self, name)[begin * nm:end * nm].numpy() if end > begin else np.zeros((0, 3), np.float32)

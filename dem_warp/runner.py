@@ -467,8 +467,13 @@ def execute(opts: RunOptions) -> int:
             totals = sim.lifecycle_totals()
             lifecycle = _lifecycle_observables(totals, last_totals)
             last_totals = totals
+        loads = None
+        if sim.model.meshes is not None:  # force and torque per mesh (collective under MPI)
+            from .mesh_contact import gather_loads
+
+            loads = gather_loads(sim)
         if root:
-            writer.write_frame(sim.step_count, sim.time, gathered, owned(gathered), peaks, lifecycle)
+            writer.write_frame(sim.step_count, sim.time, gathered, owned(gathered), peaks, lifecycle, loads)
             dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
         frames_this_run += 1
 

@@ -353,3 +353,22 @@ def test_restart_with_a_moving_mesh_is_bitwise(tmp_path):
     a, b = whole.gather(), again.gather()
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_cli_run_writes_mesh_loads(tmp_path):
+    """A scene with a mesh runs through the CLI; traj.h5 holds the plate's force and torque per
+    frame, and the last frame's force is gather_loads' at that step (the same run's numbers)."""
+    import h5py
+
+    from dem_warp.cli import main
+
+    scene = bed_scene(tmp_path, steps=200)
+    path = tmp_path / "bed.toml"
+    path.write_text(scene.to_toml())
+    assert main(["run", str(path), "--out", str(tmp_path / "run"), "--quiet"]) == 0
+    with h5py.File(tmp_path / "run" / "traj.h5") as f:
+        force = f["observables/mesh_plate_force/value"][()]
+        assert f["observables/mesh_plate_torque/value"].shape == force.shape == (3, 3)
+    sim = dw.Simulation(scene)
+    sim.step(200)
+    np.testing.assert_array_equal(force[-1], gather_loads(sim)["plate"][0])

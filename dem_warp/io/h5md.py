@@ -9,6 +9,7 @@
                                value (F, N, 3) or (F, N); rows sorted by id
     /observables/<name>        OBSERVABLES below (F,), owned (F, K): step, time, value
                                [, LIFECYCLE_OBSERVABLES and per outlet outlet_<name>_count / _mass]
+                               [, per mesh mesh_<name>_force / _torque (F, 3)]
     /parameters                dem_warp's own: scene TOML, domain lower / upper
 
 Every element of a group shares one step and one time dataset (HDF5 hard links, which H5MD
@@ -133,6 +134,10 @@ class TrajectoryWriter:
         if self.varying:
             self.observables.update(LIFECYCLE_OBSERVABLES)
             self.observables.update(outlet_observables(o.name for o in scene.outlets))
+        # mesh walls: force and torque on each mesh (N, N m about its point), 3-vectors per frame
+        self.vectors = {f"mesh_{m.name}_{what}": (unit, f"{what} on mesh {m.name!r} at the frame" + (
+            " about its point (domain.meshes point)" if what == "torque" else ""))
+            for m in getattr(scene.domain, "meshes", ()) for what, unit in (("force", "N"), ("torque", "N m"))}
         if append_after_step is not None:
             self.file = h5py.File(self.path, "a")
             self._reopen(append_after_step)
@@ -171,6 +176,9 @@ class TrajectoryWriter:
             g = _time_dependent(obs, name, dtype, (), step, time, unit)
             _set_string(g, "description", description)
             step, time = g["step"], g["time"]
+        for name, (unit, description) in self.vectors.items():
+            g = _time_dependent(obs, name, np.float64, (3,), step, time, unit)
+            _set_string(g, "description", description)
         g = _time_dependent(obs, "owned", np.int64, (self.n_devices,), step, time, None)
         _set_string(g, "description", "owned particles per device")
         params = f.create_group("parameters")
@@ -187,7 +195,7 @@ class TrajectoryWriter:
         have = [e for e in PARTICLE_ELEMENTS if e in part]
         observed = sorted(f["observables"])
         if (have != self.elements or f["observables/owned/value"].shape[1] != self.n_devices
-                or observed != sorted([*self.observables, "owned"])):
+                or observed != sorted([*self.observables, *self.vectors, "owned"])):
             raise ValueError(f"{self.path}: its layout (elements {have}, observables {observed}, "
                              f"{f['observables/owned/value'].shape[1]} devices) does not match this run")
         steps = part["position/step"][()]
@@ -214,10 +222,12 @@ class TrajectoryWriter:
         return int(steps[-1]) if steps.shape[0] else None
 
     # ---- frames
-    def write_frame(self, step: int, time: float, frame: dict, owned, peaks: dict, lifecycle: dict | None = None) -> dict:
+    def write_frame(self, step: int, time: float, frame: dict, owned, peaks: dict, lifecycle: dict | None = None,
+                    loads: dict | None = None) -> dict:
         """Append one gathered frame; `peaks` is Simulation.take_peaks() (the maxima since the
         previous frame), `lifecycle` the inserted / outlet observables since then (scenes with a
-        varying count). Returns the frame's observables."""
+        varying count), `loads` mesh_contact.gather_loads (scenes with meshes). Returns the
+        frame's observables."""
         f = self.file
         k = self.n_frames
         part, obs = f["particles/all"], f["observables"]
@@ -228,6 +238,8 @@ class TrajectoryWriter:
         if self.varying:
             values["particle_count"] = n
             values.update(lifecycle or {})
+        for name, (force, torque) in (loads or {}).items():
+            values[f"mesh_{name}_force"], values[f"mesh_{name}_torque"] = force, torque
         shared = [part[self.elements[0]], obs["kinetic_energy"]]
         for g in shared:
             for key, v in (("step", step), ("time", time)):
