@@ -422,16 +422,16 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
             "Periodic x (the slab axis) runs on one device for now.", 'periodic = ["y", "z"]', (),
             allowed="a list of distinct names from 'x', 'y', 'z'"),
         Key("meshes", "other", "Triangle-mesh walls read from STL (binary or ASCII) or OBJ files, each a table of "
-            "the keys in [domain.meshes] below (`[[domain.meshes]]`).", '[[domain.meshes]] file = "meshes/plate.stl"',
+            "the keys in [domain.meshes] below (`[[domain.meshes]]`).", 'meshes = [{file = "meshes/plate.stl"}]',
             (), allowed="an array of tables (file, name, scale, rotate, translate, material, motion keys)"),
     ),
     "domain.meshes": (
         Key("file", "string", "The mesh file: binary or ASCII STL, or OBJ (read with trimesh; shared vertices are "
-            "merged). A relative path is relative to the scene file's folder.", 'file = "meshes/silo_plate.stl"'),
+            "merged). A relative path is relative to the scene file's folder.", 'file = "meshes/plate.stl"'),
         Key("name", "string", "Names the mesh's load observables (mesh_<name>_force, mesh_<name>_torque).",
             'name = "floor"', None, default_text='"mesh<index>"', allowed="letters, digits and _, unique"),
         Key("scale", "number", "Factor on the file's coordinates (a CAD file in mm: 0.001); applied first.",
-            "scale = 0.001", 1.0, "", {"gt": 0}),
+            "scale = 0.5", 1.0, "", {"gt": 0}),
         Key("rotate", "vector", "Rotation applied after scale, about the file's origin, as a rotation vector: its "
             "direction is the axis and its length the angle in degrees (right hand).", "rotate = [90.0, 0.0, 0.0]",
             (0.0, 0.0, 0.0), "deg"),

@@ -524,7 +524,8 @@ SPECS = {"simulation": scene_mod.SimulationSpec, "domain": scene_mod.DomainSpec,
          "material": scene_mod.Material, "particles": scene_mod.ParticleBlock, "devices": scene_mod.DeviceSpec,
          "output": scene_mod.OutputSpec, "particles.size": scene_mod.SizeDistribution,
          "insertions": scene_mod.InsertionSpec, "outlets": scene_mod.OutletSpec,
-         "materials": scene_mod.MaterialSpec, "contact": scene_mod.ContactSpec, "contact.pairs": scene_mod.PairSpec}
+         "materials": scene_mod.MaterialSpec, "contact": scene_mod.ContactSpec, "contact.pairs": scene_mod.PairSpec,
+         "domain.meshes": __import__("dem_warp.mesh", fromlist=["MeshSpec"]).MeshSpec}
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
 
@@ -591,8 +592,13 @@ def example_scene(section, k):
                           {"name": "steel", "density": 7800.0, "youngs_modulus": 2e6}]
         if k.name == "wall_material":
             d["domain"]["walls"] = ["z-"]
+    plate = str(ROOT / "scenes" / "meshes" / "plate.stl")  # the examples' file names are relative to scenes/
     if section == "domain.planes":
         d["domain"]["planes"] = [{"point": [0, 0, 0], "normal": [0, 0, 1], k.name: value}]
+    elif section == "domain.meshes":
+        d["domain"]["meshes"] = [{"file": plate, k.name: str(ROOT / "scenes" / value) if k.name == "file" else value}]
+    elif k.name == "meshes":
+        d["domain"]["meshes"] = [{**m, "file": str(ROOT / "scenes" / m["file"])} for m in value]
     elif section == "particles":
         d["particles"][0].pop(REPLACES.get(k.name), None)
         d["particles"][0][k.name] = value
@@ -627,7 +633,8 @@ def test_each_documented_example_is_accepted_and_each_bound_enforced(section, na
         step = 1 if k.type == "integer" else 0.0
         outside = {"gt": limit, "ge": limit - (step or 1e-9 * max(1.0, abs(limit))), "lt": limit, "le": limit + (step or 1e-3)}
         bad = type(limit)(outside[bound]) if k.type == "integer" else float(outside[bound])
-        target = d["domain"]["planes"][0] if section == "domain.planes" else d["materials"][0] if (
+        target = d["domain"]["planes"][0] if section == "domain.planes" else d["domain"]["meshes"][0] if (
+            section == "domain.meshes") else d["materials"][0] if (
             section == "materials") else d["contact"]["pairs"][0] if section == "contact.pairs" else (
             d["particles"][0] if section == "particles" else d["particles"][0]["size"] if section == "particles.size"
             else d[section][0] if section in ("insertions", "outlets") else d[section])
