@@ -23,7 +23,10 @@ bitwise one device's result. With tangential history each particle keeps MESH_SL
 (mesh index, contact normal, spring xi), carried with the particle like the pair slots
 (state.py): a contact continues the slot of its mesh whose normal is nearest (at least
 MATCH_COS), not that of a triangle, so its spring survives sliding from one triangle to the
-next. Contacts past MESH_SLOTS start from zero spring each step.
+next. Contacts past MESH_SLOTS start from zero spring each step. As for plane walls, a particle
+moving more than contact.WALL_STEP_LIMIT radii per step within WALL_REACH_STEPS such steps of a
+mesh stops the run (the monitor's WALL_STEP slot), so no centre passes through a triangle between
+two steps; a deep overlap is caught by simulation.max_overlap first.
 
 Each particle also records, per mesh, the force and torque it exerts on the mesh (about the
 mesh's point, moved with it): mesh loads are summed from these on the host in id order
@@ -38,7 +41,7 @@ import numpy as np
 import warp as wp
 
 from . import motion
-from .contact import (MODULUS, K_N, LN_E, MU, MU_R, SHEAR, ZETA, TableRow, coulomb_friction, hertz_coefficients,
+from .contact import (WALL_REACH_STEPS, WALL_STEP_LIMIT, MODULUS, K_N, LN_E, MU, MU_R, SHEAR, ZETA, TableRow, coulomb_friction, hertz_coefficients,
                       hertz_normal, hertz_tangential_constants, history_friction, hooke_coefficients, hooke_normal,
                       hooke_tangential_constants, rolling_torque, sphere_mass, tangential_spring)
 
@@ -176,6 +179,8 @@ def reports_feature(p: wp.vec3, t: int, q: wp.vec3, feature: wp.vec3i, dist: flo
 @functools.cache
 def mesh_kernel(law: str, friction: bool, history: bool, rolling: bool, tables: bool):
     """The mesh_forces kernel for one feature set (cached: one module per variant)."""
+    from .integrate import WALL_STEP, WALL_STEP_ID  # monitor slots (integrate.py imports contact.py)
+
     normal_law = hooke_normal if law == "hooke" else hertz_normal
     coefficients = hooke_coefficients if law == "hooke" else hertz_coefficients
     tangential_constants = hooke_tangential_constants if law == "hooke" else hertz_tangential_constants
@@ -190,6 +195,7 @@ def mesh_kernel(law: str, friction: bool, history: bool, rolling: bool, tables: 
         omega: wp.array[wp.vec3],
         radius: wp.array[wp.float32],
         material: wp.array[wp.int32],
+        pid: wp.array[wp.int32],
         bounds: wp.array[wp.int32],
         mesh: wp.uint64,
         points: wp.array[wp.vec3],
@@ -249,13 +255,20 @@ def mesh_kernel(law: str, friction: bool, history: bool, rolling: bool, tables: 
                 springs[k] = slot_xi[base + k]
         used = int(0)
         max_overlap = float(0.0)
-        reach = wp.vec3(ri, ri, ri)
+        step_r = wp.length(vi) * dt / ri
+        ahead = float(0.0)  # as contact.py's walls: a step this long is checked this far ahead of a contact
+        if step_r > WALL_STEP_LIMIT:
+            ahead = WALL_REACH_STEPS * step_r * ri
+        reach = wp.vec3(ri + ahead, ri + ahead, ri + ahead)
         query = wp.mesh_query_aabb(mesh, xi_pos - reach, xi_pos + reach)
         t = int(0)
         while wp.mesh_query_aabb_next(query, t):
             q, feature = nearest_on_triangle(xi_pos, t, points, indices)
             gap = xi_pos - q
             dist = wp.length(gap)
+            if ahead > 0.0 and dist < ri + ahead:  # too fast this close to a mesh: the monitor stops the run
+                wp.atomic_max(monitor, WALL_STEP, step_r)
+                wp.atomic_max(monitor, WALL_STEP_ID, float(pid[i]) + 1.0)
             if dist < ri and dist > 0.0:
                 if reports_feature(xi_pos, t, q, feature, dist, COINCIDE * ri, points, indices, vertex_start, vertex_tris):
                     n = gap / dist
@@ -390,7 +403,7 @@ class MeshWalls:
         wp.launch(
             mesh_kernel(m.law, m.rotation, m.slots > 0, c.rolling_friction > 0, m.tables is not None),
             dim=n,
-            inputs=[state.x, state.v, state.omega, state.radius, state.material, bounds, self.mesh.id, self.points,
+            inputs=[state.x, state.v, state.omega, state.radius, state.material, state.id, bounds, self.mesh.id, self.points,
                     self.indices, self.vertex_start, self.vertex_tris, self.tri_mesh, self.rows, self.set.n,
                     self.mesh_centre, self.mesh_omega, self.mesh_velocity, c.density, self.densities, m.dt,
                     c.tangential_ratio, c.friction_damping, *slots],

@@ -41,3 +41,15 @@ def pose(spec, t: float, centre) -> dict:
     velocity = np.asarray(spec.velocity, np.float64) + amplitude * (2.0 * math.pi * spec.frequency * math.cos(phase))
     return {"rotation": rotation_matrix(axis * math.degrees(theta)), "centre": np.asarray(centre, np.float64) + shift,
             "omega": axis * speed, "velocity": velocity, "shift": shift}
+
+
+def vertices_at(mesh_set, t: float) -> np.ndarray:
+    """Every vertex of a MeshSet at time t, absolute float64 (what the output shows; the devices
+    move their float32 local copies by the same poses)."""
+    out = mesh_set.vertices.copy()
+    for m, spec in enumerate(mesh_set.specs):
+        if spec.moves:
+            sel = mesh_set.vertex_mesh == m
+            p = pose(spec, t, mesh_set.points[m])
+            out[sel] = (mesh_set.vertices[sel] - mesh_set.points[m]) @ p["rotation"].T + p["centre"]
+    return out

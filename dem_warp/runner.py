@@ -475,6 +475,8 @@ def execute(opts: RunOptions) -> int:
         if root:
             writer.write_frame(sim.step_count, sim.time, gathered, owned(gathered), peaks, lifecycle, loads)
             dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
+            if sim.model.meshes is not None:
+                dio.write_mesh_xdmf(run_dir / "meshes.xdmf", writer.file)
         frames_this_run += 1
 
     def checkpoint():
@@ -492,6 +494,8 @@ def execute(opts: RunOptions) -> int:
                     frame()
                 elif root:
                     dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
+                    if sim.model.meshes is not None:
+                        dio.write_mesh_xdmf(run_dir / "meshes.xdmf", writer.file)
                 progress = _Progress(log, start_step, scene.n_steps, lambda: sim.particle_steps,
                                      opts.progress if root else False)
                 chunk = max(1, (scene.n_steps - start_step) // 200)

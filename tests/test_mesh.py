@@ -355,20 +355,46 @@ def test_restart_with_a_moving_mesh_is_bitwise(tmp_path):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
-def test_cli_run_writes_mesh_loads(tmp_path):
-    """A scene with a mesh runs through the CLI; traj.h5 holds the plate's force and torque per
-    frame, and the last frame's force is gather_loads' at that step (the same run's numbers)."""
+def test_cli_run_writes_mesh_loads_and_moving_meshes(tmp_path):
+    """A scene with a vibrating mesh runs through the CLI; traj.h5 holds the plate's force and
+    torque per frame (the last frame's force is gather_loads' at that step: the same run's numbers)
+    and its vertices per frame, where the motion puts them (NumPy: the rest shape shifted by
+    amplitude sin(2 pi f t)); meshes.xdmf points ParaView at them."""
+    import xml.etree.ElementTree as ET
+
     import h5py
 
     from dem_warp.cli import main
 
-    scene = bed_scene(tmp_path, steps=200)
+    scene = bed_scene(tmp_path, steps=200, vibrate=True)
     path = tmp_path / "bed.toml"
     path.write_text(scene.to_toml())
     assert main(["run", str(path), "--out", str(tmp_path / "run"), "--quiet"]) == 0
     with h5py.File(tmp_path / "run" / "traj.h5") as f:
         force = f["observables/mesh_plate_force/value"][()]
         assert f["observables/mesh_plate_torque/value"].shape == force.shape == (3, 3)
+        points, times = f["meshes/points/value"][()], f["meshes/points/time"][()]
+        triangles = f["meshes/triangles"][()]
+    rest = scene.mesh_set.vertices
+    for p, t in zip(points, times):
+        np.testing.assert_allclose(p, rest + [0.0, 0.0, 0.0005 * np.sin(2 * np.pi * 40.0 * t)], rtol=0, atol=1e-15)
+    assert len(set(points[:, 0, 2])) == 3  # it moved between frames
+    np.testing.assert_array_equal(triangles, scene.mesh_set.faces)
+    grids = ET.parse(tmp_path / "run" / "meshes.xdmf").getroot().findall(".//Grid[@GridType='Uniform']")
+    assert len(grids) == 3 and grids[2].find("Topology").get("TopologyType") == "Triangle"
+    assert grids[2].find("Time").get("Value") == repr(float(times[2]))
     sim = dw.Simulation(scene)
     sim.step(200)
     np.testing.assert_array_equal(force[-1], gather_loads(sim)["plate"][0])
+
+
+def test_a_sphere_too_fast_for_a_mesh_stops_the_run(box_file):
+    """1.5 radii per step towards the floor (over contact.WALL_STEP_LIMIT): the run stops before
+    the contact, naming the particle, as with plane walls (test_safety_walls.py)."""
+    scene = box_scene(box_file, [[0.0, 0.0, -0.03]], [[0.0, 0.0, -1.0]])
+    sim = dw.Simulation(scene)
+    speed = 1.5 * R / sim.dt
+    sim = dw.Simulation(box_scene(box_file, [[0.0, 0.0, -0.03]], [[0.0, 0.0, -speed]]))
+    with pytest.raises(dw.StabilityError, match="particle 0"):
+        sim.step(20)
+    assert sim.gather()["position"][0, 2] > -HALF + R  # stopped in front of the floor

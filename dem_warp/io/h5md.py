@@ -127,6 +127,7 @@ class TrajectoryWriter:
             [m.density for m in scene.resolved_materials]  # per material index
         self.n_devices = n_devices
         self.walls = walls
+        self.mesh_set = getattr(scene, "mesh_set", None)
         self.elements = [e for e in PARTICLE_ELEMENTS if (e != "angular_velocity" or rotation)
                          and (e != "material" or scene.contact_tables is not None)]
         self.varying = bool(getattr(scene, "insertions", ()) or getattr(scene, "outlets", ()))
@@ -181,6 +182,16 @@ class TrajectoryWriter:
             _set_string(g, "description", description)
         g = _time_dependent(obs, "owned", np.int64, (self.n_devices,), step, time, None)
         _set_string(g, "description", "owned particles per device")
+        ms = getattr(scene, "mesh_set", None)
+        if ms is not None:  # mesh walls (not H5MD: an extra root group): triangles, and their vertices per frame
+            g = f.create_group("meshes")
+            g.create_dataset("triangles", data=ms.faces)
+            g.create_dataset("mesh", data=ms.tri_mesh)
+            g.attrs.create("names", list(ms.names), dtype=STRINGS)
+            if ms.moving:
+                _time_dependent(g, "points", np.float64, (len(ms.vertices), 3), step, time, "m")
+            else:
+                _set_string(g.create_dataset("points", data=ms.vertices), "unit", "m")
         params = f.create_group("parameters")
         params.attrs["program"] = "dem_warp"
         params.attrs.create("scene_toml", scene.to_toml(), dtype=STRINGS)
@@ -200,9 +211,9 @@ class TrajectoryWriter:
                              f"{f['observables/owned/value'].shape[1]} devices) does not match this run")
         steps = part["position/step"][()]
         keep = int(np.searchsorted(steps, after_step, side="right"))
-        for group in (part, f["observables"]):
+        for group in (part, f["observables"], *([f["meshes"]] if "meshes" in f else [])):
             for name in group:
-                if "value" in group[name]:
+                if isinstance(group[name], h5py.Group) and "value" in group[name]:
                     self._resize(group[name], keep)
 
     @staticmethod
@@ -238,6 +249,13 @@ class TrajectoryWriter:
         if self.varying:
             values["particle_count"] = n
             values.update(lifecycle or {})
+        meshes = f.get("meshes")
+        if meshes is not None and isinstance(meshes["points"], h5py.Group):  # moving meshes: this frame's vertices
+            from ..motion import vertices_at
+
+            d = meshes["points/value"]
+            d.resize(k + 1, axis=0)
+            d[k] = vertices_at(self.mesh_set, time)
         for name, (force, torque) in (loads or {}).items():
             values[f"mesh_{name}_force"], values[f"mesh_{name}_torque"] = force, torque
         shared = [part[self.elements[0]], obs["kinetic_energy"]]
