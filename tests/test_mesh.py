@@ -398,3 +398,27 @@ def test_a_sphere_too_fast_for_a_mesh_stops_the_run(box_file):
     with pytest.raises(dw.StabilityError, match="particle 0"):
         sim.step(20)
     assert sim.gather()["position"][0, 2] > -HALF + R  # stopped in front of the floor
+
+
+@pytest.mark.parametrize("name", ["silo", "drum"])
+def test_mesh_scene_runs_through_the_cli(tmp_path, name):
+    """The shipped mesh scenes at a small size (60 steps, a frame every 20): they complete, the
+    mesh observables are finite and every mesh's loads are written per frame, meshes.xdmf lists
+    the frames, and every sphere is still inside the domain."""
+    import h5py
+
+    from dem_warp.cli import main
+
+    scenes = __import__("pathlib").Path(__file__).resolve().parents[1] / "scenes"
+    out = tmp_path / name
+    assert main(["run", str(scenes / f"{name}.toml"), "--steps", "60", "--set", "simulation.output_every=20",
+                 "--set", 'devices.kind="cpu"', "--out", str(out), "--quiet"]) == 0
+    scene = dw.load_scene(scenes / f"{name}.toml")
+    with h5py.File(out / "traj.h5") as f:
+        for m in scene.domain.meshes:
+            for what in ("force", "torque"):
+                v = f[f"observables/mesh_{m.name}_{what}/value"][()]
+                assert v.shape == (4, 3) and np.isfinite(v).all()
+        x = f["particles/all/position/value"][-1]
+        assert np.all(x >= np.array(scene.domain.lower) - 1e-6) and np.all(x <= np.array(scene.domain.upper) + 1e-6)
+    assert (out / "meshes.xdmf").read_text().count('GridType="Uniform"') == 4
