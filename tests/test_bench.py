@@ -29,6 +29,9 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
     ("accuracy", lambda d: min(r["restitution_error_mean"] for r in d["rows"]) < 0.01 and d["oblique"]),
     ("stability", lambda d: not {r.get("outcome") for r in d["rows"]} & {"blown_up", "undetected"}),
     ("gpu_checks", lambda d: all(r["bitwise_equal"] for r in d["rows"])),
+    # the drum and the triangulated box timed against the box of planes in the same run
+    ("mesh_walls", lambda d: {r["case"] for r in d["rows"]} == {"box", "drum", "mesh_box"}
+     and all(r["ratio_vs_box"] > 0 for r in d["rows"])),
     # monodisperse and ratio 2 timed in one run; the voxel of the larger spheres puts more candidates around each
     ("size_ratio", lambda d: [r["ratio"] for r in d["rows"]] == [1, 2] and all(r["step_ratio_vs_mono"] > 0 for r in d["rows"])
      and d["rows"][1]["candidates_per_particle"] > d["rows"][0]["candidates_per_particle"]),
