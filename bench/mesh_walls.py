@@ -83,6 +83,8 @@ def main():
     folder = Path(tempfile.mkdtemp(prefix="mesh_walls_"))
     cases = ("box", "drum", "mesh_box")
     for n in sizes:
+        if res.over_budget():
+            break
         g = geometry(n)
         sims = {c: dw.Simulation(scene(c, g, folder, args.device), devices=[args.device]) for c in cases}
         for sim in sims.values():

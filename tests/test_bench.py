@@ -32,6 +32,8 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
     # the drum and the triangulated box timed against the box of planes in the same run
     ("mesh_walls", lambda d: {r["case"] for r in d["rows"]} == {"box", "drum", "mesh_box"}
      and all(r["ratio_vs_box"] > 0 for r in d["rows"])),
+    # the refilled mesh silo keeps its spheres (the insertion runs) and reports the Beverloo ratio
+    ("silo_beverloo", lambda d: d["rows"][0]["present_end"] > 0 and d["rows"][0]["beverloo_kg_s"] > 0),
     # monodisperse and ratio 2 timed in one run; the voxel of the larger spheres puts more candidates around each
     ("size_ratio", lambda d: [r["ratio"] for r in d["rows"]] == [1, 2] and all(r["step_ratio_vs_mono"] > 0 for r in d["rows"])
      and d["rows"][1]["candidates_per_particle"] > d["rows"][0]["candidates_per_particle"]),
