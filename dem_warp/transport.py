@@ -124,9 +124,9 @@ class MpiTransport:
                            dev.model.extra_fields)
             host, reqs = {}, []
             for name in staged.carried:
-                w = staged.width(name)
-                shape = (count,) + ((w,) if w > 1 else ()) + ((3,) if name in ("x", "v", "omega", "hist_xi") else ())
-                host[name] = np.empty(shape, dtype=np.int32 if name in ("id", "hist_id", "material") else np.float32)
+                w, dtype = staged.width(name), staged._dtype(name)
+                shape = (count,) + ((w,) if w > 1 else ()) + ((3,) if dtype == wp.vec3 else ())
+                host[name] = np.empty(shape, dtype=np.int32 if dtype == wp.int32 else np.float32)
                 reqs.append(self.comm.Irecv(host[name], source=self.owner(src), tag=2 * tag + 1))
             self._wait(reqs)
             if count:

@@ -422,3 +422,32 @@ def test_mesh_scene_runs_through_the_cli(tmp_path, name):
         x = f["particles/all/position/value"][-1]
         assert np.all(x >= np.array(scene.domain.lower) - 1e-6) and np.all(x <= np.array(scene.domain.upper) + 1e-6)
     assert (out / "meshes.xdmf").read_text().count('GridType="Uniform"') == 4
+
+
+def test_two_mpi_ranks_equal_one_device_with_a_moving_mesh(tmp_path):
+    """mpirun -n 2 (the mesh slots travel through MpiTransport's host buffers) gives bitwise the
+    one-device trajectory and mesh loads of the vibrating plate."""
+    import shutil
+    import subprocess
+    import sys
+
+    import h5py
+
+    pytest.importorskip("mpi4py")
+    bin_dir = __import__("pathlib").Path(sys.executable).parent
+    mpirun = shutil.which("mpirun", path=str(bin_dir)) or shutil.which("mpirun")
+    if mpirun is None:
+        pytest.skip("no mpirun")
+    path = tmp_path / "bed.toml"
+    path.write_text(bed_scene(tmp_path, steps=300, vibrate=True).to_toml())
+    runs = {}
+    for name, prefix in (("one", []), ("two", [mpirun, "-n", "2"])):
+        done = subprocess.run(prefix + [str(bin_dir / "dem-warp"), "run", str(path), "--devices", "1", "--out",
+                                        str(tmp_path / name), "--quiet"], capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        with h5py.File(tmp_path / name / "traj.h5") as f:
+            runs[name] = {k: f[k][()] for k in ("particles/all/position/value", "particles/all/angular_velocity/value",
+                                                "observables/mesh_plate_force/value", "observables/owned/value")}
+    assert runs["two"]["observables/owned/value"].shape[1] == 2
+    for k in ("particles/all/position/value", "particles/all/angular_velocity/value", "observables/mesh_plate_force/value"):
+        np.testing.assert_array_equal(runs["one"][k], runs["two"][k], err_msg=k)
