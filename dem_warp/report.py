@@ -262,16 +262,26 @@ class _Canvas:
         _ticks(self.fig, ax, lower, upper, jac, cut[0] if cut is not None else None)
         # an orthographic view of an equal-aspect box maps lengths across the view by one factor
         self.scale = float(np.sqrt(np.trace(jac @ jac.T) / 2.0))
-        self.points = None
+        self.points = self.walls = None
 
     def marker_area(self, r) -> np.ndarray:
         """scatter sizes [points^2]: a sphere of radius r is a disc of diameter 2 r on screen."""
         diameter_pt = 2.0 * np.asarray(r, np.float64) * self.scale * 72.0 / self.fig.dpi
         return diameter_pt**2
 
-    def draw(self, data: dict, title: str):
+    def draw(self, data: dict, title: str, triangles=None):
+        """The frame's spheres, and the mesh walls' triangles (T, 3, 3) when given: light grey,
+        see-through, so the spheres behind them show."""
         if self.points is not None:
             self.points.remove()
+        if self.walls is not None:
+            self.walls.remove()
+            self.walls = None
+        if triangles is not None:
+            from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+            self.walls = self.ax.add_collection3d(Poly3DCollection(
+                triangles, facecolors=(0.55, 0.55, 0.55, 0.12), edgecolors=(0.3, 0.3, 0.3, 0.25), linewidths=0.3))
         x = np.asarray(data["position"], np.float64)
         r = np.asarray(data["radius"], np.float64)
         keep = _in_slice(x, r, self.cut)
@@ -280,6 +290,18 @@ class _Canvas:
         self.points = self.ax.scatter(x[:, 0], x[:, 1], x[:, 2], c=speed, s=self.marker_area(r), cmap="viridis",
                                       norm=self.norm, linewidths=0, depthshade=self.cut is None)
         self.ax.set_title(title, fontsize=10)
+
+
+def _mesh_triangles(path: Path, frame: int):
+    """The mesh walls' triangles at a frame, (T, 3, 3) absolute, or None (no /meshes in traj.h5)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        if "meshes" not in f:
+            return None
+        g = f["meshes"]
+        points = g["points/value"][frame] if isinstance(g["points"], h5py.Group) else g["points"][()]
+        return points[g["triangles"][()]]
 
 
 def _title(run: str, data: dict, cut) -> str:
@@ -291,7 +313,8 @@ def render(path: str | Path, frame: int = -1, out: str | Path | None = None, cut
            frames: str | None = None, fps: float = 10.0) -> Path:
     """A PNG of one frame, or with `frames` ('START:STOP[:STEP]') an animation (.gif, or .mp4
     where ffmpeg is installed): a 3D view of the spheres at their true size, coloured by speed.
-    `cut` ('y=LO:HI') keeps the spheres reaching into that slab and looks at it face-on."""
+    `cut` ('y=LO:HI') keeps the spheres reaching into that slab and looks at it face-on. Mesh
+    walls (traj.h5's /meshes) are drawn as see-through grey triangles, where they are at the frame."""
     p = _resolve_traj(path)  # a wrong path or option is reported before a missing extra
     section = parse_slice(cut) if cut is not None else None
     try:
@@ -332,7 +355,7 @@ def render(path: str | Path, frame: int = -1, out: str | Path | None = None, cut
     try:
         if picked is None:
             out = Path(out) if out is not None else p.parent / f"frame_{data['frame']:05d}.png"
-            canvas.draw(data, _title(run, data, section))
+            canvas.draw(data, _title(run, data, section), _mesh_triangles(p, data["frame"]))
             canvas.fig.savefig(out)
             return out
         out = Path(out) if out is not None else p.parent / "traj.gif"
@@ -340,7 +363,7 @@ def render(path: str | Path, frame: int = -1, out: str | Path | None = None, cut
         with writer.saving(canvas.fig, str(out), canvas.fig.dpi):
             for k in picked:
                 data = read_frame(p, k)
-                canvas.draw(data, _title(run, data, section))
+                canvas.draw(data, _title(run, data, section), _mesh_triangles(p, data["frame"]))
                 writer.grab_frame()
         return out
     finally:

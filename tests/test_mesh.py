@@ -451,3 +451,27 @@ def test_two_mpi_ranks_equal_one_device_with_a_moving_mesh(tmp_path):
     assert runs["two"]["observables/owned/value"].shape[1] == 2
     for k in ("particles/all/position/value", "particles/all/angular_velocity/value", "observables/mesh_plate_force/value"):
         np.testing.assert_array_equal(runs["one"][k], runs["two"][k], err_msg=k)
+
+
+def test_render_draws_the_mesh_walls(tmp_path):
+    """dem-warp render of a run with a mesh draws its triangles: the PNG differs from the same
+    frame rendered from a copy of traj.h5 without /meshes."""
+    import shutil
+
+    import h5py
+
+    pytest.importorskip("matplotlib")
+    from dem_warp.cli import main
+    from dem_warp.report import render
+
+    path = tmp_path / "bed.toml"
+    path.write_text(bed_scene(tmp_path, steps=20).to_toml())
+    assert main(["run", str(path), "--out", str(tmp_path / "run"), "--quiet"]) == 0
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    shutil.copy(tmp_path / "run" / "traj.h5", bare / "traj.h5")
+    with h5py.File(bare / "traj.h5", "a") as f:
+        del f["meshes"]
+    a = render(tmp_path / "run", out=tmp_path / "mesh.png")
+    b = render(bare, out=tmp_path / "bare.png")
+    assert a.read_bytes() != b.read_bytes()
