@@ -30,7 +30,7 @@ two steps; a deep overlap is caught by simulation.max_overlap first.
 
 Each particle also records, per mesh, the force and torque it exerts on the mesh (about the
 mesh's point, moved with it): mesh loads are summed from these on the host in id order
-(MeshWalls.loads), so they do not depend on the devices either.
+(gather_loads), so they do not depend on the devices either.
 """
 
 from __future__ import annotations
@@ -41,9 +41,10 @@ import numpy as np
 import warp as wp
 
 from . import motion
-from .contact import (WALL_REACH_STEPS, WALL_STEP_LIMIT, MODULUS, K_N, LN_E, MU, MU_R, SHEAR, ZETA, TableRow, coulomb_friction, hertz_coefficients,
-                      hertz_normal, hertz_tangential_constants, history_friction, hooke_coefficients, hooke_normal,
-                      hooke_tangential_constants, rolling_torque, sphere_mass, tangential_spring)
+from .contact import (K_N, LN_E, MODULUS, MU, MU_R, SHEAR, WALL_REACH_STEPS, WALL_STEP_LIMIT, ZETA, TableRow,
+                      coulomb_friction, hertz_coefficients, hertz_normal, hertz_tangential_constants, history_friction,
+                      hooke_coefficients, hooke_normal, hooke_tangential_constants, rolling_torque, sphere_mass,
+                      tangential_spring)
 
 #: mesh contact slots per particle (tangential history): a sphere in a box corner has three
 MESH_SLOTS = 6
@@ -176,6 +177,20 @@ def reports_feature(p: wp.vec3, t: int, q: wp.vec3, feature: wp.vec3i, dist: flo
     return keep
 
 
+@wp.func
+def matching_slot(tags: SlotTags, normals: SlotVectors, claimed: SlotTags, m: int, n: wp.vec3):
+    """The unclaimed slot of mesh m whose normal is nearest n (at least MATCH_COS), or -1."""
+    best = int(-1)
+    best_cos = float(MATCH_COS)
+    for k in range(MESH_SLOTS):
+        if tags[k] == m and claimed[k] == 0:
+            c = wp.dot(normals[k], n)
+            if c >= best_cos:
+                best = k
+                best_cos = c
+    return best
+
+
 @functools.cache
 def mesh_kernel(law: str, friction: bool, history: bool, rolling: bool, tables: bool):
     """The mesh_forces kernel for one feature set (cached: one module per variant)."""
@@ -289,14 +304,7 @@ def mesh_kernel(law: str, friction: bool, history: bool, rolling: bool, tables: 
                             ft = coulomb_friction(vrel, n, fk[0], fk[2], row[MU], zeta_t)
                         if wp.static(history):
                             kg = tangential_spring(fk, tangential_constants(row[SHEAR], row[MODULUS], kt_ratio, row[ZETA]))
-                            best = int(-1)
-                            best_cos = float(MATCH_COS)
-                            for k in range(MESH_SLOTS):
-                                if tags[k] == m and claimed[k] == 0:
-                                    c = wp.dot(normals[k], n)
-                                    if c >= best_cos:
-                                        best = k
-                                        best_cos = c
+                            best = matching_slot(tags, normals, claimed, m, n)
                             xi_old = wp.vec3()
                             if best >= 0:
                                 xi_old = springs[best]
