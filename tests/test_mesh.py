@@ -78,15 +78,17 @@ def floor_features(box_file):
     return {"face": interior, "edge": mid, "vertex": vertex}
 
 
-@pytest.mark.parametrize("where", ["face", "edge", "vertex", "corner"])
+@pytest.mark.parametrize("where", ["face", "edge", "vertex", "groove", "corner"])
 def test_triangulated_box_rebounds_like_the_analytic_box(box_file, where):
     """Normal impacts on a floor triangle's interior, a shared edge, a vertex of six triangles, and
-    an oblique one into the box's corner (three faces: a concave corner gives one contact per
-    face): the same rebound velocity, contact steps and peak overlap as the six planes. Tolerance:
+    oblique ones into the groove of two faces and the box's corner (three faces: a concave corner
+    gives one contact per face): the same rebound velocity, contact steps and peak overlap as the six planes. Tolerance:
     float32 round-off of the triangle's normal (the mesh computes n from x - q, the plane has it
     exact): 1e-5 of the impact speed, 1e-4 of the peak overlap; the contact steps are equal."""
     if where == "corner":
         x, v, steps = [-0.04, -0.04, -0.04], [-0.3, -0.3, -0.3], 500
+    elif where == "groove":  # the inner edge of the faces x- and z-, away from the triangles' corners
+        x, v, steps = [-0.04, 0.013, -0.04], [-0.3, 0.0, -0.3], 500
     else:
         p = floor_features(box_file)[where]
         x, v, steps = [p[0], p[1], -0.043], [0.0, 0.0, -0.5], 300
@@ -99,6 +101,21 @@ def test_triangulated_box_rebounds_like_the_analytic_box(box_file, where):
     peak_mesh, peak_plane = box_overlap(mesh[:, :3]).max(), box_overlap(plane[:, :3]).max()
     assert abs(peak_mesh - peak_plane) <= 1e-4 * peak_plane
     assert plane[-1, 3:6] @ np.asarray(v) < 0  # it did rebound (an independent check of the scene)
+
+
+def test_convex_edge_of_a_mesh_block_is_one_rim_contact(tmp_path):
+    """A sphere flying head-on at the outer edge of a mesh block (two faces at 90 degrees, and the
+    edge shared by two triangles of each) rebounds exactly as from a plane through that edge
+    normal to its path: one rim contact, not two or four (tolerance as for the box)."""
+    path = tmp_path / "block.stl"
+    trimesh.creation.box(extents=(0.04, 0.04, 0.04)).export(path)
+    d = np.array([1.0, 0.0, 1.0]) / np.sqrt(2.0)
+    x, v = list(np.array([0.02, 0.005, 0.02]) + d * 0.012), list(-0.5 * d)
+    edge = box_scene(str(path), [x], [v], meshes=[{"file": str(path)}], walls=[])
+    plane = box_scene(str(path), [x], [v], meshes=[], planes=[{"point": [0.02, 0.0, 0.02], "normal": d.tolist()}])
+    a, b = trajectory(edge, 500), trajectory(plane, 500)
+    assert b[-1, 3:6] @ d > 0.2  # rebounded
+    np.testing.assert_allclose(a[:, 3:6], b[:, 3:6], rtol=0, atol=1e-5 * 0.5)
 
 
 def crossing_start(box_file, speed_t, speed_n, z0=-0.044):
@@ -201,7 +218,7 @@ def test_bad_mesh_input_is_one_clear_line(tmp_path, case, match):
     assert "\n" not in str(err.value)
 
 
-def bed_scene(tmp_path, devices=1, rebalance_every=0, vibrate=False, steps=300, periodic=False):
+def bed_scene(tmp_path, devices=1, rebalance_every=0, vibrate=False, steps=300, periodic=False, selection="grid"):
     """Spheres falling on a mesh plate (history), two slabs' worth of columns; the plate may
     vibrate; periodic: x and y wrap instead of being walls."""
     path = tmp_path / "plate.obj"
@@ -219,16 +236,16 @@ def bed_scene(tmp_path, devices=1, rebalance_every=0, vibrate=False, steps=300, 
         "particles": [{"kind": "lattice", "radius": 0.004, "lower": [0.005, 0.005, 0.012], "upper": [0.115, 0.035, 0.05],
                        "count": [12, 3, 3], "spacing": 0.0092, "jitter": 0.1, "seed": 3,
                        "velocity": [0.0, 0.0, -0.5]}],
-        "devices": {"kind": "cpu", "count": devices, "rebalance_every": rebalance_every},
+        "devices": {"kind": "cpu", "count": devices, "rebalance_every": rebalance_every, "selection": selection},
     })
 
 
-@pytest.mark.parametrize("vibrate", [False, True])
-def test_two_devices_equal_one_bitwise_with_a_mesh(tmp_path, vibrate):
+@pytest.mark.parametrize("vibrate, selection", [(False, "grid"), (True, "prefix")])
+def test_two_devices_equal_one_bitwise_with_a_mesh(tmp_path, vibrate, selection):
     """A bed landing on a (static / vibrating) mesh plate across the split plane: 2 devices with
-    rebalancing give bitwise one device's state, mesh contact slots included."""
+    rebalancing (grid / prefix selection) give bitwise one device's state, mesh slots included."""
     one = dw.Simulation(bed_scene(tmp_path, vibrate=vibrate))
-    two = dw.Simulation(bed_scene(tmp_path, devices=2, rebalance_every=7, vibrate=vibrate))
+    two = dw.Simulation(bed_scene(tmp_path, devices=2, rebalance_every=7, vibrate=vibrate, selection=selection))
     for sim in (one, two):
         sim.step(200)  # the bed's first landing
     a, b = one.gather(), two.gather()
