@@ -32,6 +32,7 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
     # the drum and the triangulated box timed against the box of planes in the same run
     ("mesh_walls", lambda d: {r["case"] for r in d["rows"]} == {"box", "drum", "mesh_box"}
      and all(r["ratio_vs_box"] > 0 for r in d["rows"])),
+    ("mesh_gpu_checks", lambda d: all(r["passed"] for r in d["rows"])),
     # the refilled mesh silo keeps its spheres (the insertion runs) and reports the Beverloo ratio
     ("silo_beverloo", lambda d: d["rows"][0]["present_end"] > 0 and d["rows"][0]["beverloo_kg_s"] > 0),
     # monodisperse and ratio 2 timed in one run; the voxel of the larger spheres puts more candidates around each
