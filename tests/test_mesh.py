@@ -492,3 +492,22 @@ def test_render_draws_the_mesh_walls(tmp_path):
     a = render(tmp_path / "run", out=tmp_path / "mesh.png")
     b = render(bare, out=tmp_path / "bare.png")
     assert a.read_bytes() != b.read_bytes()
+
+
+def test_cli_restart_with_a_moving_mesh_is_bitwise(tmp_path):
+    """dem-warp run --restart from a checkpoint at step 100 of the vibrating plate continues to step
+    200 bitwise as the uninterrupted run (the plate's phase is a function of the step)."""
+    import h5py
+
+    from dem_warp.cli import main
+
+    path = tmp_path / "bed.toml"
+    path.write_text(bed_scene(tmp_path, steps=200, vibrate=True).to_toml())
+    assert main(["run", str(path), "--out", str(tmp_path / "whole"), "--quiet"]) == 0
+    assert main(["run", str(path), "--steps", "100", "--out", str(tmp_path / "part"), "--quiet"]) == 0
+    assert main(["run", "--restart", str(tmp_path / "part" / "checkpoint.h5"), "--steps", "200", "--quiet"]) == 0
+    with h5py.File(tmp_path / "whole" / "traj.h5") as a, h5py.File(tmp_path / "part" / "traj.h5") as b:
+        for k in ("particles/all/position/value", "particles/all/velocity/value", "observables/mesh_plate_force/value",
+                  "meshes/points/value"):
+            np.testing.assert_array_equal(a[k][-1], b[k][-1], err_msg=k)
+        assert b["particles/all/position/step"][-1] == 200
