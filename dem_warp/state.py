@@ -49,7 +49,8 @@ class State:
             if not used:
                 setattr(self, name, wp.zeros(1, dtype=dtype, device=device))
 
-    def _dtype(self, name):
+    def dtype_of(self, name):
+        """The Warp dtype of a carried field."""
         if name in self.extra:
             return self.extra[name][0]
         return {"id": wp.int32, "radius": wp.float32, "hist_id": wp.int32, "material": wp.int32}.get(name, wp.vec3)
@@ -64,8 +65,8 @@ class State:
         """A fresh field: empty slots (partner -1, or the extra field's fill), zeros elsewhere."""
         fill = EMPTY_SLOT if name == "hist_id" else self.extra[name][2] if name in self.extra else 0
         if fill:
-            return wp.full(count, fill, dtype=self._dtype(name), device=self.device)
-        return wp.zeros(count, dtype=self._dtype(name), device=self.device)
+            return wp.full(count, fill, dtype=self.dtype_of(name), device=self.device)
+        return wp.zeros(count, dtype=self.dtype_of(name), device=self.device)
 
     def grow(self, capacity: int, keep: int):
         """Enlarge to `capacity`, keeping the first `keep` entries of every carried field."""
@@ -98,8 +99,8 @@ class State:
                 if n:
                     wp.copy(getattr(self, name), self._new(name, n * w), dest_offset=offset * w, count=n * w)
                 continue
-            host = np.ascontiguousarray(arrays[name]).reshape((n * w, 3) if self._dtype(name) == wp.vec3 else (n * w,))
-            src = wp.array(host, dtype=self._dtype(name), device=self.device)
+            host = np.ascontiguousarray(arrays[name]).reshape((n * w, 3) if self.dtype_of(name) == wp.vec3 else (n * w,))
+            src = wp.array(host, dtype=self.dtype_of(name), device=self.device)
             wp.copy(getattr(self, name), src, dest_offset=offset * w, count=n * w)
 
     def read(self, begin: int, end: int) -> dict:

@@ -124,7 +124,7 @@ class MpiTransport:
                            dev.model.extra_fields)
             host, reqs = {}, []
             for name in staged.carried:
-                w, dtype = staged.width(name), staged._dtype(name)
+                w, dtype = staged.width(name), staged.dtype_of(name)
                 shape = (count,) + ((w,) if w > 1 else ()) + ((3,) if dtype == wp.vec3 else ())
                 host[name] = np.empty(shape, dtype=np.int32 if dtype == wp.int32 else np.float32)
                 reqs.append(self.comm.Irecv(host[name], source=self.owner(src), tag=2 * tag + 1))
