@@ -511,3 +511,38 @@ def test_cli_restart_with_a_moving_mesh_is_bitwise(tmp_path):
                   "meshes/points/value"):
             np.testing.assert_array_equal(a[k][-1], b[k][-1], err_msg=k)
         assert b["particles/all/position/step"][-1] == 200
+
+
+def test_hertz_and_two_materials_on_a_mesh_floor_match_the_plane(box_file):
+    """Several materials (the table kernels) with the hertz law: a glass and a steel sphere
+    dropped on the triangulated box's floor of material steel (a vertex of six and a triangle's
+    interior) rebound as from the box face z- of material steel: the mesh's row is the wall's
+    (materials.ContactTables), 1e-5 of the impact speed as for the box."""
+    p = floor_features(box_file)
+    materials = [{"name": "glass", "density": 2500.0, "youngs_modulus": 1e7, "poisson_ratio": 0.25,
+                  "restitution": 0.6},
+                 {"name": "steel", "density": 7800.0, "youngs_modulus": 2e7, "poisson_ratio": 0.3, "restitution": 0.8}]
+
+    def scene(mesh):
+        dom = {"lower": [-HALF] * 3, "upper": [HALF] * 3}
+        if mesh:
+            dom["meshes"] = [{"file": box_file, "material": "steel"}]
+        else:
+            dom.update(walls=["z-"], wall_material="steel")
+        return dw.Scene.from_dict({
+            "simulation": {"gravity": [0, 0, 0], "steps": 300, "dt": 2e-5},
+            "domain": dom, "contact": {"model": "hertz"}, "materials": materials,
+            "particles": [{"kind": "list", "radius": R, "material": name, "positions": [[q[0], q[1], -0.043]],
+                           "velocities": [[0.0, 0.0, -0.5]]} for name, q in (("glass", p["vertex"]), ("steel", p["face"]))],
+            "devices": {"kind": "cpu"},
+        })
+
+    runs = []
+    for mesh in (True, False):
+        sim = dw.Simulation(scene(mesh))
+        sim.step(300)
+        runs.append(sim.gather()["velocity"])
+    mesh_v, plane_v = runs
+    assert np.all(plane_v[:, 2] > 0.2)  # both rebounded, each with its pair's restitution
+    assert abs(plane_v[0, 2] - plane_v[1, 2]) > 0.01
+    np.testing.assert_allclose(mesh_v, plane_v, rtol=0, atol=1e-5 * 0.5)
