@@ -174,9 +174,11 @@ class Device:
         )
         if m.slots:
             s.swap_history()
-        if self.meshes is not None:  # mesh walls (mesh_contact.py): added to f and torque
-            self.meshes.apply(s, self.bounds, self.n, self.monitor)
         self._timed("force", t0)
+        if self.meshes is not None:  # mesh walls (mesh_contact.py): added to f and torque
+            t0 = time.perf_counter()
+            self.meshes.apply(s, self.bounds, self.n, self.monitor)
+            self._timed("mesh", t0)
 
     def integrate(self):
         t0 = time.perf_counter()
