@@ -417,7 +417,7 @@ def test_a_sphere_too_fast_for_a_mesh_stops_the_run(box_file):
     assert sim.gather()["position"][0, 2] > -HALF + R  # stopped in front of the floor
 
 
-@pytest.mark.parametrize("name", ["silo", "drum"])
+@pytest.mark.parametrize("name", ["silo", "drum", "vibrated"])
 def test_mesh_scene_runs_through_the_cli(tmp_path, name):
     """The shipped mesh scenes at a small size (60 steps, a frame every 20): they complete, the
     mesh observables are finite and every mesh's loads are written per frame, meshes.xdmf lists
