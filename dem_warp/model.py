@@ -104,6 +104,7 @@ class Model:
     periodic: tuple = ()  # domain.periodic: the axes ("x", "y", "z") that wrap around (x: one slab only)
     radius_max: float = 0.0  # the largest radius, initial or inserted (the voxel is its diameter, + skin)
     skin: float = 0.0  # neighbor.list = "skin": the candidate list's skin (m; the voxel is d_max + skin); 0: none
+    meshes: object = None  # mesh.MeshSet of the domain's triangle-mesh walls (None: no mesh code at all)
 
     @property
     def law(self) -> str:
@@ -139,6 +140,15 @@ class Model:
         dense cell table, per-pair material tables, periodic axes, moving walls)."""
         return (self.law, self.rotation, self.has_walls, self.slots, self.contact.rolling_friction > 0, self.grid.dense,
                 self.tables is not None, self.periodic, self.moving_walls)
+
+    @property
+    def extra_fields(self) -> tuple:
+        """Carried per-particle fields beyond the core ones (state.State extra): mesh contact slots."""
+        if self.meshes is None or not self.slots:
+            return ()
+        from .mesh_contact import SLOT_FIELDS
+
+        return SLOT_FIELDS
 
     @property
     def densities(self) -> tuple:
@@ -194,6 +204,7 @@ class Model:
             periodic=tuple(scene.domain.periodic),
             radius_max=float(scene.radius_max),
             skin=float(scene.skin * 2.0 * scene.radius_max),
+            meshes=scene.mesh_set,
         )
 
     def local_box(self) -> tuple:

@@ -471,14 +471,21 @@ def execute(opts: RunOptions) -> int:
             totals = sim.lifecycle_totals()
             lifecycle = _lifecycle_observables(totals, last_totals)
             last_totals = totals
+        mesh_loads = None
+        if sim.model.meshes is not None:  # force and torque per mesh (collective under MPI)
+            from .mesh_contact import gather_loads
+
+            mesh_loads = gather_loads(sim)
         if root:
-            writer.write_frame(sim.step_count, sim.time, gathered, owned(gathered), peaks, lifecycle, loads)
+            writer.write_frame(sim.step_count, sim.time, gathered, owned(gathered), peaks, lifecycle, loads, mesh_loads)
             if time.perf_counter() - xdmf_written[0] > XDMF_EVERY_S:  # it lists every frame: not each one
                 write_index()
         frames_this_run += 1
 
     def write_index():
         dio.write_xdmf(run_dir / "traj.xdmf", writer.file)
+        if sim.model.meshes is not None:
+            dio.write_mesh_xdmf(run_dir / "meshes.xdmf", writer.file)
         xdmf_written[0] = time.perf_counter()
 
     def checkpoint():

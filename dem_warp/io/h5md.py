@@ -9,6 +9,7 @@
                                value (F, N, 3) or (F, N); rows sorted by id
     /observables/<name>        OBSERVABLES below (F,), owned (F, K): step, time, value
                                [, LIFECYCLE_OBSERVABLES and per outlet outlet_<name>_count / _mass]
+                               [, per mesh mesh_<name>_force / _torque (F, 3)]
     /parameters                dem_warp's own: scene TOML, domain lower / upper
 
 Every element of a group shares one step and one time dataset (HDF5 hard links, which H5MD
@@ -139,6 +140,7 @@ class TrajectoryWriter:
             [m.density for m in scene.resolved_materials]  # per material index
         self.n_devices = n_devices
         self.walls = walls
+        self.mesh_set = getattr(scene, "mesh_set", None)
         self.elements = [e for e in PARTICLE_ELEMENTS if (e != "angular_velocity" or rotation)
                          and (e != "material" or scene.contact_tables is not None)]
         self.varying = bool(getattr(scene, "insertions", ()) or getattr(scene, "outlets", ()))
@@ -146,6 +148,10 @@ class TrajectoryWriter:
         if self.varying:
             self.observables.update(LIFECYCLE_OBSERVABLES)
             self.observables.update(outlet_observables(o.name for o in scene.outlets))
+        # mesh walls: force and torque on each mesh (N, N m about its point), 3-vectors per frame
+        self.vectors = {f"mesh_{m.name}_{what}": (unit, f"{what} on mesh {m.name!r} at the frame" + (
+            " about its point (domain.meshes point)" if what == "torque" else ""))
+            for m in getattr(scene.domain, "meshes", ()) for what, unit in (("force", "N"), ("torque", "N m"))}
         if append_after_step is not None:
             self.file = h5py.File(self.path, "a")
             self._reopen(append_after_step)
@@ -184,12 +190,25 @@ class TrajectoryWriter:
             g = _time_dependent(obs, name, dtype, (), step, time, unit)
             _set_string(g, "description", description)
             step, time = g["step"], g["time"]
+        for name, (unit, description) in self.vectors.items():
+            g = _time_dependent(obs, name, np.float64, (3,), step, time, unit)
+            _set_string(g, "description", description)
         g = _time_dependent(obs, "owned", np.int64, (self.n_devices,), step, time, None)
         _set_string(g, "description", "owned particles per device")
         for name, (dtype, unit, description) in self._wall_observables().items():
             g = _time_dependent(obs, name, dtype, (len(self.wall_names), 3), step, time, unit)
             _set_string(g, "description", description)
             g.attrs.create("walls", list(self.wall_names), dtype=STRINGS)
+        ms = getattr(scene, "mesh_set", None)
+        if ms is not None:  # mesh walls (not H5MD: an extra root group): triangles, and their vertices per frame
+            g = f.create_group("meshes")
+            g.create_dataset("triangles", data=ms.faces)
+            g.create_dataset("mesh", data=ms.tri_mesh)
+            g.attrs.create("names", list(ms.names), dtype=STRINGS)
+            if ms.moving:
+                _time_dependent(g, "points", np.float64, (len(ms.vertices), 3), step, time, "m")
+            else:
+                _set_string(g.create_dataset("points", data=ms.vertices), "unit", "m")
         params = f.create_group("parameters")
         params.attrs["program"] = "dem_warp"
         params.attrs.create("scene_toml", scene.to_toml(), dtype=STRINGS)
@@ -204,14 +223,14 @@ class TrajectoryWriter:
         have = [e for e in PARTICLE_ELEMENTS if e in part]
         observed = sorted(f["observables"])
         if (have != self.elements or f["observables/owned/value"].shape[1] != self.n_devices
-                or observed != sorted([*self.observables, *self._wall_observables(), "owned"])):
+                or observed != sorted([*self.observables, *self._wall_observables(), *self.vectors, "owned"])):
             raise ValueError(f"{self.path}: its layout (elements {have}, observables {observed}, "
                              f"{f['observables/owned/value'].shape[1]} devices) does not match this run")
         steps = part["position/step"][()]
         keep = int(np.searchsorted(steps, after_step, side="right"))
-        for group in (part, f["observables"]):
+        for group in (part, f["observables"], *([f["meshes"]] if "meshes" in f else [])):
             for name in group:
-                if "value" in group[name]:
+                if isinstance(group[name], h5py.Group) and "value" in group[name]:
                     self._resize(group[name], keep)
 
     def _wall_observables(self) -> dict:
@@ -235,11 +254,11 @@ class TrajectoryWriter:
 
     # ---- frames
     def write_frame(self, step: int, time: float, frame: dict, owned, peaks: dict, lifecycle: dict | None = None,
-                    loads: dict | None = None) -> dict:
+                    loads: dict | None = None, mesh_loads: dict | None = None) -> dict:
         """Append one gathered frame; `peaks` is Simulation.take_peaks() (the maxima since the
         previous frame), `lifecycle` the inserted / outlet observables since then (scenes with a
-        varying count), `loads` Simulation.wall_loads() of the step that ended here (None: NaN).
-        Returns the frame's observables."""
+        varying count), `loads` Simulation.wall_loads() of the step that ended here (None: NaN),
+        `mesh_loads` mesh_contact.gather_loads (scenes with meshes). Returns the frame's observables."""
         f = self.file
         k = self.n_frames
         part, obs = f["particles/all"], f["observables"]
@@ -254,6 +273,15 @@ class TrajectoryWriter:
             nan = np.full((len(self.wall_names), 3), np.nan)
             values["wall_force"] = nan if loads is None else loads["force"]
             values["wall_torque"] = nan if loads is None else loads["torque"]
+        meshes = f.get("meshes")
+        if meshes is not None and isinstance(meshes["points"], h5py.Group):  # moving meshes: this frame's vertices
+            from ..motion import vertices_at
+
+            d = meshes["points/value"]
+            d.resize(k + 1, axis=0)
+            d[k] = vertices_at(self.mesh_set, time)
+        for name, (force, torque) in (mesh_loads or {}).items():
+            values[f"mesh_{name}_force"], values[f"mesh_{name}_torque"] = force, torque
         shared = [part[self.elements[0]], obs["kinetic_energy"]]
         for g in shared:
             for key, v in (("step", step), ("time", time)):
