@@ -76,20 +76,78 @@ def sphere_mass(r: float, density: float):
 
 @wp.func
 def hooke_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float):
-    """(k', c', sqrt(k m*)) of the discrete-matched spring-dashpot for one (m*, R*) (module doc)."""
+    """(k', c', sqrt(k m*), dt) of the discrete-matched spring-dashpot for one (m*, R*) (module doc)."""
     w0 = wp.sqrt(k / m_eff)
     theta = w0 * dt * wp.sqrt(1.0 - zeta * zeta)
     rho = wp.exp(theta * ln_e / wp.pi)
     sin_half = wp.sin(0.5 * theta)
     k_step = m_eff * ((1.0 - rho) * (1.0 - rho) + 4.0 * rho * sin_half * sin_half) / (dt * dt)
     c_step = (1.0 - rho * rho) * m_eff / dt
-    return wp.vec3(k_step, c_step, w0 * m_eff)
+    return wp.vec4(k_step, c_step, w0 * m_eff, dt)
 
 
 @wp.func
-def hooke_normal(delta: float, vn: float, coef: wp.vec3, k: float, zeta: float):
-    """(F_n, k_eff, sqrt(k_eff m*)) of the linear spring-dashpot from its coefficients."""
-    return wp.vec3(coef[0] * delta - coef[1] * vn, k, coef[2])
+def unit_pulse(x: float, sigma: float, w: float):
+    """The overlap of a linear spring-dashpot contact a time x after it began, per unit entry speed."""
+    return wp.exp(-sigma * x) * wp.sin(w * x) / w
+
+
+@wp.func
+def chord_scale(sigma: float, w: float, dt: float):
+    """K: both end steps of a contact aim at K x the continuous pulse's speed at its zero
+    crossing; K = max(1, e^(sigma dt) sin(w dt) / (w dt)) is the smallest that lets a contact's
+    last step always leave (module doc)."""
+    return wp.max(1.0, wp.exp(sigma * dt) * wp.sin(w * dt) / (w * dt))
+
+
+@wp.func
+def hooke_entry(delta: float, speed: float, m_eff: float, sigma: float, w: float, scale: float, dt: float):
+    """F_n of a contact's first step: it began tau = delta / speed ago (the last step was a straight
+    line from outside); the force puts the next overlap on the pulse that began then, of slope
+    speed / K at its zero (its start tau_z solves unit_pulse(tau_z) = K tau, by Newton)."""
+    target = scale * delta / speed
+    tz = target
+    for _ in range(3):
+        a = wp.exp(-sigma * tz)
+        slope = a * (wp.cos(w * tz) - sigma * wp.sin(w * tz) / w)
+        tz = tz - (unit_pulse(tz, sigma, w) - target) / slope
+    d_next = speed / scale * unit_pulse(tz + dt, sigma, w)
+    return m_eff * (speed - (d_next - delta) / dt) / dt
+
+
+@wp.func
+def hooke_exit(delta: float, vn: float, m_eff: float, sigma: float, w: float, scale: float, dt: float):
+    """F_n of a contact's last step (separating, the next overlap would be <= 0): the pulse through
+    this overlap and the last one (delta + vn dt) has its zero crossing within the step; the force
+    makes the outgoing speed K x the pulse's speed there."""
+    s = wp.sin(w * dt)
+    c = wp.cos(w * dt)
+    p = (delta + vn * dt) * wp.exp(-sigma * dt)
+    phi = wp.atan2(delta * s, p - delta * c)  # the pulse's phase now; pi - phi is left until its zero
+    amplitude = wp.sqrt((delta * s) * (delta * s) + (p - delta * c) * (p - delta * c)) / s
+    v_out = scale * amplitude * w * wp.exp(-sigma * phi / w)
+    return m_eff * (v_out - vn) / dt
+
+
+@wp.func
+def hooke_normal(delta: float, vn: float, coef: wp.vec4, k: float, zeta: float):
+    """(F_n, k_eff, sqrt(k_eff m*)) of the linear spring-dashpot from its coefficients, with the
+    first and last step of a contact corrected for where within the step it begins and ends."""
+    fn = coef[0] * delta - coef[1] * vn
+    dt = coef[3]
+    m_eff = coef[2] * coef[2] / k
+    entry = vn < 0.0 and delta <= -vn * dt
+    leaving = vn > 0.0 and delta <= (vn + fn * dt / m_eff) * dt
+    if entry or leaving:
+        w0 = wp.sqrt(k / m_eff)
+        sigma = zeta * w0
+        w = w0 * wp.sqrt(1.0 - zeta * zeta)
+        scale = chord_scale(sigma, w, dt)
+        if entry:
+            fn = hooke_entry(delta, -vn, m_eff, sigma, w, scale, dt)
+        else:
+            fn = hooke_exit(delta, vn, m_eff, sigma, w, scale, dt)
+    return wp.vec3(fn, k, coef[2])
 
 
 @wp.func
