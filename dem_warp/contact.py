@@ -74,79 +74,127 @@ def sphere_mass(r: float, density: float):
     return density * FOUR_THIRDS_PI * r * r * r
 
 
-@wp.func
-def hooke_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float):
-    """(k', c', sqrt(k m*), dt) of the discrete-matched spring-dashpot for one (m*, R*) (module doc)."""
-    w0 = wp.sqrt(k / m_eff)
-    theta = w0 * dt * wp.sqrt(1.0 - zeta * zeta)
-    rho = wp.exp(theta * ln_e / wp.pi)
-    sin_half = wp.sin(0.5 * theta)
-    k_step = m_eff * ((1.0 - rho) * (1.0 - rho) + 4.0 * rho * sin_half * sin_half) / (dt * dt)
-    c_step = (1.0 - rho * rho) * m_eff / dt
-    return wp.vec4(k_step, c_step, w0 * m_eff, dt)
+#: what a hooke contact's end steps need (hooke_coefficients)
+HookeLaw = wp.types.vector(length=8, dtype=wp.float32)
+#: the end-step correction needs this many steps per contact (w dt <= pi / 8); below, the plain
+#: discrete-matched law (no pulse to land on: its Newton solves lose their bracket)
+END_STEPS_MIN = 8.0
 
 
 @wp.func
 def unit_pulse(x: float, sigma: float, w: float):
-    """The overlap of a linear spring-dashpot contact a time x after it began, per unit entry speed."""
+    """The overlap a time x after a linear spring-dashpot contact began, per unit entry speed."""
     return wp.exp(-sigma * x) * wp.sin(w * x) / w
 
 
 @wp.func
-def chord_scale(sigma: float, w: float, dt: float):
-    """K: both end steps of a contact aim at K x the continuous pulse's speed at its zero
-    crossing; K = max(1, e^(sigma dt) sin(w dt) / (w dt)) is the smallest that lets a contact's
-    last step always leave (module doc)."""
+def pulse_rate(x: float, sigma: float, w: float):
+    return wp.exp(-sigma * x) * (wp.cos(w * x) - sigma * wp.sin(w * x) / w)
+
+
+@wp.func
+def pulse_start(target: float, sigma: float, w: float):
+    """x with unit_pulse(x) = target (Newton from x = target; the pulse rises with slope <= 1)."""
+    x = target
+    for _ in range(4):
+        x = x - (unit_pulse(x, sigma, w) - target) / pulse_rate(x, sigma, w)
+    return x
+
+
+@wp.func
+def end_scale(sigma: float, w: float, dt: float):
+    """K = max(1, e^(sigma dt) sin(w dt) / (w dt)): the smallest factor on the pulse's speed at
+    its zero crossings with which every contact's last step leaves (module doc)."""
     return wp.max(1.0, wp.exp(sigma * dt) * wp.sin(w * dt) / (w * dt))
 
 
 @wp.func
-def hooke_entry(delta: float, speed: float, m_eff: float, sigma: float, w: float, scale: float, dt: float):
-    """F_n of a contact's first step: it began tau = delta / speed ago (the last step was a straight
-    line from outside); the force puts the next overlap on the pulse that began then, of slope
-    speed / K at its zero (its start tau_z solves unit_pulse(tau_z) = K tau, by Newton)."""
-    target = scale * delta / speed
-    tz = target
-    for _ in range(3):
-        a = wp.exp(-sigma * tz)
-        slope = a * (wp.cos(w * tz) - sigma * wp.sin(w * tz) / w)
-        tz = tz - (unit_pulse(tz, sigma, w) - target) / slope
-    d_next = speed / scale * unit_pulse(tz + dt, sigma, w)
-    return m_eff * (speed - (d_next - delta) / dt) / dt
+def end_steps_fit(sigma: float, w: float, dt: float, scale: float):
+    """Whether the end-step correction applies: enough steps per contact, and the first step's
+    overlap target (K dt) well below the pulse's peak."""
+    peak = unit_pulse(wp.atan2(w, sigma) / w, sigma, w)
+    return w * dt <= wp.pi / END_STEPS_MIN and scale * dt <= 0.8 * peak
 
 
 @wp.func
-def hooke_exit(delta: float, vn: float, m_eff: float, sigma: float, w: float, scale: float, dt: float):
-    """F_n of a contact's last step (separating, the next overlap would be <= 0): the pulse through
-    this overlap and the last one (delta + vn dt) has its zero crossing within the step; the force
-    makes the outgoing speed K x the pulse's speed there."""
+def end_spread(sigma: float, w: float, dt: float, scale: float):
+    """How much shorter than the pulse a contact can come out, over entry and exit phases: the
+    first overlap is a straight line's, which starts the pulse up to delta_1 earlier
+    (unit_pulse(dt + delta_1) = K dt), and the exit line through the last overlap crosses zero up
+    to K^-1 unit_pulse(dt) - dt (or halfway there) earlier than the pulse."""
+    early = pulse_start(scale * dt, sigma, w) - dt
+    rev_half = wp.exp(0.5 * sigma * dt) * wp.sin(0.5 * w * dt) / w
+    rev_full = wp.exp(sigma * dt) * wp.sin(w * dt) / w
+    late = wp.min(0.0, wp.min(rev_half / scale - 0.5 * dt, rev_full / scale - dt))
+    return early - late
+
+
+@wp.func
+def hooke_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float):
+    """(k', c', sqrt(k m*), dt, m*, sigma, w, K) of the discrete-matched spring-dashpot for one
+    (m*, R*) (module doc); K = 0: no end-step correction."""
+    w0 = wp.sqrt(k / m_eff)
+    w = w0 * wp.sqrt(1.0 - zeta * zeta)
+    sigma = zeta * w0
+    scale = end_scale(sigma, w, dt)
+    fit = end_steps_fit(sigma, w, dt, scale)
+    if fit:
+        # the pulse lasts half the end steps' spread longer: contact times centre on pi / w_d
+        t_c = wp.pi / w + 0.5 * end_spread(sigma, w, dt, scale)
+        w = wp.pi / t_c
+        sigma = -ln_e / t_c
+        scale = end_scale(sigma, w, dt)
+    theta = w * dt
+    rho = wp.exp(theta * ln_e / wp.pi)
+    sin_half = wp.sin(0.5 * theta)
+    k_step = m_eff * ((1.0 - rho) * (1.0 - rho) + 4.0 * rho * sin_half * sin_half) / (dt * dt)
+    c_step = (1.0 - rho * rho) * m_eff / dt
+    if not fit:
+        scale = 0.0
+    return HookeLaw(k_step, c_step, w0 * m_eff, dt, m_eff, sigma, w, scale)
+
+
+@wp.func
+def hooke_entry(delta: float, speed: float, law: HookeLaw):
+    """F_n of a contact's first step. It began tau = delta / speed ago (the last step was a
+    straight line from outside); the force puts the next overlap on the pulse of speed speed / K
+    at its zero that passes through this overlap."""
+    dt = law[3]
+    sigma = law[5]
+    w = law[6]
+    scale = law[7]
+    start = pulse_start(scale * delta / speed, sigma, w)  # the pulse's age now
+    d_next = speed / scale * unit_pulse(start + dt, sigma, w)
+    return law[4] * (speed - (d_next - delta) / dt) / dt
+
+
+@wp.func
+def hooke_exit(delta: float, vn: float, law: HookeLaw):
+    """F_n of a contact's last step (separating; the next overlap would be <= 0). The pulse
+    through this overlap and the last one (delta + vn dt) crosses zero within the step; the
+    force makes the outgoing speed K x the pulse's speed there."""
+    dt = law[3]
+    sigma = law[5]
+    w = law[6]
     s = wp.sin(w * dt)
-    c = wp.cos(w * dt)
-    p = (delta + vn * dt) * wp.exp(-sigma * dt)
-    phi = wp.atan2(delta * s, p - delta * c)  # the pulse's phase now; pi - phi is left until its zero
-    amplitude = wp.sqrt((delta * s) * (delta * s) + (p - delta * c) * (p - delta * c)) / s
-    v_out = scale * amplitude * w * wp.exp(-sigma * phi / w)
-    return m_eff * (v_out - vn) / dt
+    p = (delta + vn * dt) * wp.exp(-sigma * dt) - delta * wp.cos(w * dt)
+    phase = wp.atan2(delta * s, p)  # w x the time left to the pulse's zero
+    amplitude = wp.sqrt(delta * s * delta * s + p * p) / s
+    v_out = law[7] * amplitude * w * wp.exp(-sigma * phase / w)
+    return law[4] * (v_out - vn) / dt
 
 
 @wp.func
-def hooke_normal(delta: float, vn: float, coef: wp.vec4, k: float, zeta: float):
-    """(F_n, k_eff, sqrt(k_eff m*)) of the linear spring-dashpot from its coefficients, with the
+def hooke_normal(delta: float, vn: float, coef: HookeLaw, k: float, zeta: float):
+    """(F_n, k_eff, sqrt(k_eff m*)) of the linear spring-dashpot from its coefficients, the
     first and last step of a contact corrected for where within the step it begins and ends."""
     fn = coef[0] * delta - coef[1] * vn
-    dt = coef[3]
-    m_eff = coef[2] * coef[2] / k
-    entry = vn < 0.0 and delta <= -vn * dt
-    leaving = vn > 0.0 and delta <= (vn + fn * dt / m_eff) * dt
-    if entry or leaving:
-        w0 = wp.sqrt(k / m_eff)
-        sigma = zeta * w0
-        w = w0 * wp.sqrt(1.0 - zeta * zeta)
-        scale = chord_scale(sigma, w, dt)
-        if entry:
-            fn = hooke_entry(delta, -vn, m_eff, sigma, w, scale, dt)
-        else:
-            fn = hooke_exit(delta, vn, m_eff, sigma, w, scale, dt)
+    if coef[7] > 0.0:
+        dt = coef[3]
+        if vn < 0.0 and delta <= -vn * dt:
+            fn = hooke_entry(delta, -vn, coef)
+        elif vn > 0.0 and delta <= (vn + fn * dt / coef[4]) * dt:
+            fn = hooke_exit(delta, vn, coef)
     return wp.vec3(fn, k, coef[2])
 
 

@@ -62,16 +62,15 @@ def hooke_pairs(e, steps_per_contact):
 def test_hooke_restitution_and_contact_time(e):
     # Mean restitution within 1 % at ~20 steps per contact and 0.2 % at ~100 (the issue's), and
     # every collision within 1 %: the end-step correction (contact.py) removes the per-phase
-    # scatter (it was O(2 zeta w0 dt): 10 % at e = 0.2). Contact time: 1 %, or where the dashpot
-    # is strong the end steps' bound (3.6 |ln e| + 0.4) / S^2 (tests/test_entry_phase.py says why;
-    # 1.01 % at e = 0.2, S = 19.4). Non-integer steps per contact on purpose: at an integer count
+    # scatter (it was O(2 zeta w0 dt): 10 % at e = 0.2). Contact time within 1 % (the end steps'
+    # spread, (1.6 |ln e| + 0.2) / S^2 (tests/test_entry_phase.py), is 0.74 % at e = 0.2, S = 19.4).
+    # Non-integer steps per contact on purpose: at an integer count
     # the exit falls at the entry's phase and the two errors cancel, which would flatter the law.
     for spc, tol in ((19.37, 0.01), (99.37, 0.002)):
         rest, times, t_c = hooke_pairs(e, spc)
         assert abs(rest.mean() - e) / e < tol, (spc, rest)
         assert np.all(np.abs(rest - e) / e < 0.01), (spc, rest)
-        bound = max(0.01, (3.6 * abs(math.log(e)) + 0.4) / spc**2) if e < 1 else 0.01
-        assert np.all(np.abs(times - t_c) / t_c < bound), (spc, times / t_c)
+        assert np.all(np.abs(times - t_c) / t_c < 0.01), (spc, times / t_c)
 
 
 def hertz_impact(radius, rho, E, nu, v, wall, dt_fraction):

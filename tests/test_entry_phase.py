@@ -32,15 +32,17 @@ def run(e, steps_per_contact):
     for p in range(PHASES):
         gap = V * dt * (1.0 + (p + 0.5) / PHASES)  # the contact begins 1 + phase steps in
         y = -0.9 + 0.1 * p
-        pos += [[-R - gap / 2, y, 0.5], [R + gap / 2, y, 0.5]]  # near x = 0: fine float32 spacing
+        pos += [[-R - gap / 2, y, 0.006], [R + gap / 2, y, 0.006]]
         vel += [[V / 2, 0, 0], [-V / 2, 0, 0]]
-        wall_pos.append([0.5, y, R_WALL + gap])  # wall at z = 0, for the same reason
+        wall_pos.append([0.5, y, R_WALL + gap])
         wall_vel.append([0, 0, -V])
     sc = scene(
         [{"kind": "list", "radius": R, "positions": pos, "velocities": vel},
          {"kind": "list", "radius": R_WALL, "positions": wall_pos, "velocities": wall_vel}],
         {"model": "hooke", "density": RHO, "stiffness": K, "restitution": e},
-        lower=(-1, -1, 0), walls=["z-"], dt=dt,
+        lower=(-1, -1, 0), upper=(1, 1, 0.012), walls=["z-"], dt=dt,
+        # the device keeps positions in float32 about the domain centre: contacts near it (x, z ~ 0)
+        # see overlaps to 1e-4 of a step's travel
     )
     import dem_warp as dw
 
@@ -69,15 +71,15 @@ def run(e, steps_per_contact):
 @pytest.mark.parametrize("e", [0.2, 0.5, 0.9])
 def test_hooke_every_entry_phase_at_10_steps(e):
     rest, times, t_c = run(e, STEPS_PER_CONTACT)
-    # restitution: the 1 % for every phase. The end steps aim at the exact outgoing speed
-    # (the NumPy map of the same update gives 1e-12); measured here <= 1.2e-4 for pairs and
-    # <= 2.6e-3 for wall impacts (float32), against an uncorrected scatter of 18 % at e = 0.2
-    assert np.all(np.abs(rest / e - 1) < 0.01), rest / e
-    # contact time: the end steps cannot also pin where the contact starts and ends: the first
-    # overlap is a straight line's (no dashpot yet), which shifts the start by up to sigma dt^2
-    # (sigma = zeta w0, the dashpot's decay rate), and K > 1 (chord_scale) moves both ends by up to
-    # (K - 1) dt ~ sigma dt^2 more; the spring's curvature adds ~(w dt)^2 dt / 8. So 1 % wherever
-    # 3 sigma dt^2 / t_c = 3 |ln e| / S^2 allows it (e >= 0.8 at S = 10), else that bound.
+    # restitution: the end steps aim at the exact outgoing speed (the NumPy map of the same update
+    # gives 1e-12; float32 leaves <= 2e-4); uncorrected, the scatter was 18 % at e = 0.2
+    assert np.all(np.abs(rest / e - 1) < 1e-3), rest / e
+    # contact time: the 1 % where the dashpot allows it. The first overlap is a straight
+    # line's (no dashpot yet) while the pulse has already bent by sigma tau^2 (sigma = zeta w0,
+    # tau the time since contact); a correction in the one step that knows tau can fix the speed
+    # or the start, not both, so contacts spread by ~sigma dt^2 / t_c = |ln e| / S^2 about the
+    # centre (1.5 % at e = 0.2, S = 10.3). Bound: (1.6 |ln e| + 0.2) / S^2 (the 0.2: the
+    # spring's curvature, (w dt)^2 dt / 6), and 1 % for e >= 0.5 (0.73 % measured at 0.5).
     S = STEPS_PER_CONTACT
-    bound = max(0.01, (3.6 * abs(math.log(e)) + 0.4) / S**2)
+    bound = 0.01 if e >= 0.5 else (1.6 * abs(math.log(e)) + 0.2) / S**2
     assert np.all(np.abs(times / t_c - 1) < bound), times / t_c
