@@ -76,9 +76,11 @@ def sphere_mass(r: float, density: float):
 
 #: what a hooke contact's end steps need (hooke_coefficients)
 HookeLaw = wp.types.vector(length=8, dtype=wp.float32)
-#: the end-step correction needs this many steps per contact (w dt <= pi / 8); below, the plain
-#: discrete-matched law (no pulse to land on: its Newton solves lose their bracket)
-END_STEPS_MIN = 8.0
+#: the end-step correction needs this many steps per contact (w dt <= pi / 6) and a dashpot that
+#: decays by at most this much per step (sigma dt <= 0.2, e >= 0.2 at 8 steps per contact):
+#: beyond, the first step's Newton solve can lose its root, and the plain discrete-matched law runs
+END_STEPS_MIN = 6.0
+END_DECAY_MAX = 0.2
 
 
 @wp.func
@@ -88,70 +90,46 @@ def unit_pulse(x: float, sigma: float, w: float):
 
 
 @wp.func
-def pulse_rate(x: float, sigma: float, w: float):
-    return wp.exp(-sigma * x) * (wp.cos(w * x) - sigma * wp.sin(w * x) / w)
-
-
-@wp.func
 def pulse_start(target: float, sigma: float, w: float):
     """x with unit_pulse(x) = target (Newton from x = target; the pulse rises with slope <= 1)."""
     x = target
     for _ in range(4):
-        x = x - (unit_pulse(x, sigma, w) - target) / pulse_rate(x, sigma, w)
+        decay = wp.exp(-sigma * x)
+        rate = decay * (wp.cos(w * x) - sigma * wp.sin(w * x) / w)
+        x = x - (decay * wp.sin(w * x) / w - target) / rate
     return x
-
-
-@wp.func
-def end_scale(sigma: float, w: float, dt: float):
-    """K = max(1, e^(sigma dt) sin(w dt) / (w dt)): the smallest factor on the pulse's speed at
-    its zero crossings with which every contact's last step leaves (module doc)."""
-    return wp.max(1.0, wp.exp(sigma * dt) * wp.sin(w * dt) / (w * dt))
-
-
-@wp.func
-def end_steps_fit(sigma: float, w: float, dt: float, scale: float):
-    """Whether the end-step correction applies: enough steps per contact, and the first step's
-    overlap target (K dt) well below the pulse's peak."""
-    peak = unit_pulse(wp.atan2(w, sigma) / w, sigma, w)
-    return w * dt <= wp.pi / END_STEPS_MIN and scale * dt <= 0.8 * peak
-
-
-@wp.func
-def end_spread(sigma: float, w: float, dt: float, scale: float):
-    """How much shorter than the pulse a contact can come out, over entry and exit phases: the
-    first overlap is a straight line's, which starts the pulse up to delta_1 earlier
-    (unit_pulse(dt + delta_1) = K dt), and the exit line through the last overlap crosses zero up
-    to K^-1 unit_pulse(dt) - dt (or halfway there) earlier than the pulse."""
-    early = pulse_start(scale * dt, sigma, w) - dt
-    rev_half = wp.exp(0.5 * sigma * dt) * wp.sin(0.5 * w * dt) / w
-    rev_full = wp.exp(sigma * dt) * wp.sin(w * dt) / w
-    late = wp.min(0.0, wp.min(rev_half / scale - 0.5 * dt, rev_full / scale - dt))
-    return early - late
 
 
 @wp.func
 def hooke_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float):
     """(k', c', sqrt(k m*), dt, m*, sigma, w, K) of the discrete-matched spring-dashpot for one
-    (m*, R*) (module doc); K = 0: no end-step correction."""
+    (m*, R*) (module doc); K = 0: no end-step correction. sigma and w are the pulse's decay rate
+    and frequency, lengthened by half the end steps' spread so that contact times centre on
+    pi / w_d: the first overlap is a straight line's, which starts the pulse up to `early`
+    sooner (unit_pulse(dt + early) = K dt, one Newton step), and the exit line through the last
+    overlap crosses zero up to `late` before the pulse (at half or all of a step)."""
     w0 = wp.sqrt(k / m_eff)
     w = w0 * wp.sqrt(1.0 - zeta * zeta)
-    sigma = zeta * w0
-    scale = end_scale(sigma, w, dt)
-    fit = end_steps_fit(sigma, w, dt, scale)
-    if fit:
-        # the pulse lasts half the end steps' spread longer: contact times centre on pi / w_d
-        t_c = wp.pi / w + 0.5 * end_spread(sigma, w, dt, scale)
-        w = wp.pi / t_c
-        sigma = -ln_e / t_c
-        scale = end_scale(sigma, w, dt)
     theta = w * dt
+    fit = theta <= wp.pi / END_STEPS_MIN and zeta * w0 * dt <= END_DECAY_MAX
+    if fit:
+        sigma = zeta * w0
+        grow = wp.exp(sigma * dt)
+        s1 = wp.sin(theta)
+        c1 = wp.cos(theta)
+        scale = wp.max(1.0, grow * s1 / theta)
+        early = (scale * dt - s1 / (grow * w)) * grow / (c1 - sigma * s1 / w)
+        rev_half = wp.sqrt(grow * 0.5 * (1.0 - c1)) / w
+        late = wp.min(0.0, wp.min(rev_half / scale - 0.5 * dt, grow * s1 / (w * scale) - dt))
+        theta = wp.pi * dt / (wp.pi / w + 0.5 * (early - late))
     rho = wp.exp(theta * ln_e / wp.pi)
     sin_half = wp.sin(0.5 * theta)
     k_step = m_eff * ((1.0 - rho) * (1.0 - rho) + 4.0 * rho * sin_half * sin_half) / (dt * dt)
     c_step = (1.0 - rho * rho) * m_eff / dt
-    if not fit:
-        scale = 0.0
-    return HookeLaw(k_step, c_step, w0 * m_eff, dt, m_eff, sigma, w, scale)
+    scale = float(0.0)
+    if fit:  # K of the lengthened pulse: e^(sigma dt) sin(w dt) / (w dt), with e^(-sigma dt) = rho
+        scale = wp.max(1.0, 2.0 * sin_half * wp.sqrt(1.0 - sin_half * sin_half) / (theta * rho))
+    return HookeLaw(k_step, c_step, w0 * m_eff, dt, m_eff, -wp.log(rho) / dt, theta / dt, scale)
 
 
 @wp.func
