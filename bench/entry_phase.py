@@ -104,8 +104,10 @@ def pairs(e, S, device):
             "tc_mean": float(dtc.mean())}
 
 
-def gas_step_time(device, dims, steps):
-    """Wall seconds per step of a hooke gas in a walled box (e = 0.5, random velocities)."""
+def gas_step_times(device, dims, steps, rounds=7):
+    """Wall seconds per step of a hooke gas in a walled box (e = 0.5, random velocities), per
+    scheme: both simulations built first, then timed in alternation, best of `rounds` each (the
+    machine is shared; alternation exposes both to the same load)."""
     s = 2.4 * R
     ext = [n * s + 2 * R for n in dims]
     scene = dw.Scene.from_dict({
@@ -119,16 +121,21 @@ def gas_step_time(device, dims, steps):
     rng = np.random.default_rng(3)
     initial = {"x": np.asarray(p["position"], np.float32), "v": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
                "id": np.arange(n, dtype=np.int32), "radius": np.full(n, R, np.float32)}
-    sim = dw.Simulation(scene, devices=[device], initial=initial)
-    sim.step(20)  # compile, and let collisions start
-    best = math.inf
-    for _ in range(3):  # best of three: the machine is shared
-        C.sync(device)
-        t0 = time.perf_counter()
-        sim.step(steps)
-        C.sync(device)
-        best = min(best, (time.perf_counter() - t0) / steps)
-    sim.close()
+    sims = {}
+    for scheme in ("old", "new"):
+        use_scheme(scheme)
+        sims[scheme] = dw.Simulation(scene, devices=[device], initial=initial)
+        sims[scheme].step(20)  # compile, and let collisions start
+    best = {k: math.inf for k in sims}
+    for _ in range(rounds):
+        for scheme, sim in sims.items():
+            C.sync(device)
+            t0 = time.perf_counter()
+            sim.step(steps)
+            C.sync(device)
+            best[scheme] = min(best[scheme], (time.perf_counter() - t0) / steps)
+    for sim in sims.values():
+        sim.close()
     return best, n
 
 
@@ -137,16 +144,13 @@ def main():
     args = ap.parse_args()
     wp.init()
     if args.quick:
-        es, spcs, dims, steps = [0.5], [8.3, 19.9], (4, 4, 4), 20
+        es, spcs, dims, steps = [0.5], [8.3, 19.9], (4, 4, 4), 10
     else:
         es = [0.2, 0.5, 0.9, 1.0]
         spcs = [6.1, 8.3, 10.3, 12.7, 15.1, 19.9, 25.3, 31.6]  # non-integer (integers flatter the old scheme)
-        dims, steps = (12, 12, 12), 200
+        dims, steps = (12, 12, 12), 100
     res = C.Results(args, "entry_phase", restitutions=es, steps_per_contact=spcs, phases=PHASES, gas_dims=dims)
-    cost = {}
-    for scheme in ("old", "new"):
-        use_scheme(scheme)
-        cost[scheme], n = gas_step_time(args.device, dims, steps)
+    cost, n = gas_step_times(args.device, dims, steps)
     res.doc["step_time_s"] = cost
     res.doc["gas_particles"] = n
     res.doc["step_time_ratio_new_over_old"] = cost["new"] / cost["old"]

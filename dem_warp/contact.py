@@ -3,11 +3,30 @@
 Normal laws, with n pointing from j to i, overlap delta > 0 and v_n = (v_i - v_j) . n:
 - hooke: F_n = k' delta - c' v_n, the linear spring-dashpot with k = m* w0^2 and
   c = 2 zeta sqrt(k m*), where (k', c') are the values for which the *discrete* contact (one
-  symplectic-Euler step is a linear map with rotation theta and contraction rho) lasts exactly
-  pi / w_d and rebounds with exactly e: theta = w_d dt, rho = e^(theta/pi), c' = (1 - rho^2) m*/dt,
-  k' = m* ((1 - rho)^2 + 4 rho sin^2(theta/2)) / dt^2. k' -> k and c' -> c as dt -> 0; at 20 steps
-  per contact the plain (k, c) would miss e = 0.2 by -8 % and t_c by -4 %. The dashpot may pull
-  at the very end of a contact; keeping that tension is what makes the rebound equal e.
+  symplectic-Euler step is a linear map with rotation theta and contraction rho) follows the
+  continuous pulse: theta = w_d dt, rho = e^(theta/pi), c' = (1 - rho^2) m*/dt,
+  k' = m* ((1 - rho)^2 + 4 rho sin^2(theta/2)) / dt^2 (k' -> k and c' -> c as dt -> 0). The map's
+  overlaps are then samples of a damped sinusoid G (G(t + t_c) = -e G(t) exactly), but a contact
+  starts and ends inside a step: the incoming and outgoing lines are chords of G over steps at
+  different phases, so the plain map rebounds with e C(b) / C(a) (C: a chord's slope over G's
+  slope at its zero): up to 18 % off at e = 0.2 and 10 steps per contact, and exact only when
+  the step count is an integer. So the first and the last step of a contact are corrected, from
+  what the step sees (no state): the first (approaching, delta <= -v_n dt: the last step was a
+  straight line from outside, the contact began tau = delta / |v_n| ago) gets the force that puts
+  the next overlap on the pulse of slope |v_n| / K at its zero that passes through this overlap;
+  the last (separating, and the plain step would leave) gets the force that makes the outgoing
+  speed K x the slope at the zero of the pulse through this and the last overlap. So e holds for
+  every entry phase (float32 leaves ~1e-4). K = max(1, e^(sigma dt) sin(w dt) / (w dt)), sigma =
+  zeta w0, is the smallest factor with which the last step always leaves (a smaller one leaves
+  a sliver of overlap for one more, wrong, step). What cannot be had with one step per end is
+  the start as well: the first overlap is a straight line's while the pulse has already bent
+  (no dashpot acted before the step), so contact times spread by ~ sigma dt^2 (|ln e| / S^2 of
+  t_c at S steps per contact; the pulse is lengthened by half the spread, hooke_coefficients, so
+  they centre on pi / w_d): within 1 % for e >= 0.5 at 10 steps per contact, 2.2 % at e = 0.2
+  (tests/test_entry_phase.py). The correction is off (the plain matched law) below 6 steps per
+  contact or where the dashpot decays by more than 0.2 per step (END_STEPS_MIN, END_DECAY_MAX).
+  The dashpot may pull at the very end of a contact; keeping that tension is what makes the
+  rebound equal e.
 - hertz: F_n = 4/3 E* sqrt(R* delta) delta - 2 sqrt(5/6) zeta sqrt(S_n m*) v_n with
   S_n = 2 E* sqrt(R* delta) (the Tsuji / LIGGGHTS dashpot, zeta = -beta).
 Tangential (only compiled when mu > 0), on the relative velocity v_t at the contact point
