@@ -10,6 +10,8 @@ module doc). Both in the same run:
   - cost: wall seconds per step of a granular gas (hooke, e = 0.5, random velocities, 6 walls:
     every particle collides every few steps, so end steps are frequent), per scheme. Cost of a
     point = S x the step time (wall seconds per contact time).
+  - hertz (no end-step correction), the same pairs against the continuous hertz + Tsuji law
+    integrated by RK4 in NumPy (e_reference, tc_reference).
   - dt_fraction: S as a function of dt_fraction and e (S = t_c / (f dt_crit), both analytic), and
     per e the largest dt_fraction whose S, and every larger S swept, holds both errors < 1 %.
 
@@ -31,6 +33,7 @@ M = dw.materials
 from dem_warp import contact as CT  # noqa: E402
 
 R, RHO, K, V = 0.005, 2500.0, 1e4, 0.1
+E_MOD, NU = 1e7, 0.3  # hertz
 PHASES = 16
 
 
@@ -69,8 +72,35 @@ def steps_per_contact(e, dt_fraction):
     return t_contact(e) / (dt_fraction * M.hooke_critical_dt(K, m_eff, e))
 
 
-def pairs(e, S, device):
-    t_c = t_contact(e)
+def hertz_reference(e, steps=20000):
+    """(e, t_c) of the continuous hertz + Tsuji law for this head-on pair: RK4 in NumPy at a step
+    of ~t_c / 4000 (independent of the engine), zero crossings interpolated."""
+    m = 0.5 * M.sphere_mass(R, RHO)
+    c0 = 2.0 * M.effective_modulus(E_MOD, NU) * math.sqrt(0.5 * R)
+    zeta = M.damping_ratio(e)
+
+    def acc(d, rate):  # rate = d delta / dt = -v_n
+        if d <= 0:
+            return 0.0
+        return -(2.0 / 3.0 * c0 * d**1.5 + 2.0 * math.sqrt(5.0 / 6.0) * zeta * math.sqrt(c0 * m) * d**0.25 * rate) / m
+
+    d_max = (15.0 * m * V**2 / (16.0 * M.effective_modulus(E_MOD, NU) * math.sqrt(0.5 * R))) ** 0.4
+    h = 2.0 * 2.9432 * d_max / V / steps
+    d, r, t = 0.0, V, 0.0
+    while True:
+        k1 = (r, acc(d, r))
+        k2 = (r + 0.5 * h * k1[1], acc(d + 0.5 * h * k1[0], r + 0.5 * h * k1[1]))
+        k3 = (r + 0.5 * h * k2[1], acc(d + 0.5 * h * k2[0], r + 0.5 * h * k2[1]))
+        k4 = (r + h * k3[1], acc(d + h * k3[0], r + h * k3[1]))
+        dn = d + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        rn = r + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        if t > 0 and dn <= 0:
+            return -rn / V, t + h * d / (d - dn)
+        d, r, t = dn, rn, t + h
+
+
+def pairs(e, S, device, law="hooke", reference=None):
+    e_ref, t_c = reference if reference else (e, t_contact(e))
     dt = t_c / S
     pos, vel = [], []
     for p in range(PHASES):
@@ -81,7 +111,8 @@ def pairs(e, S, device):
     scene = dw.Scene.from_dict({
         "simulation": {"dt": dt, "force_dt": True, "steps": 1},
         "domain": {"lower": [-1, -1, -0.01], "upper": [1, 1, 0.01]},
-        "material": {"model": "hooke", "density": RHO, "stiffness": K, "restitution": e},
+        "material": ({"model": "hooke", "density": RHO, "stiffness": K, "restitution": e} if law == "hooke" else
+                     {"model": "hertz", "density": RHO, "youngs_modulus": E_MOD, "poisson_ratio": NU, "restitution": e}),
         "particles": [{"kind": "list", "radius": R, "positions": pos, "velocities": vel}],
     })
     sim = dw.Simulation(scene, devices=[device])
@@ -99,7 +130,7 @@ def pairs(e, S, device):
         inside = np.flatnonzero(g < 0)
         a, b = inside[0], inside[-1]
         times.append(((b + g[b] / (g[b] - g[b + 1])) - ((a - 1) + g[a - 1] / (g[a - 1] - g[a]))) * dt)
-    de, dtc = np.abs(rest / e - 1), np.abs(np.array(times) / t_c - 1)
+    de, dtc = np.abs(rest / e_ref - 1), np.abs(np.array(times) / t_c - 1)
     return {"e_worst": float(de.max()), "e_mean": float(de.mean()), "tc_worst": float(dtc.max()),
             "tc_mean": float(dtc.mean())}
 
@@ -170,6 +201,18 @@ def main():
                 rows.append(r)
                 print(f"{scheme} e={e} S={S}: e worst {r['e_worst']:.2e}, t_c worst {r['tc_worst']:.2e}", flush=True)
     use_scheme("new")
+    for e in es:  # hertz, no end-step correction: against the continuous law (RK4)
+        ref = hertz_reference(e)
+        for S in spcs:
+            if res.over_budget():
+                break
+            r = {"scheme": "hertz", "e": e, "S": S, "e_reference": ref[0], "tc_reference": ref[1],
+                 **pairs(e, S, args.device, "hertz", ref)}
+            r["worst"] = max(r["e_worst"], r["tc_worst"])
+            r["cost_s_per_contact"] = float("nan")
+            res.add(r)
+            rows.append(r)
+            print(f"hertz e={e} S={S}: e worst {r['e_worst']:.2e}, t_c worst {r['tc_worst']:.2e}", flush=True)
     # the largest dt_fraction per e: the smallest swept S from which on every larger S holds 1 %
     rec = {}
     for e in es:
