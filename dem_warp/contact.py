@@ -27,8 +27,14 @@ Normal laws, with n pointing from j to i, overlap delta > 0 and v_n = (v_i - v_j
   contact or where the dashpot decays by more than 0.2 per step (END_STEPS_MIN, END_DECAY_MAX).
   The dashpot may pull at the very end of a contact; keeping that tension is what makes the
   rebound equal e.
-- hertz: F_n = 4/3 E* sqrt(R* delta) delta - 2 sqrt(5/6) zeta sqrt(S_n m*) v_n with
-  S_n = 2 E* sqrt(R* delta) (the Tsuji / LIGGGHTS dashpot, zeta = -beta).
+- hertz: F_n = 4/3 E* sqrt(R* delta) delta - 2 sqrt(5/6) zeta sqrt(S_n m*) v_c with
+  S_n = 2 E* sqrt(R* delta) (the Tsuji / LIGGGHTS dashpot, zeta = -beta). The v_n a step sees
+  is the velocity that moved the spheres over the last step, half a step old; the dashpot takes
+  the velocity now, v_c = v_n + F_n dt / (2 m*) (the mean of the velocities before and after the
+  step), so its error is second order in dt (with v_n it was first order: contact times 1.9 %
+  short at e = 0.5 and 20 steps per contact, now 0.5 %; bench/entry_phase.py). No end-step
+  correction: the rebound still scatters with the entry phase (about +-1.5 % at e = 0.5 and 20
+  steps per contact, +-3 % at 10).
 Tangential (only compiled when mu > 0), on the relative velocity v_t at the contact point
 (spin included), with the matching torque -r_i n x F_t:
 - "viscous" (default): history-free regularised Coulomb friction,
@@ -197,18 +203,24 @@ def hooke_normal(delta: float, vn: float, coef: HookeLaw, k: float, zeta: float)
 
 @wp.func
 def hertz_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float):
-    """(2 E* sqrt(R*), sqrt(2 E* sqrt(R*) m*), 0): S_n = c0 sqrt(delta), sqrt(S_n m*) = c1 delta^(1/4)."""
+    """(2 E* sqrt(R*), sqrt(2 E* sqrt(R*) m*), dt / (2 m*)): S_n = c0 sqrt(delta),
+    sqrt(S_n m*) = c1 delta^(1/4), and the half step of the dashpot's centred velocity."""
     c0 = 2.0 * e_star * wp.sqrt(r_eff)
-    return wp.vec3(c0, wp.sqrt(c0 * m_eff), 0.0)
+    return wp.vec3(c0, wp.sqrt(c0 * m_eff), 0.5 * dt / m_eff)
 
 
 @wp.func
 def hertz_normal(delta: float, vn: float, coef: wp.vec3, k: float, zeta: float):
-    """(F_n, S_n, sqrt(S_n m*)) of the Hertz spring (2/3 S_n delta) with the Tsuji dashpot."""
+    """(F_n, S_n, sqrt(S_n m*)) of the Hertz spring (2/3 S_n delta) with the Tsuji dashpot, which
+    acts on the velocity at the step's time, v_c = v_n + F_n dt / (2 m*) (module doc), solved
+    in closed form: the force is linear in v_c."""
     root = wp.sqrt(delta)
     s_n = coef[0] * root
     damp = coef[1] * wp.sqrt(root)
-    return wp.vec3(0.6666666666666666 * s_n * delta - 1.8257418583505538 * zeta * damp * vn, s_n, damp)
+    spring = 0.6666666666666666 * s_n * delta
+    dashpot = 1.8257418583505538 * zeta * damp
+    v_c = (vn + spring * coef[2]) / (1.0 + dashpot * coef[2])
+    return wp.vec3(spring - dashpot * v_c, s_n, damp)
 
 
 @wp.func

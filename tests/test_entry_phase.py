@@ -1,4 +1,5 @@
-"""Every entry phase at 10 steps per contact: the hooke end-step correction (contact.py module doc).
+"""Every entry phase: the hooke end-step correction at 10 steps per contact, and the hertz
+dashpot's centred velocity at 20 (contact.py module doc).
 
 One simulation per restitution holds 16 head-on pairs and 16 spheres falling (no gravity) onto a
 z- wall; the contact of each begins at its own fraction of a step (phases (p + 0.5) / 16). The wall
@@ -83,3 +84,70 @@ def test_hooke_every_entry_phase_at_10_steps(e):
     S = STEPS_PER_CONTACT
     bound = 0.01 if e >= 0.5 else (1.6 * abs(math.log(e)) + 0.2) / S**2
     assert np.all(np.abs(times / t_c - 1) < bound), times / t_c
+
+
+E_MOD, NU = 1e7, 0.3
+
+
+def hertz_reference(e):
+    """(e, t_c) of the continuous hertz + Tsuji law for the pairs below: RK4 in NumPy at ~t_c / 4000."""
+    m = 0.5 * RHO * 4 / 3 * math.pi * R**3
+    e_star = E_MOD / (2 * (1 - NU**2))
+    c0 = 2 * e_star * math.sqrt(0.5 * R)
+    lg = math.log(e)
+    zeta = -lg / math.sqrt(math.pi**2 + lg**2)
+
+    def acc(d, rate):
+        return 0.0 if d <= 0 else -(2 / 3 * c0 * d**1.5 + 2 * math.sqrt(5 / 6) * zeta * math.sqrt(c0 * m) * d**0.25 * rate) / m
+
+    d_max = (15 * m * V**2 / (16 * e_star * math.sqrt(0.5 * R))) ** 0.4
+    h = 2 * 2.9432 * d_max / V / 8000
+    d, r, t = 0.0, V, 0.0
+    while True:
+        k1 = (r, acc(d, r))
+        k2 = (r + 0.5 * h * k1[1], acc(d + 0.5 * h * k1[0], r + 0.5 * h * k1[1]))
+        k3 = (r + 0.5 * h * k2[1], acc(d + 0.5 * h * k2[0], r + 0.5 * h * k2[1]))
+        k4 = (r + h * k3[1], acc(d + h * k3[0], r + h * k3[1]))
+        dn = d + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        rn = r + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        if t > 0 and dn <= 0:
+            return -rn / V, t + h * d / (d - dn)
+        d, r, t = dn, rn, t + h
+
+
+@pytest.mark.parametrize("e", [0.5, 0.9])
+def test_hertz_contact_time_every_entry_phase(e):
+    """Hertz at ~20 steps per contact (the default dt's count) against the continuous law: the
+    dashpot on the step's centred velocity keeps every contact time within 1 % (on the lagging
+    v_n: 1.9 % short at e = 0.5). The rebound has no end-step correction: it still scatters with
+    the entry phase, measured 2.6 % worst at e = 0.5, 0.4 % at 0.9; bounded here at 3 % / 1 %."""
+    e_ref, t_c = hertz_reference(e)
+    dt = t_c / 19.9
+    pos, vel = [], []
+    for p in range(PHASES):
+        gap = V * dt * (1.0 + (p + 0.5) / PHASES)
+        y = -0.9 + 0.1 * p
+        pos += [[-R - gap / 2, y, 0.006], [R + gap / 2, y, 0.006]]
+        vel += [[V / 2, 0, 0], [-V / 2, 0, 0]]
+    sc = scene([{"kind": "list", "radius": R, "positions": pos, "velocities": vel}],
+               {"model": "hertz", "density": RHO, "youngs_modulus": E_MOD, "poisson_ratio": NU, "restitution": e},
+               lower=(-1, -1, 0), upper=(1, 1, 0.012), dt=dt)
+    import dem_warp as dw
+
+    sim = dw.Simulation(sc)
+    order = np.argsort(sim.gather()["id"])
+    gaps = []
+    for _ in range(50):
+        sim.step(1)
+        x = sim.gather()["position"].astype(np.float64)[order]
+        gaps.append(x[1::2, 0] - x[0::2, 0] - 2 * R)
+    v = sim.gather()["velocity"].astype(np.float64)[order]
+    sim.close()
+    rest = (v[1::2, 0] - v[0::2, 0]) / V
+    times = []
+    for g in np.array(gaps).T:
+        inside = np.flatnonzero(g < 0)
+        a, b = inside[0], inside[-1]
+        times.append(((b + g[b] / (g[b] - g[b + 1])) - ((a - 1) + g[a - 1] / (g[a - 1] - g[a]))) * dt)
+    assert np.all(np.abs(np.array(times) / t_c - 1) < 0.01), np.array(times) / t_c
+    assert np.all(np.abs(rest / e_ref - 1) < (0.03 if e < 0.9 else 0.01)), rest / e_ref
