@@ -135,10 +135,11 @@ def pairs(e, S, device, law="hooke", reference=None):
             "tc_mean": float(dtc.mean())}
 
 
-def gas_step_times(device, dims, steps, rounds=7):
+def gas_step_times(device, dims, steps, rounds=7, bidisperse=False):
     """Wall seconds per step of a hooke gas in a walled box (e = 0.5, random velocities), per
     scheme: both simulations built first, then timed in alternation, best of `rounds` each (the
-    machine is shared; alternation exposes both to the same load)."""
+    machine is shared; alternation exposes both to the same load). bidisperse: every other
+    sphere 0.8 R, so half the pairs compute their own coefficients per contact."""
     s = 2.4 * R
     ext = [n * s + 2 * R for n in dims]
     scene = dw.Scene.from_dict({
@@ -152,6 +153,8 @@ def gas_step_times(device, dims, steps, rounds=7):
     rng = np.random.default_rng(3)
     initial = {"x": np.asarray(p["position"], np.float32), "v": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
                "id": np.arange(n, dtype=np.int32), "radius": np.full(n, R, np.float32)}
+    if bidisperse:
+        initial["radius"][1::2] = 0.8 * R
     sims = {}
     for scheme in ("old", "new"):
         use_scheme(scheme)
@@ -182,6 +185,11 @@ def main():
         dims, steps = (12, 12, 12), 100
     res = C.Results(args, "entry_phase", restitutions=es, steps_per_contact=spcs, phases=PHASES, gas_dims=dims)
     cost, n = gas_step_times(args.device, dims, steps)
+    cost_bi, _ = gas_step_times(args.device, dims, steps, bidisperse=True)
+    res.doc["step_time_s_bidisperse"] = cost_bi
+    res.doc["step_time_ratio_new_over_old_bidisperse"] = cost_bi["new"] / cost_bi["old"]
+    print(f"bidisperse gas: step {cost_bi['old'] * 1e3:.3f} ms old, {cost_bi['new'] * 1e3:.3f} ms new "
+          f"({cost_bi['new'] / cost_bi['old']:.3f}x)", flush=True)
     res.doc["step_time_s"] = cost
     res.doc["gas_particles"] = n
     res.doc["step_time_ratio_new_over_old"] = cost["new"] / cost["old"]

@@ -154,7 +154,7 @@ def hooke_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta
     scale = float(0.0)
     if fit:  # K of the lengthened pulse: e^(sigma dt) sin(w dt) / (w dt), with e^(-sigma dt) = rho
         scale = wp.max(1.0, 2.0 * sin_half * wp.sqrt(1.0 - sin_half * sin_half) / (theta * rho))
-    return HookeLaw(k_step, c_step, w0 * m_eff, dt, m_eff, -wp.log(rho) / dt, theta / dt, scale)
+    return HookeLaw(k_step, c_step, w0 * m_eff, dt, m_eff, -theta * ln_e / (wp.pi * dt), theta / dt, scale)
 
 
 @wp.func
