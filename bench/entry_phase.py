@@ -10,8 +10,9 @@ module doc). Both in the same run:
   - cost: wall seconds per step of a granular gas (hooke, e = 0.5, random velocities, 6 walls:
     every particle collides every few steps, so end steps are frequent), per scheme. Cost of a
     point = S x the step time (wall seconds per contact time).
-  - hertz (no end-step correction), the same pairs against the continuous hertz + Tsuji law
-    integrated by RK4 in NumPy (e_reference, tc_reference).
+  - hertz, old (the dashpot on the lagging v_n) and new (on the step's centred velocity; no
+    end-step correction), the same pairs against the continuous hertz + Tsuji law integrated by
+    RK4 in NumPy (e_reference, tc_reference).
   - dt_fraction: S as a function of dt_fraction and e (S = t_c / (f dt_crit), both analytic), and
     per e the largest dt_fraction whose S, and every larger S swept, holds both errors < 1 %.
 
@@ -53,12 +54,28 @@ def plain_hooke_normal(delta: float, vn: float, coef: wp.vec3, k: float, zeta: f
     return wp.vec3(coef[0] * delta - coef[1] * vn, k, coef[2])
 
 
-SHIPPED = (CT.hooke_coefficients, CT.hooke_normal)
+@wp.func
+def plain_hertz_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float):
+    c0 = 2.0 * e_star * wp.sqrt(r_eff)
+    return wp.vec3(c0, wp.sqrt(c0 * m_eff), 0.0)
+
+
+@wp.func
+def plain_hertz_normal(delta: float, vn: float, coef: wp.vec3, k: float, zeta: float):
+    """The hertz law before: the dashpot on the lagging v_n."""
+    root = wp.sqrt(delta)
+    s_n = coef[0] * root
+    damp = coef[1] * wp.sqrt(root)
+    return wp.vec3(0.6666666666666666 * s_n * delta - 1.8257418583505538 * zeta * damp * vn, s_n, damp)
+
+
+SHIPPED = (CT.hooke_coefficients, CT.hooke_normal, CT.hertz_coefficients, CT.hertz_normal)
+PLAIN = (plain_hooke_coefficients, plain_hooke_normal, plain_hertz_coefficients, plain_hertz_normal)
 
 
 def use_scheme(name: str):
-    """Point contact.py's hooke law at the old or the new functions; kernels built after this use it."""
-    CT.hooke_coefficients, CT.hooke_normal = SHIPPED if name == "new" else (plain_hooke_coefficients, plain_hooke_normal)
+    """Point contact.py's laws at the old or the new functions; kernels built after this use them."""
+    CT.hooke_coefficients, CT.hooke_normal, CT.hertz_coefficients, CT.hertz_normal = SHIPPED if name == "new" else PLAIN
     CT.contact_kernel.cache_clear()
 
 
@@ -135,7 +152,7 @@ def pairs(e, S, device, law="hooke", reference=None):
             "tc_mean": float(dtc.mean())}
 
 
-def gas_step_times(device, dims, steps, rounds=7, bidisperse=False):
+def gas_step_times(device, dims, steps, rounds=15, bidisperse=False):
     """Wall seconds per step of a hooke gas in a walled box (e = 0.5, random velocities), per
     scheme: both simulations built first, then timed in alternation, best of `rounds` each (the
     machine is shared; alternation exposes both to the same load). bidisperse: every other
@@ -182,7 +199,7 @@ def main():
     else:
         es = [0.2, 0.5, 0.9, 1.0]
         spcs = [6.1, 8.3, 10.3, 12.7, 15.1, 19.9, 25.3, 31.6]  # non-integer (integers flatter the old scheme)
-        dims, steps = (12, 12, 12), 100
+        dims, steps = (12, 12, 12), 50
     res = C.Results(args, "entry_phase", restitutions=es, steps_per_contact=spcs, phases=PHASES, gas_dims=dims)
     cost, n = gas_step_times(args.device, dims, steps)
     cost_bi, _ = gas_step_times(args.device, dims, steps, bidisperse=True)
@@ -208,19 +225,21 @@ def main():
                 res.add(r)
                 rows.append(r)
                 print(f"{scheme} e={e} S={S}: e worst {r['e_worst']:.2e}, t_c worst {r['tc_worst']:.2e}", flush=True)
+    refs = {e: hertz_reference(e) for e in es}
+    for scheme in ("old", "new"):  # hertz against the continuous law (RK4); old: the dashpot on v_n
+        use_scheme(scheme)
+        for e in es:
+            for S in spcs:
+                if res.over_budget():
+                    break
+                r = {"scheme": f"hertz {scheme}", "e": e, "S": S, "e_reference": refs[e][0], "tc_reference": refs[e][1],
+                     **pairs(e, S, args.device, "hertz", refs[e])}
+                r["worst"] = max(r["e_worst"], r["tc_worst"])
+                r["cost_s_per_contact"] = float("nan")
+                res.add(r)
+                rows.append(r)
+                print(f"hertz {scheme} e={e} S={S}: e worst {r['e_worst']:.2e}, t_c worst {r['tc_worst']:.2e}", flush=True)
     use_scheme("new")
-    for e in es:  # hertz, no end-step correction: against the continuous law (RK4)
-        ref = hertz_reference(e)
-        for S in spcs:
-            if res.over_budget():
-                break
-            r = {"scheme": "hertz", "e": e, "S": S, "e_reference": ref[0], "tc_reference": ref[1],
-                 **pairs(e, S, args.device, "hertz", ref)}
-            r["worst"] = max(r["e_worst"], r["tc_worst"])
-            r["cost_s_per_contact"] = float("nan")
-            res.add(r)
-            rows.append(r)
-            print(f"hertz e={e} S={S}: e worst {r['e_worst']:.2e}, t_c worst {r['tc_worst']:.2e}", flush=True)
     # the largest dt_fraction per e: the smallest swept S from which on every larger S holds 1 %
     rec = {}
     for e in es:
@@ -267,6 +286,25 @@ def plot(res, rows, es):
     a.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(res.png())
+    plt.close(fig)
+    fig, a = plt.subplots(figsize=(6.5, 4.8))
+    for e, c in zip(es, ("C0", "C1", "C2", "C3")):
+        for scheme, style in (("hertz old", "x:"), ("hertz new", "o-")):
+            rs = sorted([r for r in rows if r["scheme"] == scheme and r["e"] == e], key=lambda r: r["S"])
+            a.plot([r["S"] for r in rs], [max(r["e_worst"], 1e-6) for r in rs], style, color=c, label=f"e = {e}, {scheme}: e")
+            a.plot([r["S"] for r in rs], [max(r["tc_worst"], 1e-6) for r in rs], style, color=c, alpha=0.4,
+                   label=f"e = {e}, {scheme}: t_c")
+    a.axhline(0.01, color="gray", ls="--", lw=0.8)
+    a.set_xscale("log")
+    a.set_yscale("log")
+    a.set_xlabel("steps per contact")
+    a.set_ylabel("worst over 16 entry phases (vs RK4 of the continuous law)")
+    a.set_title(f"hertz, old (dashpot on v_n) vs new (on the centred velocity)\n{res.doc['machine']['device_name']}",
+                fontsize=9)
+    a.grid(True, which="both", alpha=0.3)
+    a.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(res.png("_hertz"))
     plt.close(fig)
 
 

@@ -28,7 +28,7 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
     ("scaling", lambda d: all(sum(r["owned"]) == r["N"] and (r["K"] == 1) == (r["ghosts"] == 0) for r in d["rows"])),
     ("accuracy", lambda d: min(r["restitution_error_mean"] for r in d["rows"]) < 0.01 and d["oblique"]),
     # old and new hooke scheme timed in one run; the new one's rebound holds at every entry phase
-    ("entry_phase", lambda d: {r["scheme"] for r in d["rows"]} == {"old", "new", "hertz"}
+    ("entry_phase", lambda d: {r["scheme"] for r in d["rows"]} == {"old", "new", "hertz old", "hertz new"}
      and d["step_time_ratio_new_over_old"] > 0 and all(r["e_worst"] < 1e-3 for r in d["rows"] if r["scheme"] == "new")),
     ("stability", lambda d: not {r.get("outcome") for r in d["rows"]} & {"blown_up", "undetected"}),
     ("gpu_checks", lambda d: all(r["bitwise_equal"] for r in d["rows"])),
