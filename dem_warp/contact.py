@@ -3,13 +3,38 @@
 Normal laws, with n pointing from j to i, overlap delta > 0 and v_n = (v_i - v_j) . n:
 - hooke: F_n = k' delta - c' v_n, the linear spring-dashpot with k = m* w0^2 and
   c = 2 zeta sqrt(k m*), where (k', c') are the values for which the *discrete* contact (one
-  symplectic-Euler step is a linear map with rotation theta and contraction rho) lasts exactly
-  pi / w_d and rebounds with exactly e: theta = w_d dt, rho = e^(theta/pi), c' = (1 - rho^2) m*/dt,
-  k' = m* ((1 - rho)^2 + 4 rho sin^2(theta/2)) / dt^2. k' -> k and c' -> c as dt -> 0; at 20 steps
-  per contact the plain (k, c) would miss e = 0.2 by -8 % and t_c by -4 %. The dashpot may pull
-  at the very end of a contact; keeping that tension is what makes the rebound equal e.
-- hertz: F_n = 4/3 E* sqrt(R* delta) delta - 2 sqrt(5/6) zeta sqrt(S_n m*) v_n with
-  S_n = 2 E* sqrt(R* delta) (the Tsuji / LIGGGHTS dashpot, zeta = -beta).
+  symplectic-Euler step is a linear map with rotation theta and contraction rho) follows the
+  continuous pulse: theta = w_d dt, rho = e^(theta/pi), c' = (1 - rho^2) m*/dt,
+  k' = m* ((1 - rho)^2 + 4 rho sin^2(theta/2)) / dt^2 (k' -> k and c' -> c as dt -> 0). The map's
+  overlaps are then samples of a damped sinusoid G (G(t + t_c) = -e G(t) exactly), but a contact
+  starts and ends inside a step: the incoming and outgoing lines are chords of G over steps at
+  different phases, so the plain map rebounds with e C(b) / C(a) (C: a chord's slope over G's
+  slope at its zero): up to 18 % off at e = 0.2 and 10 steps per contact, and exact only when
+  the step count is an integer. So the first and the last step of a contact are corrected, from
+  what the step sees (no state): the first (approaching, delta <= -v_n dt: the last step was a
+  straight line from outside, the contact began tau = delta / |v_n| ago) gets the force that puts
+  the next overlap on the pulse of slope |v_n| / K at its zero that passes through this overlap;
+  the last (separating, and the plain step would leave) gets the force that makes the outgoing
+  speed K x the slope at the zero of the pulse through this and the last overlap. So e holds for
+  every entry phase (float32 leaves ~1e-4). K = max(1, e^(sigma dt) sin(w dt) / (w dt)), sigma =
+  zeta w0, is the smallest factor with which the last step always leaves (a smaller one leaves
+  a sliver of overlap for one more, wrong, step). What cannot be had with one step per end is
+  the start as well: the first overlap is a straight line's while the pulse has already bent
+  (no dashpot acted before the step), so contact times spread by ~ sigma dt^2 (|ln e| / S^2 of
+  t_c at S steps per contact; the pulse is lengthened by half the spread, hooke_coefficients, so
+  they centre on pi / w_d): within 1 % for e >= 0.5 at 10 steps per contact, 2.2 % at e = 0.2
+  (tests/test_entry_phase.py). The correction is off (the plain matched law) below 6 steps per
+  contact or where the dashpot decays by more than 0.2 per step (END_STEPS_MIN, END_DECAY_MAX).
+  The dashpot may pull at the very end of a contact; keeping that tension is what makes the
+  rebound equal e.
+- hertz: F_n = 4/3 E* sqrt(R* delta) delta - 2 sqrt(5/6) zeta sqrt(S_n m*) v_c with
+  S_n = 2 E* sqrt(R* delta) (the Tsuji / LIGGGHTS dashpot, zeta = -beta). The v_n a step sees
+  is the velocity that moved the spheres over the last step, half a step old; the dashpot takes
+  the velocity now, v_c = v_n + F_n dt / (2 m*) (the mean of the velocities before and after the
+  step), so its error is second order in dt (with v_n it was first order: contact times 1.9 %
+  short at e = 0.5 and 20 steps per contact, now 0.5 %; bench/entry_phase.py). No end-step
+  correction: the rebound still scatters with the entry phase (about +-1.5 % at e = 0.5 and 20
+  steps per contact, +-3 % at 10).
 Tangential (only compiled when mu > 0), on the relative velocity v_t at the contact point
 (spin included), with the matching torque -r_i n x F_t:
 - "viscous" (default): history-free regularised Coulomb friction,
@@ -75,38 +100,129 @@ def sphere_mass(r: float, density: float):
     return density * FOUR_THIRDS_PI * r * r * r
 
 
+#: a normal law's per-contact coefficients (hooke_coefficients: what its end steps need too;
+#: hertz_coefficients: the first three), one type for both so the contact funcs are law-generic
+LawCoef = wp.types.vector(length=8, dtype=wp.float32)
+#: the end-step correction needs this many steps per contact (w dt <= pi / 6) and a dashpot that
+#: decays by at most this much per step (sigma dt <= 0.2, e >= 0.2 at 8 steps per contact):
+#: beyond, the first step's Newton solve can lose its root, and the plain discrete-matched law runs
+END_STEPS_MIN = 6.0
+END_DECAY_MAX = 0.2
+
+
+@wp.func
+def unit_pulse(x: float, sigma: float, w: float):
+    """The overlap a time x after a linear spring-dashpot contact began, per unit entry speed."""
+    return wp.exp(-sigma * x) * wp.sin(w * x) / w
+
+
+@wp.func
+def pulse_start(target: float, sigma: float, w: float):
+    """x with unit_pulse(x) = target (Newton from x = target; the pulse rises with slope <= 1)."""
+    x = target
+    for _ in range(4):
+        decay = wp.exp(-sigma * x)
+        rate = decay * (wp.cos(w * x) - sigma * wp.sin(w * x) / w)
+        x = x - (decay * wp.sin(w * x) / w - target) / rate
+    return x
+
+
 @wp.func
 def hooke_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float):
-    """(k', c', sqrt(k m*)) of the discrete-matched spring-dashpot for one (m*, R*) (module doc)."""
+    """(k', c', sqrt(k m*), dt, m*, sigma, w, K) of the discrete-matched spring-dashpot for one
+    (m*, R*) (module doc); K = 0: no end-step correction. sigma and w are the pulse's decay rate
+    and frequency, lengthened by half the end steps' spread so that contact times centre on
+    pi / w_d: the first overlap is a straight line's, which starts the pulse up to `early`
+    sooner (unit_pulse(dt + early) = K dt, one Newton step), and the exit line through the last
+    overlap crosses zero up to `late` before the pulse (at half or all of a step)."""
     w0 = wp.sqrt(k / m_eff)
-    theta = w0 * dt * wp.sqrt(1.0 - zeta * zeta)
+    w = w0 * wp.sqrt(1.0 - zeta * zeta)
+    theta = w * dt
+    fit = theta <= wp.pi / END_STEPS_MIN and zeta * w0 * dt <= END_DECAY_MAX
+    if fit:
+        sigma = zeta * w0
+        grow = wp.exp(sigma * dt)
+        s1 = wp.sin(theta)
+        c1 = wp.cos(theta)
+        scale = wp.max(1.0, grow * s1 / theta)
+        early = (scale * dt - s1 / (grow * w)) * grow / (c1 - sigma * s1 / w)
+        rev_half = wp.sqrt(grow * 0.5 * (1.0 - c1)) / w
+        late = wp.min(0.0, wp.min(rev_half / scale - 0.5 * dt, grow * s1 / (w * scale) - dt))
+        theta = wp.pi * dt / (wp.pi / w + 0.5 * (early - late))
     rho = wp.exp(theta * ln_e / wp.pi)
     sin_half = wp.sin(0.5 * theta)
     k_step = m_eff * ((1.0 - rho) * (1.0 - rho) + 4.0 * rho * sin_half * sin_half) / (dt * dt)
     c_step = (1.0 - rho * rho) * m_eff / dt
-    return wp.vec3(k_step, c_step, w0 * m_eff)
+    scale = float(0.0)
+    if fit:  # K of the lengthened pulse: e^(sigma dt) sin(w dt) / (w dt), with e^(-sigma dt) = rho
+        scale = wp.max(1.0, 2.0 * sin_half * wp.sqrt(1.0 - sin_half * sin_half) / (theta * rho))
+    return LawCoef(k_step, c_step, w0 * m_eff, dt, m_eff, -theta * ln_e / (wp.pi * dt), theta / dt, scale)
 
 
 @wp.func
-def hooke_normal(delta: float, vn: float, coef: wp.vec3, k: float, zeta: float):
-    """(F_n, k_eff, sqrt(k_eff m*)) of the linear spring-dashpot from its coefficients."""
-    return wp.vec3(coef[0] * delta - coef[1] * vn, k, coef[2])
+def hooke_entry(delta: float, speed: float, law: LawCoef):
+    """F_n of a contact's first step. It began tau = delta / speed ago (the last step was a
+    straight line from outside); the force puts the next overlap on the pulse of speed speed / K
+    at its zero that passes through this overlap."""
+    dt = law[3]
+    sigma = law[5]
+    w = law[6]
+    scale = law[7]
+    start = pulse_start(scale * delta / speed, sigma, w)  # the pulse's age now
+    d_next = speed / scale * unit_pulse(start + dt, sigma, w)
+    return law[4] * (speed - (d_next - delta) / dt) / dt
+
+
+@wp.func
+def hooke_exit(delta: float, vn: float, law: LawCoef):
+    """F_n of a contact's last step (separating; the next overlap would be <= 0). The pulse
+    through this overlap and the last one (delta + vn dt) crosses zero within the step; the
+    force makes the outgoing speed K x the pulse's speed there."""
+    dt = law[3]
+    sigma = law[5]
+    w = law[6]
+    s = wp.sin(w * dt)
+    p = (delta + vn * dt) * wp.exp(-sigma * dt) - delta * wp.cos(w * dt)
+    phase = wp.atan2(delta * s, p)  # w x the time left to the pulse's zero
+    amplitude = wp.sqrt(delta * s * delta * s + p * p) / s
+    v_out = law[7] * amplitude * w * wp.exp(-sigma * phase / w)
+    return law[4] * (v_out - vn) / dt
+
+
+@wp.func
+def hooke_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
+    """(F_n, k_eff, sqrt(k_eff m*)) of the linear spring-dashpot from its coefficients, the
+    first and last step of a contact corrected for where within the step it begins and ends."""
+    fn = coef[0] * delta - coef[1] * vn
+    if coef[7] > 0.0:
+        dt = coef[3]
+        if vn < 0.0 and delta <= -vn * dt:
+            fn = hooke_entry(delta, -vn, coef)
+        elif vn > 0.0 and delta <= (vn + fn * dt / coef[4]) * dt:
+            fn = hooke_exit(delta, vn, coef)
+    return wp.vec3(fn, k, coef[2])
 
 
 @wp.func
 def hertz_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float):
-    """(2 E* sqrt(R*), sqrt(2 E* sqrt(R*) m*), 0): S_n = c0 sqrt(delta), sqrt(S_n m*) = c1 delta^(1/4)."""
+    """(2 E* sqrt(R*), sqrt(2 E* sqrt(R*) m*), dt / (2 m*)): S_n = c0 sqrt(delta),
+    sqrt(S_n m*) = c1 delta^(1/4), and the half step of the dashpot's centred velocity."""
     c0 = 2.0 * e_star * wp.sqrt(r_eff)
-    return wp.vec3(c0, wp.sqrt(c0 * m_eff), 0.0)
+    return LawCoef(c0, wp.sqrt(c0 * m_eff), 0.5 * dt / m_eff, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 @wp.func
-def hertz_normal(delta: float, vn: float, coef: wp.vec3, k: float, zeta: float):
-    """(F_n, S_n, sqrt(S_n m*)) of the Hertz spring (2/3 S_n delta) with the Tsuji dashpot."""
+def hertz_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
+    """(F_n, S_n, sqrt(S_n m*)) of the Hertz spring (2/3 S_n delta) with the Tsuji dashpot, which
+    acts on the velocity at the step's time, v_c = v_n + F_n dt / (2 m*) (module doc), solved
+    in closed form: the force is linear in v_c."""
     root = wp.sqrt(delta)
     s_n = coef[0] * root
     damp = coef[1] * wp.sqrt(root)
-    return wp.vec3(0.6666666666666666 * s_n * delta - 1.8257418583505538 * zeta * damp * vn, s_n, damp)
+    spring = 0.6666666666666666 * s_n * delta
+    dashpot = 1.8257418583505538 * zeta * damp
+    v_c = (vn + spring * coef[2]) / (1.0 + dashpot * coef[2])
+    return wp.vec3(spring - dashpot * v_c, s_n, damp)
 
 
 @wp.func
@@ -231,7 +347,7 @@ def contact_response(law: str, friction: bool, history: bool, rolling: bool):
 
     @wp.func
     def respond(fi: wp.vec3, ti: wp.vec3, n: wp.vec3, delta: float, vn: float, vc: wp.vec3, w_rel: wp.vec3,
-                ri: float, r_eff: float, coef: wp.vec3, k: float, zeta: float, mu: float, mu_r: float, ct: wp.vec2,
+                ri: float, r_eff: float, coef: LawCoef, k: float, zeta: float, mu: float, mu_r: float, ct: wp.vec2,
                 zeta_t: float, xi_old: wp.vec3, dt: float):
         fk = normal_law(delta, vn, coef, k, zeta)
         fi = fi + n * fk[0]
@@ -282,7 +398,7 @@ def law_constants(law: str, tables: bool):
         return own_law, mat_i, mi, coef_same, ct_same
 
     @wp.func
-    def pair(own_law: TableRow, mat_i: int, mi: float, ri: float, coef_same: wp.vec3, ct_same: wp.vec2,
+    def pair(own_law: TableRow, mat_i: int, mi: float, ri: float, coef_same: LawCoef, ct_same: wp.vec2,
              j: int, rj: float, rsum: float, material: wp.array[wp.int32], n_materials: int,
              densities: wp.array[wp.float32], pair_table: wp.array[TableRow], density: float, stiffness: float,
              zeta: float, ln_e: float, modulus_pair: float, kt_ratio: float, dt: float):

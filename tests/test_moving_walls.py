@@ -3,7 +3,7 @@ contact-force reference and the momentum balance; K devices and restart bitwise.
 
 Two scenes (one kernel variant each, plus the loads variant of the second): `belt` (one sphere on a
 floor moving along itself, hooke with history friction) and `shaker` (spheres dropped in a box onto
-a vibrating floor plane, frictionless hooke, two devices possible)."""
+a vibrating floor plane, frictionless hertz, two devices possible)."""
 
 import math
 
@@ -19,6 +19,7 @@ MASS = RHO * 4.0 / 3.0 * math.pi * R ** 3
 G = 9.81
 K = 1.0e4
 U = 0.1  # belt speed
+E, NU = 1.0e7, 0.3  # the shaker's hertz material
 MU = 0.5
 
 
@@ -59,58 +60,64 @@ def shaker_scene(devices=1, amplitude=0.002, frequency=10.0, selection="grid", n
         "domain": {"lower": [0, 0, 0], "upper": [0.2, 0.07, 0.2], "walls": ["x-", "x+", "y-", "y+", "z-"],
                    "planes": [{"point": [0, 0, 0.01], "normal": [0, 0, 1], "load_point": [0.1, 0.035, 0.0],
                                "amplitude": [0, 0, amplitude], "frequency": frequency}]},
-        "material": {"model": "hooke", "density": RHO, "stiffness": K, "restitution": 0.5},
+        "material": {"model": "hertz", "density": RHO, "youngs_modulus": E, "poisson_ratio": NU, "restitution": 0.5},
         "particles": [{"kind": "lattice", "radius": R, "lower": [0.012, 0.011, 0.04], "upper": [0.188, 0.059, 0.15],
                        "count": [7, 2, 4], "spacing": 0.023, "jitter": 0.1, "seed": 4}],
         "devices": {"kind": "cpu", "count": devices, "selection": selection},
     })
 
 
-def hooke_wall_force(g, sim, point, normal, surface_velocity):
-    """NumPy reference of a frictionless hooke wall contact (the discrete-matched spring-dashpot of
-    contact.py's doc, written out here): (n, 3) force on each particle."""
-    m = RHO * 4.0 / 3.0 * np.pi * g["radius"].astype(np.float64) ** 3
-    e = 0.5
-    w0 = np.sqrt(K / m)
-    theta = w0 * sim.dt * np.sqrt(1.0 - (np.log(e) / np.hypot(np.pi, np.log(e))) ** 2)
-    rho = np.exp(theta * np.log(e) / np.pi)
-    k_step = m * ((1 - rho) ** 2 + 4 * rho * np.sin(theta / 2) ** 2) / sim.dt ** 2
-    c_step = (1 - rho ** 2) * m / sim.dt
+def hertz_wall_force(g, sim, point, normal, surface_velocity):
+    """NumPy reference of a frictionless hertz contact with a rigid wall, written out from the law
+    (contact.py's doc): E* = E / (1 - nu^2), R* = r, m* = m, S_n = 2 E* sqrt(R* delta), spring
+    2/3 S_n delta, the Tsuji dashpot 2 sqrt(5/6) beta sqrt(S_n m*) on the velocity at the step's
+    time v_c = v_n + F_n dt / (2 m*) (solved: F_n is linear in v_c). (n, 3) force on each particle."""
+    r = g["radius"].astype(np.float64)
+    m = RHO * 4.0 / 3.0 * np.pi * r ** 3
+    e_star = E / (1.0 - NU ** 2)
+    beta = -np.log(0.5) / np.hypot(np.pi, np.log(0.5))
     h = (g["position"] - point) @ normal
-    delta = g["radius"] - h
+    delta = np.maximum(r - h, 0.0)
     vn = (g["velocity"] - surface_velocity) @ normal
-    fn = np.where(delta > 0, k_step * delta - c_step * vn, 0.0)
+    s_n = 2.0 * e_star * np.sqrt(r * delta)
+    spring = 2.0 / 3.0 * s_n * delta
+    dashpot = 2.0 * np.sqrt(5.0 / 6.0) * beta * np.sqrt(s_n * m)
+    half = sim.dt / (2.0 * m)
+    fn = np.where(delta > 0, spring - dashpot * (vn + spring * half) / (1.0 + dashpot * half), 0.0)
     return fn[:, None] * normal[None]
 
 
 @pytest.mark.parametrize("neighbor", ["every_step", "skin"])
 def test_vibrating_floor_loads_match_a_numpy_reference_and_the_momentum_balance(neighbor):
     """At a step with contacts on the moving floor: (1) the floor's force and torque (about its
-    load point) equal a NumPy brute force of the hooke law with the floor's analytic position and
+    load point) equal a NumPy brute force of the hertz law with the floor's analytic position and
     velocity at that time; (2) all walls' forces add up to minus what the particles' momentum change
     says the walls did: sum m dv/dt - M g (pair forces cancel)."""
     sc = shaker_scene(neighbor=neighbor)
     sim = dw.Simulation(sc)
     amplitude, f = 0.002, 10.0
-    sim.step(int(0.1 / sim.dt))  # spheres have landed on the vibrating floor
+    sim.step(int(0.25 / sim.dt))  # spheres have landed on the vibrating floor
+    floor = len(sc.domain.walls)  # planes follow the box faces
+    normal = np.array([0.0, 0.0, 1.0])
     before = sim.gather()
     t = sim.time
+    offset = amplitude * math.sin(2 * math.pi * f * t)
+    speed = amplitude * 2 * math.pi * f * math.cos(2 * math.pi * f * t)
+    point = np.array([0, 0, 0.01 + offset])
+    f_particles = hertz_wall_force(before, sim, point, normal, np.array([0, 0, speed]))
     sim.want_loads(sim.step_count + 1)
     sim.step(1)
     after = sim.gather()
     loads = sim.wall_loads()
-    floor = len(sc.domain.walls)  # planes follow the box faces
-    offset = amplitude * math.sin(2 * math.pi * f * t)
-    speed = amplitude * 2 * math.pi * f * math.cos(2 * math.pi * f * t)
-    point, normal = np.array([0, 0, 0.01 + offset]), np.array([0.0, 0.0, 1.0])
-    f_particles = hooke_wall_force(before, sim, point, normal, np.array([0, 0, speed]))
     assert np.count_nonzero(f_particles[:, 2]) >= 3  # a real test: several spheres on the floor
     ref_force = -f_particles.sum(0)
     contact_points = before["position"] - before["radius"][:, None] * normal
     ref_torque = np.cross(contact_points - np.array([0.1, 0.035, 0.0]), -f_particles).sum(0)
     # the engine's overlaps come from float32 positions (the floor's too): 2 float32 spacings at 0.1 m
-    # per contact, times the stiffness; the torque's lever arms are < 0.15 m
-    atol = np.count_nonzero(f_particles[:, 2]) * K * 2 * float(np.spacing(np.float32(0.1)))
+    # per contact, times the stiffness S_n; float32 sums: 1e-6 of the force; lever arms < 0.15 m
+    s_max = 2.0 * E / (1.0 - NU ** 2) * math.sqrt(R * 0.05 * R)  # S_n at 5 % overlap
+    atol = (np.count_nonzero(f_particles[:, 2]) * s_max * 2 * float(np.spacing(np.float32(0.1)))
+            + 1e-6 * np.abs(f_particles).sum())
     assert np.allclose(loads["force"][floor], ref_force, rtol=0, atol=atol)
     assert np.allclose(loads["torque"][floor], ref_torque, rtol=0, atol=0.15 * atol)
     m = RHO * 4.0 / 3.0 * np.pi * before["radius"].astype(np.float64) ** 3
