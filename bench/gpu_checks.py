@@ -1,6 +1,8 @@
 """Correctness on the GPU: K partitions of one CUDA device give bitwise the same trajectory as
 one partition (both selections, rebalancing with array growth, tangential history, fast
-particles across 1- and 2-column slabs at Courant up to 3), as the CPU tests assert."""
+particles across 1- and 2-column slabs at Courant up to 3), as the CPU tests assert; and with
+contact candidates (neighbor.list = "skin": slot-major rows, the rebuild flag read every step)
+the same, plus another skin (other rebuild steps) bitwise and the every-step grid to round-off."""
 
 import json
 import sys
@@ -43,6 +45,29 @@ def main():
                        "s": time.perf_counter() - t0}
                 rows.append(row)
                 res.add(row)
+    listed = lambda sc, skin=0.1: sc.with_overrides(["neighbor.list='skin'", f"neighbor.skin={skin}"])
+    ref = dw.Simulation(listed(dam_break(1, twin=True, tangential="history")), devices=[args.device])
+    ref.step(400)
+    a = ref.gather()
+    grid = dw.Simulation(dam_break(1, twin=True, tangential="history"), devices=[args.device])
+    grid.step(400)
+    g = grid.gather()
+    cases = [(k, selection, 0.1) for k in (2, 4) for selection in ("grid", "prefix")] + [(1, "grid", 0.3)]
+    for k, selection, skin in cases:
+        t0 = time.perf_counter()
+        sim = dw.Simulation(listed(dam_break(k, selection, rebalance_every=50, twin=True, tangential="history"), skin),
+                            devices=[args.device] * k)
+        sim.step(400)
+        b = sim.gather()
+        stats = sim.stats
+        row = {"case": f"dam break, history, candidate list (skin {skin})", "partitions": k, "selection": selection,
+               "bitwise_equal": all(np.array_equal(a[key], b[key]) for key in a),
+               "migrated": sum(d["migrated"] for d in stats["devices"]),
+               "grows": sum(d["grows"] for d in stats["devices"]), "fallbacks": stats["fallbacks"],
+               "s": time.perf_counter() - t0, "rebuilds": stats["devices"][0]["rebuilds"],
+               "vs_every_step_max_dx": float(np.abs(b["position"] - g["position"]).max())}
+        rows.append(row)
+        res.add(row)
     for courant in (1.5, 3.0):  # every step sent within reach; slabs of 1 and 2 columns
         sc = lanes_state(7, courant)
         ref = dw.Simulation(sc, devices=[args.device])
