@@ -252,3 +252,27 @@ def test_fast_particles_across_narrow_slabs_equal_one_device():
             fallbacks += sim.stats["fallbacks"]
             sim.close()
     assert fallbacks > 10
+
+
+def test_cli_restart_from_a_checkpoint_is_bitwise(tmp_path):
+    """dam_break.toml with the list on 2 devices (history, rebalancing every 30 steps): 200 steps
+    straight equal 100 + a restart from the checkpoint (whose slots hold the packed springs)."""
+    common = ["--set", "neighbor.list='skin'", "--set", 'material.tangential="history"', "--set",
+              "devices.rebalance_every=30", "--set", 'devices.kind="cpu"', "--set", "simulation.output_every=100",
+              "--quiet"]
+
+    def dem(*args):
+        done = subprocess.run([sys.executable, "-m", "dem_warp", "run", str(ROOT / "scenes" / "dam_break.toml"),
+                               *map(str, args), *common], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+        assert done.returncode == 0, done.stderr
+
+    dem("--steps", 200, "--out", tmp_path / "full")
+    dem("--steps", 100, "--out", tmp_path / "half")
+    dem("--restart", tmp_path / "half" / "checkpoint.h5", "--steps", 200, "--out", tmp_path / "other")
+    frames = {}
+    for name in ("full", "other"):
+        with h5py.File(tmp_path / name / "traj.h5") as f:
+            frames[name] = {k: f["particles/all"][k]["value"][-1] for k in ("position", "velocity", "angular_velocity")}
+            assert f["particles/all/position/step"][-1] == 200
+    for key in frames["full"]:
+        assert np.array_equal(frames["full"][key], frames["other"][key]), key
