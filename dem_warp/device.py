@@ -204,9 +204,7 @@ class Device:
         a GPU), so no candidate is ever dropped."""
         t0 = time.perf_counter()
         cl = self.lists
-        if cl.width == 1:
-            cl.width = FIRST_WIDTH
-        cl.ensure(self.state.capacity)
+        cl.ensure(self.state.capacity, max(cl.width, FIRST_WIDTH))
         self.monitor[DISPLACEMENT:REMOVED + 1].zero_()  # the rebuild criterion starts afresh
         while True:
             inputs, outputs = self._contact_args()
@@ -394,6 +392,8 @@ class Device:
                                        f"has {count} ghosts of it (the list rebuild's ghost layout broke)")
                 self.counts["bytes_received"] += copy_run(*run, self.state, offset, stream=self.stream,
                                                           fields=self.state.dynamic)
+            if self.stream is not None:  # the owners integrate in place next step, on their own streams:
+                wp.synchronize_stream(self.stream)  # the copies must have read this step's values first
         self._timed("transfer", t0)
 
     def held(self) -> dict:
