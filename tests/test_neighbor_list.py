@@ -99,10 +99,11 @@ def reference():
 
 
 @pytest.mark.parametrize("devices,selection,rebalance_every,skin", [
-    (2, "grid", 0, None), (3, "prefix", 50, None), (2, "grid", 50, None), (1, "grid", 0, 0.3)])
+    (2, "grid", 0, None), (3, "prefix", 50, None), (2, "grid", 50, None), (1, "grid", 0, 0.3), (1, "grid", 0, 1.0)])
 def test_k_devices_and_another_skin_give_one_device_bitwise(reference, devices, selection, rebalance_every, skin):
-    """K devices (both selections, rebalancing, history) and a skin of 0.3 d instead of 0.1 d
-    (about a third of the rebuilds, at other steps) give bitwise the one-device trajectory."""
+    """K devices (both selections, rebalancing, history) and a skin of 0.3 d or 1 d instead of
+    0.1 d (a third, an eighth of the rebuilds, at other steps; at 1 d the rows outgrow their first
+    width and are grown and rebuilt) give bitwise the one-device trajectory."""
     sim = dw.Simulation(history_break(devices, selection, rebalance_every, skin))
     sim.step(600)
     got, (want, rebuilds) = sim.gather(), reference
@@ -114,6 +115,8 @@ def test_k_devices_and_another_skin_give_one_device_bitwise(reference, devices, 
         assert sim.stats["rebalances"] == (600 // rebalance_every if rebalance_every else 0)
     if skin is not None:
         assert sim.devices[0].counts["rebuilds"] < 0.6 * rebuilds
+    if skin == 1.0:
+        assert sim.devices[0].counts["list_grows"] > 0
 
 
 @pytest.mark.parametrize("devices", [1, 2])
