@@ -55,6 +55,7 @@ class Device:
         self.pending_inserted = 0  # inserted into the slab since the last grid build (not migrations)
         self.merging = True  # entries wait for the next grid build (the loaded ones, arrivals: receive)
         self._recorded = {}  # launches replayed between list rebuilds (_replay)
+        self.replay = True  # off when several CPU partitions launch from threads (simulation.py)
         self.host_tallies = empty_tallies(len(outlets) if outlets else 0)
         self.times = defaultdict(float)
         self.counts = defaultdict(int)
@@ -149,8 +150,9 @@ class Device:
         """Launch make() -> (kernel, dim, inputs, outputs). With contact candidates the launch is
         recorded after each grid build and replayed until the next: between rebuilds the arrays
         are the same objects, and packing a force kernel's 40 arguments costs more host time
-        than the launch itself (0.3 ms of a 2 ms step at 10k on the CPU)."""
-        if not self.model.listed:
+        than the launch itself (0.3 ms of a 2 ms step at 10k on the CPU). Not from several threads:
+        recorded CPU launches replayed from two threads crashed (1 run in 8, in the first steps)."""
+        if not (self.model.listed and self.replay):
             kernel, dim, inputs, outputs = make()
             wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs)
             return
@@ -243,9 +245,7 @@ class Device:
         a GPU), so no candidate is ever dropped."""
         t0 = time.perf_counter()
         cl = self.lists
-        if cl.width == 1:
-            cl.width = FIRST_WIDTH
-        cl.ensure(self.state.capacity)
+        cl.ensure(self.state.capacity, max(cl.width, FIRST_WIDTH))
         self.monitor[DISPLACEMENT:REMOVED + 1].zero_()  # the rebuild criterion starts afresh
         while True:
             inputs, outputs = self._contact_args()
@@ -447,6 +447,8 @@ class Device:
                                        f"has {count} ghosts of it (the list rebuild's ghost layout broke)")
                 self.counts["bytes_received"] += copy_run(*run, self.state, offset, stream=self.stream,
                                                           fields=self.state.dynamic)
+            if self.stream is not None:  # the owners integrate in place next step, on their own streams:
+                wp.synchronize_stream(self.stream)  # the copies must have read this step's values first
         self._timed("transfer", t0)
 
     def held(self) -> dict:

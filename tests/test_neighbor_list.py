@@ -99,10 +99,11 @@ def reference():
 
 
 @pytest.mark.parametrize("devices,selection,rebalance_every,skin", [
-    (2, "grid", 0, None), (3, "prefix", 50, None), (2, "grid", 50, None), (1, "grid", 0, 0.3)])
+    (2, "grid", 0, None), (3, "prefix", 50, None), (2, "grid", 50, None), (1, "grid", 0, 0.3), (1, "grid", 0, 1.0)])
 def test_k_devices_and_another_skin_give_one_device_bitwise(reference, devices, selection, rebalance_every, skin):
-    """K devices (both selections, rebalancing, history) and a skin of 0.3 d instead of 0.1 d
-    (about a third of the rebuilds, at other steps) give bitwise the one-device trajectory."""
+    """K devices (both selections, rebalancing, history) and a skin of 0.3 d or 1 d instead of
+    0.1 d (a third, an eighth of the rebuilds, at other steps; at 1 d the rows outgrow their first
+    width and are grown and rebuilt) give bitwise the one-device trajectory."""
     sim = dw.Simulation(history_break(devices, selection, rebalance_every, skin))
     sim.step(600)
     got, (want, rebuilds) = sim.gather(), reference
@@ -114,6 +115,8 @@ def test_k_devices_and_another_skin_give_one_device_bitwise(reference, devices, 
         assert sim.stats["rebalances"] == (600 // rebalance_every if rebalance_every else 0)
     if skin is not None:
         assert sim.devices[0].counts["rebuilds"] < 0.6 * rebuilds
+    if skin == 1.0:
+        assert sim.devices[0].counts["list_grows"] > 0
 
 
 @pytest.mark.parametrize("devices", [1, 2])
@@ -252,3 +255,27 @@ def test_fast_particles_across_narrow_slabs_equal_one_device():
             fallbacks += sim.stats["fallbacks"]
             sim.close()
     assert fallbacks > 10
+
+
+def test_cli_restart_from_a_checkpoint_is_bitwise(tmp_path):
+    """dam_break.toml with the list on 2 devices (history, rebalancing every 30 steps): 200 steps
+    straight equal 100 + a restart from the checkpoint (whose slots hold the packed springs)."""
+    common = ["--set", "neighbor.list='skin'", "--set", 'material.tangential="history"', "--set",
+              "devices.rebalance_every=30", "--set", 'devices.kind="cpu"', "--set", "simulation.output_every=100",
+              "--quiet"]
+
+    def dem(*args):
+        done = subprocess.run([sys.executable, "-m", "dem_warp", "run", str(ROOT / "scenes" / "dam_break.toml"),
+                               *map(str, args), *common], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+        assert done.returncode == 0, done.stderr
+
+    dem("--steps", 200, "--out", tmp_path / "full")
+    dem("--steps", 100, "--out", tmp_path / "half")
+    dem("--restart", tmp_path / "half" / "checkpoint.h5", "--steps", 200, "--out", tmp_path / "other")
+    frames = {}
+    for name in ("full", "other"):
+        with h5py.File(tmp_path / name / "traj.h5") as f:
+            frames[name] = {k: f["particles/all"][k]["value"][-1] for k in ("position", "velocity", "angular_velocity")}
+            assert f["particles/all/position/step"][-1] == 200
+    for key in frames["full"]:
+        assert np.array_equal(frames["full"][key], frames["other"][key]), key
