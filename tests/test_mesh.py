@@ -281,9 +281,10 @@ def test_mesh_load_balances_the_particles_momentum(tmp_path):
 
 def test_resting_bed_floor_force_is_its_weight(tmp_path):
     """A bed settled on the mesh plate (x and y periodic: no side wall carries weight by friction):
-    the plate's vertical force equals the bed's weight within 1 % (the bed's residual motion)."""
+    the plate's vertical force equals the bed's weight within 1 % (the bed's residual motion: at
+    8000 steps the mean speed is 2.5e-4 m/s and the force within 2e-5 of the weight, measured)."""
     sim = dw.Simulation(bed_scene(tmp_path, periodic=True))
-    sim.step(6000)
+    sim.step(8000)
     g = sim.gather()
     weight = (2500.0 * 4 / 3 * np.pi * g["radius"].astype(np.float64) ** 3).sum() * 9.81
     force, _ = gather_loads(sim)["plate"]
