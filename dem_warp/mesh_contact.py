@@ -42,9 +42,8 @@ import warp as wp
 
 from . import motion
 from .contact import (K_N, LN_E, MODULUS, MU, MU_R, SHEAR, WALL_REACH_STEPS, WALL_STEP_LIMIT, ZETA, TableRow,
-                      coulomb_friction, hertz_coefficients, hertz_normal, hertz_tangential_constants, history_friction,
-                      hooke_coefficients, hooke_normal, hooke_tangential_constants, rolling_torque, sphere_mass,
-                      tangential_spring)
+                      contact_response, hertz_coefficients, hertz_tangential_constants, hooke_coefficients,
+                      hooke_tangential_constants, sphere_mass)
 
 #: mesh contact slots per particle (tangential history): a sphere in a box corner has three
 MESH_SLOTS = 6
@@ -196,12 +195,11 @@ def mesh_kernel(law: str, friction: bool, history: bool, rolling: bool, tables: 
     """The mesh_forces kernel for one feature set (cached: one module per variant)."""
     from .integrate import WALL_STEP, WALL_STEP_ID  # monitor slots (integrate.py imports contact.py)
 
-    normal_law = hooke_normal if law == "hooke" else hertz_normal
     coefficients = hooke_coefficients if law == "hooke" else hertz_coefficients
     tangential_constants = hooke_tangential_constants if law == "hooke" else hertz_tangential_constants
     history = friction and history
-    viscous = friction and not history
     rolling = friction and rolling
+    respond = contact_response(law, friction, history, rolling)
 
     @wp.kernel(enable_backward=False, module="unique")
     def mesh_forces(
@@ -293,35 +291,32 @@ def mesh_kernel(law: str, friction: bool, history: bool, rolling: bool, tables: 
                     arm = q - mesh_centre[m]
                     vrel = vi - (mesh_velocity[m] + wp.cross(mesh_omega[m], arm))
                     coef = coefficients(mi, ri, row[MODULUS], row[K_N], row[ZETA], row[LN_E], dt)
-                    fk = normal_law(delta, wp.dot(vrel, n), coef, row[K_N], row[ZETA])
-                    fc = n * fk[0]
-                    tc = wp.vec3()
-                    roll = wp.vec3()
+                    ct = tangential_constants(row[SHEAR], row[MODULUS], kt_ratio, row[ZETA])
+                    xi_old = wp.vec3()
+                    if wp.static(history):
+                        best = matching_slot(tags, normals, claimed, m, n)
+                        if best >= 0:
+                            xi_old = springs[best]
+                            claimed[best] = 1
+                    vc = vrel
+                    w_rel = wi
                     if wp.static(friction):
-                        vrel = vrel - wp.cross(wi * ri, n)
-                        ft = wp.vec3()
-                        if wp.static(viscous):
-                            ft = coulomb_friction(vrel, n, fk[0], fk[2], row[MU], zeta_t)
-                        if wp.static(history):
-                            kg = tangential_spring(fk, tangential_constants(row[SHEAR], row[MODULUS], kt_ratio, row[ZETA]))
-                            best = matching_slot(tags, normals, claimed, m, n)
-                            xi_old = wp.vec3()
-                            if best >= 0:
-                                xi_old = springs[best]
-                                claimed[best] = 1
-                            ft, xi_new = history_friction(xi_old, vrel, n, fk[0], kg[0], kg[1], row[MU], dt)
-                            if used < MESH_SLOTS:
-                                slot_tag[base + used] = m
-                                slot_normal[base + used] = n
-                                slot_xi[base + used] = xi_new
-                            used += 1
-                        fc = fc + ft
-                        tc = wp.cross(n * (-ri), ft)
-                        if wp.static(rolling):
-                            roll = rolling_torque(wi - mesh_omega[m], fk[0], ri, row[MU_R])
+                        vc = vrel - wp.cross(wi * ri, n)
+                        w_rel = wi - mesh_omega[m]
+                    # the plane walls' and pairs' law sequence (contact.contact_response), on its own sums
+                    fc, tc, xi_new = respond(wp.vec3(), wp.vec3(), n, delta, wp.dot(vrel, n), vc, w_rel, ri, ri, coef,
+                                             row[K_N], row[ZETA], row[MU], row[MU_R], ct, zeta_t, xi_old, dt)
+                    if wp.static(history):
+                        if used < MESH_SLOTS:
+                            slot_tag[base + used] = m
+                            slot_normal[base + used] = n
+                            slot_xi[base + used] = xi_new
+                        used += 1
                     fi = fi + fc
-                    ti = ti + tc + roll
-                    # on the mesh: -fc at q and the rolling couple's reaction (torque about the mesh's point)
+                    ti = ti + tc
+                    # on the mesh: -fc at q and the rolling couple's reaction (tc less the lever's part),
+                    # torque about the mesh's point
+                    roll = tc - wp.cross(n * (-ri), fc)
                     load_force[i * n_meshes + m] = load_force[i * n_meshes + m] - fc
                     load_torque[i * n_meshes + m] = load_torque[i * n_meshes + m] - wp.cross(arm, fc) - roll
                     max_overlap = wp.max(max_overlap, delta / ri)
