@@ -33,7 +33,8 @@ FACES = ("x-", "x+", "y-", "y+", "z-", "z+")
 #: was built (m), an outlet removal this step (1), and the row length a list build needed when
 #: its rows were too short; the first two decide the next rebuild (zeroed at each list build)
 DISPLACEMENT, REMOVED, LIST_NEEDED = EXIT + len(FACES), EXIT + len(FACES) + 1, EXIT + len(FACES) + 2
-MONITOR_SIZE = LIST_NEEDED + 1
+MESH_SLOTS_NEEDED = LIST_NEEDED + 1  # mesh_contact.py: the most mesh contacts of one particle past its slots
+MONITOR_SIZE = MESH_SLOTS_NEEDED + 1
 
 
 @wp.func

@@ -193,7 +193,7 @@ def matching_slot(tags: SlotTags, normals: SlotVectors, claimed: SlotTags, m: in
 @functools.cache
 def mesh_kernel(law: str, friction: bool, history: bool, rolling: bool, tables: bool):
     """The mesh_forces kernel for one feature set (cached: one module per variant)."""
-    from .integrate import WALL_STEP, WALL_STEP_ID  # monitor slots (integrate.py imports contact.py)
+    from .integrate import MESH_SLOTS_NEEDED, WALL_STEP, WALL_STEP_ID  # monitor slots (integrate.py imports contact.py)
 
     coefficients = hooke_coefficients if law == "hooke" else hertz_coefficients
     tangential_constants = hooke_tangential_constants if law == "hooke" else hertz_tangential_constants
@@ -328,6 +328,8 @@ def mesh_kernel(law: str, friction: bool, history: bool, rolling: bool, tables: 
                 slot_tag[base + k] = EMPTY
                 slot_normal[base + k] = wp.vec3()
                 slot_xi[base + k] = wp.vec3()
+            if used > MESH_SLOTS:  # the extra contacts' springs restart from zero: Simulation warns
+                wp.atomic_max(monitor, MESH_SLOTS_NEEDED, float(used))
         if max_overlap > monitor[1]:
             wp.atomic_max(monitor, 1, max_overlap)
 

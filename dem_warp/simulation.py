@@ -44,10 +44,11 @@ import warnings
 from . import census, monitor
 from .device import Device
 from .lifecycle import Inserter
+from .mesh_contact import MESH_SLOTS
 from .outlets import OutletArrays, combine_tallies, COUNT as T_COUNT, CHECKSUM as T_CHECKSUM, MASS as T_MASS, TALLY
 from .domain import MIN_SLAB_COLUMNS, Decomposition
 from .exchange import SELECTIONS
-from .integrate import COURANT, DISPLACEMENT, OVERLAP, REMOVED
+from .integrate import COURANT, DISPLACEMENT, MESH_SLOTS_NEEDED, OVERLAP, REMOVED
 from .model import Model, check_precision
 from .state import EMPTY_SLOT, GATHERED
 from .transport import LocalTransport, copy_run
@@ -151,6 +152,7 @@ class Simulation:
         self._rebuild_next = True  # contact candidates (neighbour.py): the first step builds them
         self._merged = None  # the last monitor values judged (all devices and ranks)
         self._warned_unguarded = False
+        self._warned_mesh_slots = False
         self._loads_step = -1  # want_loads: the step whose wall loads are computed
         self._build_time = 0.0  # contact candidates: the time of the last build (moving walls' displacement)
         self.wall_time = 0.0
@@ -602,6 +604,13 @@ class Simulation:
         if courant >= 1.0:
             self.counters["courant_violations"] += 1
         monitor.check(merged, self.step_count, self.model, self._integrated, 1.0 if self.strict_courant else None)
+        if merged[MESH_SLOTS_NEEDED] > 0 and not self._warned_mesh_slots:
+            self._warned_mesh_slots = True
+            warnings.warn(
+                f"step {self.step_count}: a particle touched {int(merged[MESH_SLOTS_NEEDED])} mesh surfaces at once; "
+                f"tangential history is kept for {MESH_SLOTS} of them (mesh_contact.MESH_SLOTS), so the springs of "
+                "the others restart from zero each step (their friction acts as a stiff dashpot, without sticking)",
+                RuntimeWarning, stacklevel=3)
         if take_census:
             self._check_census(courant)
         for d in self.devices:

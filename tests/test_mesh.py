@@ -418,6 +418,31 @@ def test_a_sphere_too_fast_for_a_mesh_stops_the_run(box_file):
     assert sim.gather()["position"][0, 2] > -HALF + R  # stopped in front of the floor
 
 
+def test_more_mesh_contacts_than_slots_warn(tmp_path):
+    """A sphere resting in the apex of a concave 8-sided cone touches its 8 faces at once (one
+    contact per face of a concave corner), 2 more than the 6 mesh slots: the run warns once, naming
+    the count, instead of silently restarting two springs each step."""
+    import math
+
+    sides, r = 8, R
+    ring = [[0.02 * math.cos(2 * math.pi * k / sides), 0.02 * math.sin(2 * math.pi * k / sides), 0.02]
+            for k in range(sides)]
+    cone = trimesh.Trimesh(vertices=[[0.0, 0.0, 0.0]] + ring,
+                           faces=[[0, 1 + k, 1 + (k + 1) % sides] for k in range(sides)])
+    path = tmp_path / "cone.stl"
+    cone.export(path)
+    scene = dw.Scene.from_dict({
+        "simulation": {"gravity": [0, 0, -9.81], "steps": 400},
+        "domain": {"lower": [-0.03, -0.03, -0.01], "upper": [0.03, 0.03, 0.05], "meshes": [{"file": str(path)}]},
+        "material": HISTORY,
+        "particles": [{"kind": "list", "radius": r, "positions": [[0.0, 0.0, 0.012]]}],
+        "devices": {"kind": "cpu"},
+    })
+    sim = dw.Simulation(scene)
+    with pytest.warns(RuntimeWarning, match="touched 8 mesh surfaces at once"):
+        sim.step(int(0.1 / sim.dt))  # it lands after 0.03 s
+
+
 @pytest.mark.parametrize("name", ["silo", "drum", "vibrated"])
 def test_mesh_scene_runs_through_the_cli(tmp_path, name):
     """The shipped mesh scenes at a small size (60 steps, a frame every 20): they complete, the
