@@ -19,6 +19,7 @@ This module is NumPy only (no Warp).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -75,17 +76,61 @@ def clear_of_walls(x: np.ndarray, r: np.ndarray, walls) -> np.ndarray:
     return ok
 
 
+def walls_at(walls, t: float) -> tuple:
+    """The wall planes (model.Wall) where their prescribed motion (walls.py) has them at time t."""
+    out = []
+    for w in walls:
+        if not w.moving:
+            out.append(w)
+            continue
+        shift = (np.asarray(w.velocity) * t
+                 + np.asarray(w.amplitude) * math.sin(2.0 * math.pi * w.frequency * t))
+        out.append(dataclasses.replace(w, point=tuple(np.asarray(w.point) + shift), lo=tuple(np.asarray(w.lo) + shift),
+                                       hi=tuple(np.asarray(w.hi) + shift)))
+    return tuple(out)
+
+
+def triangle_distance(x: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """(N, T) distance from each point to each triangle (T, 3, 3): the face's plane where the
+    point projects inside the triangle, else the nearest of its three edges."""
+    a, b, c = tris[:, 0], tris[:, 1], tris[:, 2]
+    n = np.cross(b - a, c - a)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    rel = x[:, None, :] - a[None]  # (N, T, 3)
+    h = np.einsum("ntk,tk->nt", rel, n)
+    proj = x[:, None, :] - h[..., None] * n[None]
+    inside = np.ones(h.shape, bool)
+    for p0, p1 in ((a, b), (b, c), (c, a)):
+        inside &= np.einsum("ntk,tk->nt", np.cross(p1 - p0, proj - p0[None]), n) >= 0.0
+    dist = np.where(inside, np.abs(h), np.inf)
+    for p0, p1 in ((a, b), (b, c), (c, a)):
+        edge = p1 - p0
+        t = np.clip(np.einsum("ntk,tk->nt", x[:, None, :] - p0[None], edge) / np.sum(edge * edge, axis=1), 0.0, 1.0)
+        dist = np.minimum(dist, np.linalg.norm(x[:, None, :] - (p0[None] + t[..., None] * edge[None]), axis=2))
+    return dist
+
+
+def clear_of_meshes(x: np.ndarray, r: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Which centres keep their sphere (radii r) clear of every triangle (T, 3, 3), absolute."""
+    ok = np.ones(len(x), bool)
+    for c0 in range(0, len(x), 256):  # (256, T) distances at a time
+        ok[c0:c0 + 256] = np.all(triangle_distance(x[c0:c0 + 256], tris) >= r[c0:c0 + 256, None], axis=1)
+    return ok
+
+
 class Inserter:
     """The insertion state of a run: per region the count and mass inserted, the next event and
     the generator; the next id. `state()` / `Inserter(..., state=)` round-trip it through a
     checkpoint."""
 
-    def __init__(self, specs, density: float, walls, dt: float, next_id: int, state: dict | None = None):
+    def __init__(self, specs, density: float, walls, dt: float, next_id: int, state: dict | None = None,
+                 meshes=None):
         self.specs = tuple(specs)
         # one density for every region, or one per region (several materials)
         self.densities = [float(d) for d in density] if isinstance(density, (list, tuple)) else \
             [float(density)] * len(self.specs)
         self.walls = tuple(walls)
+        self.meshes = meshes  # mesh.MeshSet (None: no mesh walls): new spheres keep clear of them too
         self.dt = float(dt)
         self.next_id = int(next_id)
         self.inserted = [0] * len(self.specs)
@@ -169,7 +214,7 @@ class Inserter:
             count, mass = count - self.inserted[j], mass - self.inserted_mass[j]
             if count <= 0 or mass <= 0:
                 continue
-            x, r = self._place(j, count, mass, near_x, near_r)
+            x, r = self._place(j, count, mass, near_x, near_r, time)
             if not len(r):
                 continue
             xs.append(x)
@@ -194,13 +239,22 @@ class Inserter:
             return np.tile(np.asarray(s.velocity, np.float64), (k, 1))
         return self.rngs[j].uniform(s.velocity, s.velocity_max, size=(k, 3))
 
-    def _place(self, j: int, count: float, mass: float, near_x: np.ndarray, near_r: np.ndarray):
+    def _place(self, j: int, count: float, mass: float, near_x: np.ndarray, near_r: np.ndarray, time: float = 0.0):
         """Non-overlapping spheres (centres, radii) in region j until `count` spheres or `mass`
         (whichever comes first; the last sphere may pass the mass, which the next event owes
-        less), candidates in rounds of max(2 * the spheres owed, 16)."""
+        less), candidates in rounds of max(2 * the spheres owed, 16); clear of the walls and
+        meshes where their motion has them at `time`."""
         s = self.specs[j]
         r_big = s.radius_range[1]
         lo, hi = region_box(s)
+        walls = walls_at(self.walls, time)
+        tris = np.zeros((0, 3, 3))
+        if self.meshes is not None:  # the triangles whose box meets the region's, at `time`
+            from .motion import vertices_at
+
+            tris = vertices_at(self.meshes, time)[self.meshes.faces]
+            near = np.all((tris.min(axis=1) < hi + r_big) & (tris.max(axis=1) > lo - r_big), axis=1)
+            tris = tris[near]
         reach = r_big + (float(near_r.max()) if len(near_r) else r_big)
         inside = np.all((near_x > lo - reach) & (near_x < hi + reach), axis=1)
         ox, orad = near_x[inside], near_r[inside]
@@ -211,7 +265,9 @@ class Inserter:
         for _ in range(ROUNDS):
             r = generate.sample_radii(self._size(j), batch, self.rngs[j])
             cand = sample_in_region(s, r, self.rngs[j])
-            ok = clear_of_walls(cand, r, self.walls)
+            ok = clear_of_walls(cand, r, walls)
+            if len(tris):
+                ok &= clear_of_meshes(cand, r, tris)
             for c0 in range(0, len(ox), 4096):  # candidates x present spheres, in chunks
                 d = np.linalg.norm(cand[:, None, :] - ox[None, c0:c0 + 4096], axis=2)
                 ok &= np.all(d >= (r[:, None] + orad[None, c0:c0 + 4096]) * (1.0 + TOUCH), axis=1)

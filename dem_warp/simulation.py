@@ -125,7 +125,7 @@ class Simulation:
         self.model = Model.from_scene(scene, int(grid_n))
         self.outlets = OutletArrays(scene.outlets, self.model) if scene.outlets else None
         self.inserter = Inserter(scene.insertions, self._insertion_densities(scene), self.model.walls, self.model.dt,
-                                 n_ids, lifecycle.get("insertion"))
+                                 n_ids, lifecycle.get("insertion"), meshes=self.model.meshes)
         # outlet totals (count, checksum, mass per outlet) before this Simulation: a restart's
         self._removed_before = np.asarray(lifecycle.get("removed", [0] * (TALLY * len(scene.outlets))), np.uint64)
         self._inserted_now = (0, 0)  # (count, checksum) inserted by this Simulation

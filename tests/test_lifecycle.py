@@ -293,6 +293,33 @@ def test_census_catches_a_loss_while_inserting_and_removing():
 # --------------------------------------------------------------------------- the sampler
 
 
+def test_insertion_keeps_clear_of_mesh_walls_and_of_moving_planes(tmp_path):
+    """The sampler alone (NumPy): a box region cut by a horizontal mesh plate (two triangles over the
+    whole region, z = 0.07) and by a floor plane rising at 0.1 m/s (z = 0.03 at t = 0, 0.05 at the
+    event's t = 0.2 s): every new sphere is clear of the plate (|z - 0.07| >= r: the plate's plane,
+    inside its span) and in front of the floor where it is at that time (z - 0.05 >= r), and both
+    sides of the plate get spheres."""
+    import trimesh
+
+    plate = tmp_path / "plate.stl"
+    trimesh.Trimesh(vertices=[[-0.01, -0.01, 0.07], [0.07, -0.01, 0.07], [0.07, 0.04, 0.07], [-0.01, 0.04, 0.07]],
+                    faces=[[0, 1, 2], [0, 2, 3]]).export(plate)
+    d = copy.deepcopy(FLOW)
+    d["domain"]["meshes"] = [{"file": str(plate), "name": "plate"}]
+    d["insertions"] = [{"kind": "box", "lower": [0.0, 0.0, 0.04], "upper": [0.06, 0.03, 0.08], "rate": 1e5,
+                        "interval": 0.01, "radius": R, "seed": 4}]
+    scene = dw.Scene.from_dict(d)
+    floor = Wall((0.0, 0.0, 0.03), (0.0, 0.0, 1.0), velocity=(0.0, 0.0, 0.1))
+    ins = lifecycle.Inserter(scene.insertions, 2500.0, [floor], 1e-5, next_id=0, meshes=scene.mesh_set)
+    new = ins.insert(0.2, np.zeros((0, 3)), np.zeros(0))
+    z, r = new["position"][:, 2], new["radius"].astype(np.float64)
+    assert len(z) > 100
+    slack = 1e-9  # float32 radii and float64 rounding
+    assert np.all(np.abs(z - 0.07) >= r - slack)
+    assert np.all(z - 0.05 >= r - slack)
+    assert np.any(z < 0.07) and np.any(z > 0.07)
+
+
 def test_insertion_never_overlaps_spheres_or_walls_and_is_deterministic():
     """The sampler alone (NumPy): a box region half filled with present spheres and cut by a
     bounded wall plate; every new sphere lies inside the region, clear of the plate, and overlaps
