@@ -78,13 +78,14 @@ def clear_of_walls(x: np.ndarray, r: np.ndarray, walls) -> np.ndarray:
 
 def walls_at(walls, t: float) -> tuple:
     """The wall planes (model.Wall) where their prescribed motion (walls.py) has them at time t."""
+    from .motion import translation
+
     out = []
     for w in walls:
         if not w.moving:
             out.append(w)
             continue
-        shift = (np.asarray(w.velocity) * t
-                 + np.asarray(w.amplitude) * math.sin(2.0 * math.pi * w.frequency * t))
+        shift = translation(w.velocity, w.amplitude, w.frequency, t)[0]
         out.append(dataclasses.replace(w, point=tuple(np.asarray(w.point) + shift), lo=tuple(np.asarray(w.lo) + shift),
                                        hi=tuple(np.asarray(w.hi) + shift)))
     return tuple(out)

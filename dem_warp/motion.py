@@ -21,6 +21,16 @@ import numpy as np
 from .mesh import rotation_matrix
 
 
+def translation(velocity, amplitude, frequency, t: float) -> tuple:
+    """(s(t), s'(t)) of the translation u t + A sin(2 pi f t), float64: one wall (vectors) or
+    many (velocity, amplitude (n, 3), frequency (n,)). Planes (walls.py) and meshes share it."""
+    velocity, amplitude = np.asarray(velocity, np.float64), np.asarray(amplitude, np.float64)
+    phase = 2.0 * math.pi * np.asarray(frequency, np.float64) * t
+    shift = velocity * t + amplitude * np.sin(phase)[..., None]
+    speed = velocity + amplitude * (2.0 * math.pi * np.asarray(frequency, np.float64) * np.cos(phase))[..., None]
+    return shift, speed
+
+
 def spin(spec, t: float) -> tuple:
     """(angle theta [rad], angular speed [rad/s]) of the rotation at time t."""
     w, ramp = spec.angular_velocity, spec.ramp
@@ -35,10 +45,7 @@ def pose(spec, t: float, centre) -> dict:
     axis = np.asarray(spec.axis, np.float64)
     axis = axis / np.linalg.norm(axis)
     theta, speed = spin(spec, t)
-    phase = 2.0 * math.pi * spec.frequency * t
-    amplitude = np.asarray(spec.amplitude, np.float64)
-    shift = np.asarray(spec.velocity, np.float64) * t + amplitude * math.sin(phase)
-    velocity = np.asarray(spec.velocity, np.float64) + amplitude * (2.0 * math.pi * spec.frequency * math.cos(phase))
+    shift, velocity = translation(spec.velocity, spec.amplitude, spec.frequency, t)
     return {"rotation": rotation_matrix(axis * math.degrees(theta)), "centre": np.asarray(centre, np.float64) + shift,
             "omega": axis * speed, "velocity": velocity, "shift": shift}
 

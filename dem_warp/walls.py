@@ -1,7 +1,7 @@
 """Moving wall planes and wall loads.
 
 Motion: a plane's prescribed motion is a function of the simulation time only,
-x(t) = x0 + velocity t + A sin(2 pi f t), so a restart at step n puts it exactly where the
+x(t) = x0 + velocity t + A sin(2 pi f t) (motion.translation), so a restart at step n puts it exactly where the
 uninterrupted run had it (restart stays bitwise), and every device places it identically
 (K devices == 1 device). `place_walls` evaluates it on the device, in float64, before each
 step's forces: no host round trip, no per-step copy. The plane keeps its orientation; its
@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 import warp as wp
+
+from .motion import translation
 
 TWO_PI = 6.283185307179586
 
@@ -72,9 +74,8 @@ class WallMotion:
 def wall_displacement(motion: dict, t0: float, t1: float) -> float:
     """The largest distance any wall moved between times t0 and t1 (Model.wall_motion, float64):
     with contact candidates a rebuild is due when it exceeds skin / 2, like a particle's."""
-    def offset(t):
-        return motion["velocity"] * t + motion["amplitude"] * np.sin(TWO_PI * motion["frequency"] * t)[:, None]
-    return float(np.max(np.linalg.norm(offset(t1) - offset(t0), axis=1), initial=0.0))
+    moved = [translation(motion["velocity"], motion["amplitude"], motion["frequency"], t)[0] for t in (t0, t1)]
+    return float(np.max(np.linalg.norm(moved[1] - moved[0], axis=1), initial=0.0))
 
 
 def sum_loads(load_force, load_torque, stride: int, n_walls: int, begin: int, end: int) -> np.ndarray:
