@@ -551,8 +551,8 @@ def insert_candidate(cand: wp.array[wp.int32], pid: wp.array[wp.int32], base: in
 
 @functools.cache
 def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False, dense: bool = False,
-                   tables: bool = False, periodic: tuple = (), moving: bool = False, build: bool = False,
-                   loads: bool = False):
+                   tables: bool = False, periodic: tuple = (), moving: bool = False, ring: bool = False,
+                   build: bool = False, loads: bool = False):
     """The contact_forces kernel for one feature set (cached: one module per variant).
 
     dense: the grid also has a cell-start table over the device's window (a count per cell and
@@ -563,6 +563,9 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     and cells wrap and pair distances use the minimum image. A wrapped y row is searched afresh
     (rows are then out of key order); periodic z adds, per row, one run for the cell across the z
     faces; periodic x wraps the columns of one slab that holds them all (simulation.py).
+    ring: periodic x over several slabs (domain.py): the columns are not wrapped, the slab's ghosts
+    from across the wrap sit in the unwrapped columns -1 and n (grid.unwrapped_column), and pair
+    distances still take the minimum image in x.
     build: instead of forces, the same search writes each owned particle's contact candidates
     (neighbour.py): every particle within r_i + r_j + skin in partner-id order, then every wall
     whose plane is nearer than r_i + skin (-2 - w, in wall order); each candidate's spring comes
@@ -573,9 +576,10 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     wall's load point, to load_force / load_torque[w * load_stride + i] (rows zeroed before), for
     walls.sum_loads; launched only on steps whose loads are wanted.
     """
-    wrap_x = "x" in periodic
+    wrap_x = "x" in periodic and not ring
     wrap_y = "y" in periodic
     wrap_z = "z" in periodic
+    first_column = -1 if ring else 0  # the padding columns hold the ring's ghosts (grid.py)
     parts = 2 if wrap_z else 1  # runs per (x, y) row: the z window, and (wrap_z) the cell across the z faces
     from .integrate import LIST_NEEDED, SLOTS_NEEDED  # monitor slots (integrate.py imports this module)
 
@@ -678,7 +682,7 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
             cx = c[0] + dx
             if wp.static(wrap_x):
                 cx = (cx + dims[0]) % dims[0]
-            if cx >= 0 and cx < dims[0]:
+            if cx >= wp.static(first_column) and cx < dims[0] - wp.static(first_column):
                 j = int(-1)  # the three (x, y) rows of a column are searched in key order
                 for run in range(wp.static(3 * parts)):
                     cy = c[1] + run - 1

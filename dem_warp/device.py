@@ -61,6 +61,7 @@ class Device:
         self.counts = defaultdict(int)
         self.cell_start = None
         self.grid_args = model.grid.kernel_args()
+        self.ring = model.grid.n_columns if model.ring else 0  # the kernels' ring argument (grid.unwrapped_column)
         with self.scoped():  # every allocation and fill on this device's own stream
             self.prefix = PrefixSelector(model.rotation, model.slots, self.device, model.tables is not None,
                                          model.extra_fields)
@@ -176,7 +177,8 @@ class Device:
             grid_mod.compute_cell_keys,
             dim=n,
             inputs=[self.state.x, self.state.id, self.bounds, self.window[0], self.window[1],
-                    self.slab[0], self.slab[1], lower, inv_voxel, dims, shift_x, shift_y, wp.int64(g.dead_key)],
+                    self.slab[0], self.slab[1], lower, inv_voxel, dims, shift_x, shift_y, wp.int64(g.dead_key),
+                    self.ring],
             outputs=[self.keys, self.order, self.migrated],
         )
         self.counts["inserted"] += self.pending_inserted  # the build counts them as arrivals
@@ -190,7 +192,8 @@ class Device:
         wp.launch(grid_mod.search_keys, dim=N_BOUNDS, inputs=[self.keys, n, self.queries], outputs=[self.bounds])
         if g.dense:
             self.cell_count.zero_()
-            wp.launch(grid_mod.count_cells, dim=n, inputs=[self.state.x, self.bounds, self.window[0], lower, inv_voxel, dims],
+            wp.launch(grid_mod.count_cells, dim=n, inputs=[self.state.x, self.bounds, *self.window, self.ring, lower,
+                                                           inv_voxel, dims],
                       outputs=[self.cell_count])
             wp.utils.array_scan(self.cell_count, self.cell_start, inclusive=False)
         self.merging = False
@@ -262,7 +265,7 @@ class Device:
         t0 = time.perf_counter()
         m, s, c, cl = self.model, self.state, self.model.contact, self.lists
         if m.listed:
-            law, friction, walls, slots, rolling, _, tables, periodic, moving = m.features
+            law, friction, walls, slots, rolling, _, tables, periodic, moving, _ = m.features
 
             def launch(loads=False):
                 rows = self._load_outputs(loads)  # first: it sets the stride the inputs pass
@@ -355,7 +358,7 @@ class Device:
         counts come back with the monitor: no sync of its own)."""
         t0 = time.perf_counter()
         with self.scoped():
-            self.prefix.enqueue(self.state, self.bounds, self.n, self.slab, self.grid_args)
+            self.prefix.enqueue(self.state, self.bounds, self.n, self.slab, self.grid_args, self.ring)
         self._timed("select", t0)
 
     def read_back(self) -> np.ndarray:
@@ -469,7 +472,7 @@ class Device:
             # (a Warp slice may not start at the array's end: empty spans are not read)
             parts = [self.state.read(a, e) for a, e in spans if e > a] or [self.state.read(0, 0)]
         held = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-        held["cols"] = self.model.grid.columns_of(held["x"])
+        held["cols"] = self.columns_of(held["x"])
         if between:  # the live entries [0, live): the owned run by its place
             keep = held["id"] >= 0
             index = np.arange(len(keep))
@@ -491,7 +494,7 @@ class Device:
             parts = {name: np.concatenate([getattr(self.state, name)[a:e].numpy() for a, e in spans if e > a]
                                           + [np.zeros((0, 3) if name == "x" else 0, np.int32 if name == "id" else np.float32)])
                      for name in ("x", "radius", "id")}
-        cols = self.model.grid.columns_of(parts["x"])
+        cols = self.columns_of(parts["x"])
         keep = ((cols >= self.slab[0]) & (cols < self.slab[1]) & (parts["id"] >= 0)
                 & np.all((parts["x"] >= lo) & (parts["x"] <= hi), axis=1))
         return {k: v[keep] for k, v in parts.items()}
@@ -509,9 +512,12 @@ class Device:
             self.state.load(particles, offset=self.n)
         self.n += k
         self.merging = True
-        self.pending_inserted += int(np.count_nonzero(
-            (self.model.grid.columns_of(particles["x"]) >= self.slab[0])
-            & (self.model.grid.columns_of(particles["x"]) < self.slab[1])))
+        cols = self.columns_of(particles["x"])
+        self.pending_inserted += int(np.count_nonzero((cols >= self.slab[0]) & (cols < self.slab[1])))
+
+    def columns_of(self, x: np.ndarray) -> np.ndarray:
+        """Columns of local positions as this slab's grid build keys them (the ring's images too)."""
+        return self.model.grid.window_columns(x, self.window, self.model.ring)
 
     def column_counts(self) -> np.ndarray:
         """Owned particles per column of the slab, from the grid's column starts."""

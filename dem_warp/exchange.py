@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .grid import cell_of
+from .grid import cell_of, unwrapped_column
 from .state import State, move
 
 SELECTIONS = ("grid", "prefix")
@@ -40,14 +40,17 @@ def flag_outgoing(
     lower: wp.vec3,
     inv_voxel: float,
     dims: wp.vec3i,
+    ring: int,
     to_left: wp.array[wp.int32],
     to_right: wp.array[wp.int32],
 ):
+    """ring: periodic x over several slabs, the column count: a column is taken as the slab's
+    window sees it (grid.unwrapped_column), so one wrapped past a face is still next to it."""
     i = wp.tid()
     left = 0
     right = 0
     if i >= bounds[0] and i < bounds[1]:
-        col = cell_of(x[i], lower, inv_voxel, dims)[0]
+        col = unwrapped_column(cell_of(x[i], lower, inv_voxel, dims)[0], slab_lo - 1, slab_hi, ring)
         if col <= slab_lo:
             left = 1
         if col >= slab_hi - 1:
@@ -87,7 +90,7 @@ class PrefixSelector:
         self.scans = [wp.zeros(self.capacity, dtype=wp.int32, device=self.device) for _ in range(2)]
         self.out = {side: State(self.capacity, self.rotation, self.device, self.slots, self.materials, self.extra) for side in ("left", "right")}
 
-    def enqueue(self, state: State, bounds, n: int, slab, grid_args):
+    def enqueue(self, state: State, bounds, n: int, slab, grid_args, ring: int = 0):
         """Flag the owned particles by their new column, scan, compact into the send buffers,
         and write the two counts: all on the current stream, nothing read back."""
         self._ensure(n)
@@ -95,7 +98,7 @@ class PrefixSelector:
             self.counts.zero_()
             return
         lower, inv_voxel, dims = grid_args[:3]
-        wp.launch(flag_outgoing, dim=n, inputs=[state.x, bounds, n, slab[0], slab[1], lower, inv_voxel, dims],
+        wp.launch(flag_outgoing, dim=n, inputs=[state.x, bounds, n, slab[0], slab[1], lower, inv_voxel, dims, ring],
                   outputs=self.flags, device=self.device)
         for flags, scan, side in zip(self.flags, self.scans, ("left", "right")):
             wp.utils.array_scan(flags[:n], scan[:n], inclusive=True)

@@ -10,6 +10,12 @@ key range, so a particle reads 9 runs (27 voxels) with 9 searches.
 
 Entries that must not survive into the next step (stale ghosts, particles outside the device's
 keep window) get the dead key, one above every live key: the sort itself compacts them away.
+
+A key's column field is the column plus one: a padding column on either side of the domain. With
+periodic x over several slabs (the ring, domain.py) a slab's ghosts from across the wrap keep their
+wrapped positions but take the unwrapped column next to the slab (-1 left of column 0, n right of
+column n - 1: `unwrapped_column`), so a slab's window stays one contiguous key range, left ghosts
+first, and its columns are searched without a wrap; pair distances take the minimum image.
 """
 
 from __future__ import annotations
@@ -52,7 +58,8 @@ class GridSpec:
             else:
                 dims.append(max(1, math.ceil((hi - lo) / voxel)))
         dims = tuple(dims)
-        bits = tuple(max(1, math.ceil(math.log2(n))) if n > 1 else 1 for n in dims)
+        spans = (dims[0] + 2, dims[1], dims[2])  # x: the padding column on either side (module doc)
+        bits = tuple(max(1, math.ceil(math.log2(n))) if n > 1 else 1 for n in spans)
         if sum(bits) > 62:
             raise ValueError(
                 f"the domain spans {dims} voxels of side {voxel:g}: the cell sort key needs {sum(bits)} bits, "
@@ -83,14 +90,24 @@ class GridSpec:
         return self.dims[0]
 
     def column_key(self, column: int) -> int:
-        """Smallest key of voxel column `column` (column n_columns gives the end of the last)."""
-        return column << (self.bits[1] + self.bits[2])
+        """Smallest key of (unwrapped) voxel column `column`, -1 to n_columns (module doc); the
+        next column's gives the end of a column."""
+        return (column + 1) << (self.bits[1] + self.bits[2])
 
     def columns_of(self, x: np.ndarray) -> np.ndarray:
         """Column index of positions, with exactly the float32 arithmetic of the kernels."""
         inv = np.float32(1.0 / self.voxel)
         c = np.floor((x[:, 0].astype(np.float32) - np.float32(self.lower[0])) * inv)
         return np.clip(c, 0, self.dims[0] - 1).astype(np.int64)
+
+    def window_columns(self, x: np.ndarray, window: tuple, ring: bool) -> np.ndarray:
+        """Columns of positions as a device with keep window `window` sees them: on the ring the
+        image nearest the window (unwrapped_column), else columns_of."""
+        c = self.columns_of(x)
+        if not ring:
+            return c
+        n, centre2 = self.dims[0], window[0] + window[1]
+        return np.where(2 * c - centre2 > n, c - n, np.where(centre2 - 2 * c > n, c + n, c))
 
     def kernel_args(self):
         """(lower, inv_voxel, dims, shift_x, shift_y) as passed to the kernels."""
@@ -120,9 +137,24 @@ def cell_of(x: wp.vec3, lower: wp.vec3, inv_voxel: float, dims: wp.vec3i) -> wp.
 
 
 @wp.func
+def unwrapped_column(c: int, window_lo: int, window_hi: int, ring: int) -> int:
+    """Column c as a slab with columns [window_lo, window_hi] sees it: with `ring` = n columns
+    (periodic x over several slabs) the image c - n, c or c + n nearest the window's centre (at
+    most one image lies in a window narrower than n); ring = 0: c."""
+    if ring > 0:
+        centre2 = window_lo + window_hi
+        if 2 * c - centre2 > ring:
+            return c - ring
+        if centre2 - 2 * c > ring:
+            return c + ring
+    return c
+
+
+@wp.func
 def cell_key(ix: int, iy: int, iz: int, shift_x: int, shift_y: int) -> wp.int64:
+    """ix: -1 to n_columns (the padding columns, module doc)."""
     return (
-        (wp.int64(ix) << wp.int64(shift_x))
+        (wp.int64(ix + 1) << wp.int64(shift_x))
         | (wp.int64(iy) << wp.int64(shift_y))
         | wp.int64(iz)
     )
@@ -168,6 +200,7 @@ def compute_cell_keys(
     shift_x: int,
     shift_y: int,
     dead_key: wp.int64,
+    ring: int,
     keys: wp.array[wp.int64],
     order: wp.array[wp.int32],
     migrated: wp.array[wp.int32],
@@ -176,16 +209,18 @@ def compute_cell_keys(
     columns outside [keep_lo, keep_hi].
 
     Arrivals (entries past last step's live ones) that land in the slab are counted as migrated.
+    ring: periodic x over several slabs, the number of columns (unwrapped_column), else 0.
     """
     i = wp.tid()
     order[i] = i
     c = cell_of(x[i], lower, inv_voxel, dims)
+    col = unwrapped_column(c[0], keep_lo, keep_hi, ring)
     stale = i < prev_bounds[0] or (i >= prev_bounds[1] and i < prev_bounds[2]) or pid[i] < 0
-    if stale or c[0] < keep_lo or c[0] > keep_hi:
+    if stale or col < keep_lo or col > keep_hi:
         keys[i] = dead_key
     else:
-        keys[i] = cell_key(c[0], c[1], c[2], shift_x, shift_y)
-        if i >= prev_bounds[2] and c[0] >= slab_lo and c[0] < slab_hi:
+        keys[i] = cell_key(col, c[1], c[2], shift_x, shift_y)
+        if i >= prev_bounds[2] and col >= slab_lo and col < slab_hi:
             wp.atomic_add(migrated, 0, 1)
 
 
@@ -226,6 +261,8 @@ def count_cells(
     x: wp.array[wp.vec3],
     bounds: wp.array[wp.int32],
     window_lo: int,
+    window_hi: int,
+    ring: int,
     lower: wp.vec3,
     inv_voxel: float,
     dims: wp.vec3i,
@@ -235,7 +272,8 @@ def count_cells(
     i = wp.tid()
     if i < bounds[2]:
         c = cell_of(x[i], lower, inv_voxel, dims)
-        wp.atomic_add(counts, ((c[0] - window_lo) * dims[1] + c[1]) * dims[2] + c[2], 1)
+        col = unwrapped_column(c[0], window_lo, window_hi, ring)
+        wp.atomic_add(counts, ((col - window_lo) * dims[1] + c[1]) * dims[2] + c[2], 1)
 
 
 @wp.kernel

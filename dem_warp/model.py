@@ -101,7 +101,8 @@ class Model:
     box: tuple = ((-UNBOUNDED,) * 3, (UNBOUNDED,) * 3)  # absolute domain (lower, upper): centres stay inside
     faces: tuple = ()  # domain.walls: the box faces that are walls (the first len(faces) of `walls`)
     tables: ContactTables | None = None  # several materials: per-pair constants (None: `contact` is all)
-    periodic: tuple = ()  # domain.periodic: the axes ("x", "y", "z") that wrap around (x: one slab only)
+    periodic: tuple = ()  # domain.periodic: the axes ("x", "y", "z") that wrap around
+    ring: bool = False  # periodic x over several slabs: the slabs form a ring (domain.py)
     radius_max: float = 0.0  # the largest radius, initial or inserted (the voxel is its diameter, + skin)
     skin: float = 0.0  # neighbor.list = "skin": the candidate list's skin (m; the voxel is d_max + skin); 0: none
     meshes: object = None  # mesh.MeshSet of the domain's triangle-mesh walls (None: no mesh code at all)
@@ -137,9 +138,9 @@ class Model:
     @property
     def features(self) -> tuple:
         """The compile-time feature set: (law, friction, walls, history slots, rolling resistance,
-        dense cell table, per-pair material tables, periodic axes, moving walls)."""
+        dense cell table, per-pair material tables, periodic axes, moving walls, ring of slabs)."""
         return (self.law, self.rotation, self.has_walls, self.slots, self.contact.rolling_friction > 0, self.grid.dense,
-                self.tables is not None, self.periodic, self.moving_walls)
+                self.tables is not None, self.periodic, self.moving_walls, self.ring)
 
     @property
     def extra_fields(self) -> tuple:
@@ -156,8 +157,9 @@ class Model:
         return self.tables.density if self.tables is not None else (self.contact.density,)
 
     @staticmethod
-    def from_scene(scene, n_particles: int | None = None) -> "Model":
-        """`n_particles` (one more than the largest id) overrides the scene's for given states."""
+    def from_scene(scene, n_particles: int | None = None, n_slabs: int = 1) -> "Model":
+        """`n_particles` (one more than the largest id) overrides the scene's for given states;
+        n_slabs: the slabs of the decomposition (periodic x over several is a ring)."""
         n_particles = scene.n_particles if n_particles is None else n_particles
         lower, upper = scene.domain.lower, scene.domain.upper
         origin = tuple(0.5 * (float(lo) + float(hi)) for lo, hi in zip(lower, upper))
@@ -202,6 +204,7 @@ class Model:
             box=(tuple(float(v) for v in lower), tuple(float(v) for v in upper)),
             faces=tuple(scene.domain.walls),
             periodic=tuple(scene.domain.periodic),
+            ring="x" in scene.domain.periodic and n_slabs > 1,
             radius_max=float(scene.radius_max),
             skin=float(scene.skin * 2.0 * scene.radius_max),
             meshes=scene.mesh_set,

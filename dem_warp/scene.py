@@ -431,7 +431,8 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("periodic", "other", "Axes that wrap around: a sphere leaving through one face re-enters through the "
             "opposite one, and contacts across the faces use the minimum image. Neither face of a periodic axis "
             "may be a wall or an outlet face, and its length must span at least 3 voxels (3 largest diameters). "
-            "Periodic x (the slab axis) runs on one device for now.", 'periodic = ["y", "z"]', (),
+            "Periodic x (the slab axis) on several devices closes the slabs into a ring: the first and the "
+            "last slab exchange across the wrap.", 'periodic = ["y", "z"]', (),
             allowed="a list of distinct names from 'x', 'y', 'z'"),
         Key("meshes", "other", "Triangle-mesh walls read from STL (binary or ASCII) or OBJ files, each a table of "
             "the keys in [domain.meshes] below (`[[domain.meshes]]`).", 'meshes = [{file = "meshes/plate.stl"}]',
@@ -969,14 +970,17 @@ class Scene:
         lo, hi = np.array(dom.lower), np.array(dom.upper)
         tol = _TOL * float(np.max(hi - lo))
         boxes = []
+        closed = np.array([a not in dom.periodic for a in "xyz"])  # across a periodic face a sphere may straddle it
         for i, block in enumerate(self.particles):
             p, r = pos[off[i] : off[i + 1]], rad[off[i] : off[i + 1], None]
-            outside = np.any((p - r < lo - tol) | (p + r > hi + tol), axis=1)
+            reach = r * closed
+            outside = np.any((p - reach < lo - tol) | (p + reach > hi + tol), axis=1)
             if outside.any():
                 j = int(np.argmax(outside))
                 key = f"particles[{i}].positions[{j}]" if block.kind == "list" else f"particles[{i}]"
                 raise SceneError(src, key, _rounded(p[j]), f"the sphere of radius {r[j, 0]:g} at this centre leaves "
-                                 f"the domain {_show(dom.lower)}..{_show(dom.upper)}; every sphere must fit inside")
+                                 f"the domain {_show(dom.lower)}..{_show(dom.upper)}; every sphere must fit inside "
+                                 "(on a periodic axis: its centre)")
             boxes.append(((p - r).min(axis=0), (p + r).max(axis=0)))
         for j, (lo_j, hi_j) in enumerate(boxes):
             for i, (lo_i, hi_i) in enumerate(boxes[:j]):
@@ -1000,9 +1004,6 @@ class Scene:
             raise SceneError(src, "devices.count", self.devices.count,
                              f"the domain's x extent {extent:g} holds {columns} voxel columns of {self.voxel_size:g} "
                              f"(2 * radius_max, times 1 + skin with a skin list) and each device needs >= 2, so at most {columns // 2} device(s)")
-        if "x" in dom.periodic and self.devices.count > 1:
-            raise SceneError(src, "devices.count", self.devices.count, "periodic x (domain.periodic) runs on one "
-                             "device for now (the ring of slabs is not built): use 1, or make x non-periodic")
         for axis in dom.periodic:  # grid.GridSpec.build: the neighbour rows across the wrap must differ
             a = "xyz".index(axis)
             length = dom.upper[a] - dom.lower[a]

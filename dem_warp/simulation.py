@@ -54,6 +54,8 @@ from .state import EMPTY_SLOT, GATHERED
 from .transport import LocalTransport, copy_run
 from .walls import wall_displacement
 
+LEFT, RIGHT, OWNED = range(3)  # a transport key's third part: a run travelling left, right, or an owned run
+SIDES = {LEFT: "left", RIGHT: "right"}
 CUDA_MONITOR_EVERY = 10  # a monitor read is a host sync; on one GPU check every few steps
 
 
@@ -70,14 +72,8 @@ def reach_columns(courant: float) -> int:
 def pairs_within_reach(old, new, reach: int) -> list:
     """(j, i) for every slab j of `old` whose owned columns, widened by `reach`, meet slab i's
     keep window in `new`: where j's particles can be now, for owned and ghost copies."""
-    pairs = []
-    for i in range(new.n_devices):
-        lo, hi = new.keep_window(i)
-        for j in range(old.n_devices):
-            olo, ohi = old.slab(j)
-            if j != i and olo - reach <= hi and ohi - 1 + reach >= lo:
-                pairs.append((j, i))
-    return pairs
+    return [(j, i) for i in range(new.n_devices) for j in range(old.n_devices)
+            if j != i and old.reaches(j, new.keep_window(i), reach)]
 
 
 def resolve_devices(devices, kind: str, count: int) -> list:
@@ -122,7 +118,13 @@ class Simulation:
         lifecycle = lifecycle or {}
         n_ids = scene.n_particles if initial is None or not len(initial["id"]) else int(np.max(initial["id"])) + 1
         grid_n = lifecycle.get("grid_particles") or max(n_ids, self._expected_particles(scene))
-        self.model = Model.from_scene(scene, int(grid_n))
+        if device is not None and devices is None:
+            devices = [device] * spec.count
+        names = resolve_devices(devices, spec.kind, spec.count)
+        self.transport = transport or LocalTransport()
+        first = self.transport.first[self.transport.rank] if transport is not None else 0
+        self.n_slabs = self.transport.n_slabs if transport is not None else len(names)
+        self.model = Model.from_scene(scene, int(grid_n), self.n_slabs)
         self.outlets = OutletArrays(scene.outlets, self.model) if scene.outlets else None
         self.inserter = Inserter(scene.insertions, self._insertion_densities(scene), self.model.walls, self.model.dt,
                                  n_ids, lifecycle.get("insertion"), meshes=self.model.meshes)
@@ -130,16 +132,6 @@ class Simulation:
         self._removed_before = np.asarray(lifecycle.get("removed", [0] * (TALLY * len(scene.outlets))), np.uint64)
         self._inserted_now = (0, 0)  # (count, checksum) inserted by this Simulation
         self._first_inserted = self.inserter.next_id
-        if device is not None and devices is None:
-            devices = [device] * spec.count
-        names = resolve_devices(devices, spec.kind, spec.count)
-        self.transport = transport or LocalTransport()
-        first = self.transport.first[self.transport.rank] if transport is not None else 0
-        self.n_slabs = self.transport.n_slabs if transport is not None else len(names)
-        if "x" in self.model.periodic and self.n_slabs > 1:
-            raise ValueError(f"domain.periodic = {list(self.model.periodic)} with {self.n_slabs} devices: periodic x "
-                             "runs on one device for now (the ring of slabs is not built); use devices.count = 1 "
-                             "or make x non-periodic")
         self.selection = selection or spec.selection
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection = {self.selection!r}: allowed {SELECTIONS}")
@@ -174,21 +166,25 @@ class Simulation:
         self._n_present = len(self._ids)
         g = self.model.grid
         cols = g.columns_of(particles["x"])
+        ring = self.model.ring
         if splits is None:
             counts = np.bincount(cols, minlength=g.n_columns) if len(cols) else np.ones(g.n_columns, np.int64)
-            self.decomposition = Decomposition.balanced(counts, self.n_slabs)
+            self.decomposition = Decomposition.balanced(counts, self.n_slabs, ring)
         else:
             splits = tuple(int(c) for c in splits)
+            widest = MIN_SLAB_COLUMNS if ring else 1  # the ring's windows must be narrower than it (domain.py)
             if (len(splits) != self.n_slabs + 1 or splits[0] != 0 or splits[-1] != g.n_columns
-                    or any(b <= a for a, b in zip(splits, splits[1:]))):
+                    or any(b - a < widest for a, b in zip(splits, splits[1:]))):
                 raise ValueError(f"splits = {splits}: need {self.n_slabs + 1} increasing voxel columns from 0 to "
-                                 f"{g.n_columns} (one slab per device, each at least one column wide)")
-            self.decomposition = Decomposition(splits)
+                                 f"{g.n_columns} (one slab per device, each at least {widest} column(s) wide"
+                                 + (" with periodic x" if ring else "") + ")")
+            self.decomposition = Decomposition(splits, ring)
         self.devices = []
         for k, name in enumerate(names):
             i = first + k
             lo, hi = self.decomposition.keep_window(i)
-            mask = (cols >= lo) & (cols <= hi)
+            seen = g.window_columns(particles["x"], (lo, hi), ring)
+            mask = (seen >= lo) & (seen <= hi)
             part = {key: v[mask] for key, v in particles.items()}
             self.devices.append(Device(self.model, i, name, self.decomposition.slab(i), (lo, hi), part, self.outlets))
         self._by_index = {d.index: d for d in self.devices}
@@ -196,7 +192,7 @@ class Simulation:
             if d.meshes is not None:
                 d.meshes.step = step
         if isinstance(self.transport, LocalTransport):
-            self.transport.connect(self.devices)
+            self.transport.connect(self.devices, self.model.ring)
         self._pool = None
         if len(self.devices) > 1 and all(d.device.is_cpu for d in self.devices):
             self._pool = ThreadPoolExecutor(len(self.devices), thread_name_prefix="dem-device")
@@ -362,8 +358,8 @@ class Simulation:
         if self.model.slots:
             part["hist_id"] = np.full((k, self.model.slots), EMPTY_SLOT, np.int32)
             part["hist_xi"] = np.zeros((k, self.model.slots, 3), np.float32)
-        cols = self.model.grid.columns_of(part["x"])
         for d in self.devices:
+            cols = d.columns_of(part["x"])
             mask = (cols >= d.window[0]) & (cols <= d.window[1])
             if mask.any():
                 d.append({key: v[mask] for key, v in part.items()}, single=self.n_slabs == 1)
@@ -503,19 +499,27 @@ class Simulation:
     def _refresh_ghosts(self):
         """Between list rebuilds: every ghost's x, v, omega from its owner, whose first or last
         column at the build it is, in the same order (device.py)."""
-        k = self.n_slabs
         outgoing = {}
         for d in self.devices:
             runs = d.ghost_runs()
-            if d.index > 0:
-                outgoing[(d.index, d.index - 1)] = runs["left"]
-            if d.index < k - 1:
-                outgoing[(d.index, d.index + 1)] = runs["right"]
-        expected = [(src, d.index) for d in self.devices for src in (d.index - 1, d.index + 1) if 0 <= src < k]
+            for side, dst in self._neighbours(d.index):
+                outgoing[(d.index, dst, side)] = runs[SIDES[side]]
         fields = self.devices[0].state.dynamic
-        incoming = self.transport.exchange(outgoing, expected, self._by_index, fields=fields)
-        self._map(lambda d: d.refresh_ghosts(incoming.get((d.index - 1, d.index)), incoming.get((d.index + 1, d.index)),
-                                             copy_run))
+        incoming = self.transport.exchange(outgoing, self._arriving(), self._by_index, fields=fields)
+        dec = self.decomposition
+        self._map(lambda d: d.refresh_ghosts(incoming.get((dec.left_of(d.index), d.index, RIGHT)),
+                                             incoming.get((dec.right_of(d.index), d.index, LEFT)), copy_run))
+
+    def _neighbours(self, i: int) -> list:
+        """(side, slab) of slab i's neighbours: LEFT across its lower plane, RIGHT across its upper
+        (on the ring with 2 slabs both are the other one: the side keeps the two runs apart)."""
+        dec = self.decomposition
+        return [(side, j) for side, j in ((LEFT, dec.left_of(i)), (RIGHT, dec.right_of(i))) if j is not None]
+
+    def _arriving(self) -> list:
+        """Transport keys (source, destination, side of travel) of what this process's slabs
+        receive from their neighbours."""
+        return [(j, d.index, RIGHT if side == LEFT else LEFT) for d in self.devices for side, j in self._neighbours(d.index)]
 
     def _step_and_exchange(self):
         if self.model.listed:
@@ -529,7 +533,6 @@ class Simulation:
             if d.device.is_cpu or self.step_count % CUDA_MONITOR_EVERY == 0:
                 self._judge([d.read_back()], take)
             return
-        k = self.n_slabs
         prefix = self.selection == "prefix"
 
         def enqueue(d):
@@ -551,7 +554,6 @@ class Simulation:
     def _exchange(self, courant: float):
         """Rebalance, or send what the neighbours need: a fallback within reach when a particle may
         have moved `courant` voxels or more, else the selection's runs."""
-        k = self.n_slabs
         rebalance = bool(self.rebalance_every) and self.step_count % self.rebalance_every == 0
         if rebalance:
             self._rebalance(courant)
@@ -569,29 +571,27 @@ class Simulation:
                 f"step {self.step_count}: a particle moved {courant:.3g} voxels with devices.courant_guard off: "
                 f"{self.selection!r} selection may now miss ghosts (forces not exact); a lost particle stops the run",
                 RuntimeWarning, stacklevel=3)
-        sends = self._map(lambda d: d.select(self.selection, d.index > 0, d.index < k - 1))
-        outgoing = {}
-        for d, side_runs in zip(self.devices, sends):
-            for side, dst in (("left", d.index - 1), ("right", d.index + 1)):
-                if side in side_runs:
-                    outgoing[(d.index, dst)] = side_runs[side]
-        expected = [(src, d.index) for d in self.devices for src in (d.index - 1, d.index + 1) if 0 <= src < k]
-        self._deliver(outgoing, expected)
+        dec = self.decomposition
+        sends = self._map(lambda d: d.select(self.selection, dec.left_of(d.index) is not None,
+                                             dec.right_of(d.index) is not None))
+        outgoing = {(d.index, dst, side): side_runs[SIDES[side]]
+                    for d, side_runs in zip(self.devices, sends) for side, dst in self._neighbours(d.index)}
+        self._deliver(outgoing, self._arriving())
 
     def _deliver(self, outgoing: dict, expected: list):
         """Move runs through the transport, then append each device's arrivals."""
         incoming = self.transport.exchange(outgoing, expected, self._by_index)
-        self._map(lambda d: d.receive([run for (src, dst), run in sorted(incoming.items()) if dst == d.index], copy_run))
+        self._map(lambda d: d.receive([run for key, run in sorted(incoming.items()) if key[1] == d.index], copy_run))
 
     def _deliver_owned(self, new, reach: int):
         """Send each slab's whole owned run to every slab of `new` it can reach (rebalancing, and
         steps with Courant >= 1); the keep windows of the next grid build drop the rest."""
         pairs = pairs_within_reach(self.decomposition, new, reach)
-        outgoing = {(j, i): self._by_index[j].owned_run() for j, i in pairs if j in self._by_index}
+        outgoing = {(j, i, OWNED): self._by_index[j].owned_run() for j, i in pairs if j in self._by_index}
         for d in self.devices:
             if new is not self.decomposition:
                 d.set_slab(new.slab(d.index), new.keep_window(d.index))
-        self._deliver(outgoing, [(j, i) for j, i in pairs if i in self._by_index])
+        self._deliver(outgoing, [(j, i, OWNED) for j, i in pairs if i in self._by_index])
 
     def _judge(self, values: list, take_census: bool = False) -> float:
         """Apply the monitor (and the census) to this step's values, all ranks; returns the
@@ -659,7 +659,8 @@ class Simulation:
         counts = {}
         for part in self.transport.allgather(local):
             counts.update(part)
-        new = Decomposition.balanced(np.concatenate([counts[i] for i in range(self.n_slabs)]), self.n_slabs)
+        new = Decomposition.balanced(np.concatenate([counts[i] for i in range(self.n_slabs)]), self.n_slabs,
+                                     self.model.ring)
         self._deliver_owned(new, reach_columns(courant))
         self.decomposition = new
         self.counters["rebalances"] += 1

@@ -2,7 +2,8 @@
 
 A run is (state, begin, count): `count` consecutive entries of every carried field of a State.
 The step loop hands a transport the runs its local devices send, keyed (source slab,
-destination slab), and gets back the runs its local devices receive.
+destination slab, kind: travelling left, right, or an owned run; with 2 slabs on a ring both
+neighbours are the same slab), and gets back the runs its local devices receive.
 
 - LocalTransport: every slab lives in this process (partitions on "cpu", or cuda:i): the
   receiver copies straight from the sender's arrays, one wp.copy per field (a memcpy on the
@@ -50,10 +51,11 @@ class LocalTransport:
     def __init__(self):
         self.peer_pairs = {}  # (device a, device b) -> True (peer access) / False (driver-staged copy)
 
-    def connect(self, devices: list):
+    def connect(self, devices: list, ring: bool = False):
         """Enable peer access between neighbouring slabs on different GPUs where supported;
-        elsewhere wp.copy between GPUs is staged by the driver through host memory."""
-        for a, b in zip(devices, devices[1:]):
+        elsewhere wp.copy between GPUs is staged by the driver through host memory. ring: the
+        last and the first slab are neighbours too."""
+        for a, b in list(zip(devices, devices[1:])) + ([(devices[-1], devices[0])] if ring else []):
             da, db = a.device, b.device
             if da.is_cuda and db.is_cuda and da != db and (str(da), str(db)) not in self.peer_pairs:
                 ok = wp.is_peer_access_supported(da, db) and wp.is_peer_access_supported(db, da)
@@ -100,26 +102,28 @@ class MpiTransport:
             time.sleep(1e-4)
 
     def exchange(self, outgoing: dict, expected: list, devices: dict, fields: tuple | None = None) -> dict:
-        """outgoing: {(src, dst): run} for local src; expected: the (src, dst) pairs local
-        destinations receive. Returns {(src, dst): run}; remote arrivals are staged in a State on
+        """outgoing: {(src, dst, kind): run} for local src; expected: the keys local
+        destinations receive. Returns {key: run}; remote arrivals are staged in a State on
         the receiving device (`devices` maps local slab -> Device). fields: only these of the
         carried fields travel (a ghost refresh), else all."""
         incoming, sends = {}, []
-        for (src, dst), (state, begin, count) in sorted(outgoing.items()):
+        for key, (state, begin, count) in sorted(outgoing.items()):
+            src, dst, _ = key
             peer = self.owner(dst)
             if peer == self.rank:
                 continue
             with devices[src].scoped():
                 host = state.read(begin, begin + count, fields)
-            tag = src * self.n_slabs + dst
+            tag = self._tag(key)
             sends.append(self.comm.isend(count, dest=peer, tag=2 * tag))
             for name in fields or state.carried:
                 sends.append(self.comm.Isend(np.ascontiguousarray(host[name]), dest=peer, tag=2 * tag + 1))
-        for src, dst in expected:
+        for key in expected:
+            src, dst, _ = key
             if self.owner(src) == self.rank:
-                incoming[(src, dst)] = outgoing[(src, dst)]
+                incoming[key] = outgoing[key]
                 continue
-            tag = src * self.n_slabs + dst
+            tag = self._tag(key)
             req = self.comm.irecv(source=self.owner(src), tag=2 * tag)
             count = self._wait_value(req)
             dev = devices[dst]
@@ -135,9 +139,14 @@ class MpiTransport:
             if count:
                 with dev.scoped():
                     staged.load(host, fields=fields)
-            incoming[(src, dst)] = (staged, 0, count)
+            incoming[key] = (staged, 0, count)
         self._wait(sends)
         return incoming
+
+    def _tag(self, key: tuple) -> int:
+        """One message tag per (src, dst, kind) key (each key sends a count, then its fields)."""
+        src, dst, kind = key
+        return (src * self.n_slabs + dst) * 3 + kind
 
     def _wait_value(self, request):
         deadline = time.monotonic() + self.timeout

@@ -1,8 +1,8 @@
 """Periodic boundaries (domain.periodic): wrap, minimum image, conservation, decomposition.
 
 Along a periodic axis a sphere leaving through one face re-enters through the other, neighbour
-cells wrap and pair distances use the minimum image; periodic x (the slab axis) runs on one
-device for now, y and z on any number.
+cells wrap and pair distances use the minimum image. Periodic x (the slab axis) on several
+devices closes the slabs into a ring (domain.py), which equals one device bitwise.
 """
 
 import math
@@ -11,15 +11,17 @@ import numpy as np
 import pytest
 
 import dem_warp as dw
+from dem_warp.state import GATHERED
 from conftest import HOOKE, gas_state
 
 R = 0.005
 
 
 def periodic_scene(particles, lower, upper, periodic, walls=(), material=HOOKE, gravity=(0, 0, 0), devices=None,
-                   **sim):
+                   neighbor=None, **sim):
     return dw.Scene.from_dict({
         "simulation": {"gravity": list(gravity), **sim},
+        **({"neighbor": neighbor} if neighbor else {}),
         "domain": {"lower": list(lower), "upper": list(upper), "walls": list(walls), "periodic": list(periodic)},
         "material": material,
         "particles": particles,
@@ -190,12 +192,135 @@ def test_bad_periodic_input(domain, match):
                             "particles": [{"kind": "list", "radius": 0.01, "positions": [[0.5, 0.5, 0.5]]}]})
 
 
-def test_periodic_x_on_several_devices_is_refused():
+def ring_beds(devices=1, selection="grid", rebalance_every=0, listed=False):
+    """x and y periodic over a floor: two frictional beds with tangential history side by side in y,
+    each straddling the x wrap and sliding through it past the other (-x and +x), pressed together
+    along their common face. With several devices the slabs form a ring (domain.py)."""
+    radius, spacing, length, depth = 0.004, 0.0088, 0.32, 0.032
+    rng = np.random.default_rng(2)
+    g = np.stack(np.meshgrid(np.arange(9), np.arange(3), np.arange(6), indexing="ij"), -1).reshape(-1, 3)
+    blocks = []
+    for x0, y0, vx in ((-0.02, 0.0, -0.4), (0.28, 0.027, 0.4)):  # the rows face each other 1.6 mm apart
+        x = np.array([x0, y0, 0.001]) + (g + 0.5) * spacing + rng.uniform(-0.05, 0.05, g.shape) * spacing
+        x[:, 0] %= length
+        blocks.append({"kind": "list", "radius": radius, "positions": x.tolist(),
+                       "velocities": [[vx, -0.25 * vx, 0.0]] * len(x)})  # and press together
+    material = {"model": "hooke", "density": 2500.0, "stiffness": 500.0, "restitution": 0.5, "friction": 0.3,
+                "tangential": "history"}
+    return periodic_scene(blocks, (0, 0, 0), (length, 2 * depth, 0.2), ["x", "y"], walls=["z-"], material=material,
+                          gravity=(0, 0, -9.81), dt_fraction=0.1,
+                          devices={"count": devices, "kind": "cpu", "selection": selection,
+                                   "rebalance_every": rebalance_every},
+                          neighbor={"list": "skin" if listed else "every_step"})
+
+
+RING_STEPS = 300
+STATE = ("position", "velocity", "angular_velocity", "contact_partner", "contact_displacement")
+
+
+@pytest.fixture(scope="module")
+def ring_reference():
+    """One device (periodic x wraps its own columns) for each neighbour list: (start, end) states."""
+    out = {}
+    for listed in (False, True):
+        sim = dw.Simulation(ring_beds(listed=listed))
+        start = sim.gather()
+        sim.step(RING_STEPS)
+        out[listed] = start, sim.gather()
+    return out
+
+
+@pytest.mark.parametrize("devices,selection,rebalance_every,listed", [
+    (2, "grid", 0, False), (3, "prefix", 50, False), (2, "prefix", 0, True), (4, "grid", 40, True)],
+    ids=["2-grid", "3-prefix-rebalanced", "2-prefix-list", "4-grid-list-rebalanced"])
+def test_ring_of_slabs_along_periodic_x_equals_one_device(ring_reference, devices, selection, rebalance_every,
+                                                          listed):
+    # The ring's slabs see the ghosts across the wrap in the padding columns and sum forces in
+    # the one device's order, so the trajectories are bitwise equal: positions, velocities, spins
+    # and the tangential springs of every contact (2 slabs: both neighbours are the same slab).
+    start, a = ring_reference[listed]
+    sim = dw.Simulation(ring_beds(devices, selection, rebalance_every, listed))
+    sim.step(RING_STEPS)
+    b = sim.gather()
+    for key in STATE:
+        assert np.array_equal(a[key], b[key]), key
+    # what the comparison must cover: contacts across the x wrap (a partner more than half the
+    # period away in x; 4 such pairs at the end), in use by history, and spheres wrapping both ways (a sphere moves < 15 mm
+    # in the 0.033 s, so a jump of more than half the 0.32 m period is a wrap)
+    x = a["position"][:, 0]
+    partners = a["contact_partner"]
+    i, k = np.nonzero(partners >= 0)
+    across = np.abs(x[i] - x[np.searchsorted(a["id"], partners[i, k])]) > 0.16
+    assert across.sum() >= 8, "contacts across the wrap with tangential history"
+    jump = x - start["position"][:, 0]
+    assert (jump < -0.16).sum() > 5 and (jump > 0.16).sum() > 5, "spheres must cross the wrap both ways"
+    assert sum(d["migrated"] for d in sim.stats["devices"]) > 0
+    if rebalance_every:
+        assert sim.counters["rebalances"] == RING_STEPS // rebalance_every
+
+
+def test_ring_restart_is_bitwise(ring_reference):
+    # A checkpoint (the gathered local state, with the springs) of a 2-slab ring with contact
+    # candidates, restarted halfway on a ring of 3, ends where one device does.
+    first = dw.Simulation(ring_beds(2, listed=True))
+    first.step(RING_STEPS // 2)
+    while first._rebuild_next:  # the checkpoint falls between two rebuilds (springs in the list)
+        first.step(1)
+    snap = first.gather(local=True)
+    state = {k: snap[g] for k, g in GATHERED.items() if g in snap} | {"origin": snap["origin"]}
+    second = dw.Simulation(ring_beds(3, listed=True), initial=state, step=first.step_count)
+    second.step(RING_STEPS - first.step_count)
+    a, b = ring_reference[True][1], second.gather()
+    for key in STATE:
+        assert np.array_equal(a[key], b[key]), key
+
+
+def test_ring_gas_conserves_momentum_and_equals_one_device():
+    # The fully periodic gas of the first test on a ring of 3 slabs (grid) and of 2 (prefix): the
+    # same trajectory as one device, bitwise, over 2000 steps (so the momentum bound holds too).
+    steps = 2000
+    ref = dw.Simulation(gas())
+    start = ref.gather()
+    ref.step(steps)
+    a = ref.gather()
+    for devices, selection in ((3, "grid"), (2, "prefix")):
+        sim = dw.Simulation(gas(), devices=["cpu"] * devices, selection=selection)
+        sim.step(steps)
+        b = sim.gather()
+        for key in ("position", "velocity"):
+            assert np.array_equal(a[key], b[key]), (devices, selection, key)
+    jump = a["position"][:, 0] - start["position"][:, 0]  # the fastest sphere moves < 4 cm in 2000 steps
+    assert (jump < -0.075).sum() > 10 and (jump > 0.075).sum() > 10, "spheres must cross the x wrap both ways"
+
+
+def test_fast_sphere_across_the_wrap_reaches_its_slab():
+    # A sphere at 2.5 voxels per step (dt forced) flying -x out of slab 0 through the wrap into the
+    # last slab (past a 2-column slab in the first split): the fallback sends within reach around
+    # the ring (domain.py reaches), the census holds, and every step equals one device.
+    dt = 2e-4
+    x = [[0.5 * 2 * R, 0.075, 0.075], [0.09, 0.03, 0.075]]
+    v = [[-2.5 * 2 * R / dt, 0, 0], [0, 0, 0]]
+    sc = periodic_scene([{"kind": "list", "radius": R, "positions": x, "velocities": v}], (0,) * 3, (0.15,) * 3,
+                        ["x", "y", "z"], dt=dt, force_dt=True)
+    ref = dw.Simulation(sc)
+    sims = [dw.Simulation(sc, devices=["cpu"] * 3, splits=splits) for splits in ((0, 2, 8, 15), (0, 7, 13, 15))]
+    for step in range(3):
+        ref.step(1)
+        a = ref.gather()
+        if step == 0:
+            assert a["position"][0, 0] > 0.12, "the sphere crossed the wrap (from x = 5 mm, 25 mm per step)"
+        for sim in sims:
+            sim.step(1)
+            b = sim.gather()
+            assert np.array_equal(a["position"], b["position"]) and np.array_equal(a["velocity"], b["velocity"])
+    assert all(sim.counters["fallbacks"] == 3 for sim in sims)
+
+
+def test_ring_splits_need_two_columns_per_slab():
+    # a one-column slab's window would be as wide as a 3-column ring (domain.py): refused, clearly
     sc = gas()
-    with pytest.raises(dw.SceneError, match=r"devices\.count.*periodic x \(domain\.periodic\) runs on one device"):
-        sc.with_overrides(["devices.count=2"])
-    with pytest.raises(ValueError, match=r"periodic x runs on one device for now"):
-        dw.Simulation(sc, devices=["cpu", "cpu"])
+    with pytest.raises(ValueError, match=r"splits = \(0, 1, 15\).*at least 2 column\(s\) wide with periodic x"):
+        dw.Simulation(sc, devices=["cpu", "cpu"], splits=(0, 1, 15))
 
 
 def test_periodic_axis_shorter_than_three_voxels_and_periodic_outlet_face_are_refused():
