@@ -19,8 +19,9 @@ ROOT = Path(__file__).resolve().parent.parent
 STEPS = "300"
 
 
-def run_cli(tmp: Path, name: str, ranks: int | None):
-    cmd = [str(BIN / "dem-warp"), "run", str(ROOT / "scenes" / "dam_break.toml"), "--steps", STEPS,
+def run_cli(tmp: Path, name: str, ranks: int | None, scene: Path = ROOT / "scenes" / "dam_break.toml",
+            steps: str = STEPS):
+    cmd = [str(BIN / "dem-warp"), "run", str(scene), "--steps", steps,
            "--devices", "1", "--out", str(tmp / name), "--quiet"]
     if ranks:
         cmd = [MPIRUN, "-n", str(ranks)] + cmd
@@ -42,6 +43,20 @@ def test_ranks_equal_one_device_bitwise(tmp_path, one_device, ranks):
     got, owned = run_cli(tmp_path, f"ranks{ranks}", ranks)
     assert len(owned) == ranks and owned.sum() == len(got["id"])
     for key, value in one_device.items():
+        assert np.array_equal(got[key], value), key
+
+
+def test_ring_of_ranks_along_periodic_x_equals_one_device(tmp_path):
+    # periodic x on 2 ranks: the ring's two slabs are on different ranks, each the other's left
+    # and right neighbour (the transport's keys keep the two runs apart); bitwise one device
+    from test_periodic import ring_beds
+
+    scene = tmp_path / "ring.toml"
+    scene.write_text(ring_beds(listed=True).to_toml())
+    one, _ = run_cli(tmp_path, "one", None, scene, "150")
+    got, owned = run_cli(tmp_path, "ranks2", 2, scene, "150")
+    assert len(owned) == 2 and owned.sum() == len(got["id"])
+    for key, value in one.items():
         assert np.array_equal(got[key], value), key
 
 
