@@ -162,7 +162,6 @@ class MeshSet:
 
 def from_scene(scene):
     """The scene's MeshSet (None without meshes); errors name the entry's key."""
-    from .materials import ContactTables
     from .scene import SceneError
 
     specs = scene.domain.meshes
@@ -176,9 +175,4 @@ def from_scene(scene):
         vertices, faces = load(spec, fail)
         check(spec, vertices, faces, scene.domain.lower, scene.domain.upper, scene.radius_min, fail)
         placed.append((vertices, faces))
-    surfaces = {p.materials: (p.restitution, p.friction, p.rolling_friction)
-                for p in (scene.contact.pairs if scene.contact else ())}
-    default = scene.domain.wall_material if isinstance(scene.domain.wall_material, str) else "rigid"
-    tables = ContactTables.build(scene.material.model, scene.resolved_materials, scene.material_names,
-                                 tuple(s.material or default for s in specs), surfaces, scene.radius_min)
-    return MeshSet.build(specs, placed, tables.rows("walls"))
+    return MeshSet.build(specs, placed, scene.wall_tables(scene.mesh_materials).rows("walls"))

@@ -904,6 +904,21 @@ class Scene:
             faces.update(dom.wall_material)
         return tuple(faces[f] for f in dom.walls) + tuple(p.material or default for p in dom.planes)
 
+    @property
+    def mesh_materials(self) -> tuple[str, ...]:
+        """A material name or "rigid" per mesh (domain.meshes order): its own, else domain.wall_material's
+        name (rigid when that is a per-face table)."""
+        dom = self.domain
+        default = dom.wall_material if isinstance(dom.wall_material, str) else RIGID
+        return tuple(m.material or default for m in dom.meshes)
+
+    def wall_tables(self, wall_materials: tuple) -> ContactTables:
+        """ContactTables of the scene's materials against these walls (a name or "rigid" each)."""
+        surfaces = {p.materials: (p.restitution, p.friction, p.rolling_friction)
+                    for p in (self.contact.pairs if self.contact else ())}
+        return ContactTables.build(self.material.model, self.resolved_materials, self.material_names,
+                                   tuple(wall_materials), surfaces, self.radius_min)
+
     @cached_property
     def contact_tables(self) -> ContactTables | None:
         """The per-pair tables when the kernels need them: several materials, or one material
@@ -911,10 +926,7 @@ class Scene:
         walls = set(self.wall_materials)
         if len(self.material_names) == 1 and len(walls) <= 1:
             return None
-        surfaces = {p.materials: (p.restitution, p.friction, p.rolling_friction)
-                    for p in (self.contact.pairs if self.contact else ())}
-        return ContactTables.build(self.material.model, self.resolved_materials, self.material_names,
-                                   self.wall_materials, surfaces, self.radius_min)
+        return self.wall_tables(self.wall_materials)
 
     @property
     def rigid_walls(self) -> bool:
@@ -924,15 +936,16 @@ class Scene:
     @property
     def critical_dt(self) -> float:
         """The stability limit of `dem_warp.materials.critical_time_step` (dt_fraction = 1); with
-        several materials, over every pair and wall (critical_time_step_tables)."""
-        tables = self.contact_tables
-        if tables is None:
+        several materials or with meshes, over every pair, wall and mesh (critical_time_step_tables:
+        a mesh contact has the constants of a wall of the mesh's material, mesh.from_scene)."""
+        if self.contact_tables is None and not self.domain.meshes:
             return critical_time_step(self.material, self.radius_min)
+        walls = self.wall_materials + self.mesh_materials
         names = self.material_names
         used = sorted({names[i] for i in self.particle_materials} | {names[i] for i in self.insertion_materials()},
                       key=names.index)
-        return critical_time_step_tables(self.material, dict(zip(names, self.resolved_materials)), tables,
-                                         tuple(used), len(self.wall_materials), self.radius_min)
+        return critical_time_step_tables(self.material, dict(zip(names, self.resolved_materials)),
+                                         self.wall_tables(walls), tuple(used), len(walls), self.radius_min)
 
     @property
     def dt(self) -> float:

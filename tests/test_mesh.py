@@ -6,6 +6,8 @@ smooth surface must give one contact whatever its triangulation. Two feature set
 frictionless, and hooke with friction and history) keep the kernel variants few.
 """
 
+import math
+
 import numpy as np
 import pytest
 import trimesh
@@ -572,3 +574,36 @@ def test_hertz_and_two_materials_on_a_mesh_floor_match_the_plane(box_file):
     assert np.all(plane_v[:, 2] > 0.2)  # both rebounded, each with its pair's restitution
     assert abs(plane_v[0, 2] - plane_v[1, 2]) > 0.01
     np.testing.assert_allclose(mesh_v, plane_v, rtol=0, atol=1e-5 * 0.5)
+
+
+def test_critical_dt_includes_each_mesh_materials_contact(box_file):
+    """A sphere of a soft material a (hooke k = 1e4, e = 0.9) inside the triangulated box of a
+    stiffer material b (k = 3e4, e = 0.5): the sphere-mesh contact is a wall contact of the pair
+    (a, b), k_ab = 2 k_a k_b / (k_a + k_b) (springs in series), m* = m_a (the mesh is fixed),
+    e = min(e_a, e_b), and its symplectic-Euler limit 2/w0 (sqrt(1 + z^2) - z) is below the a-a
+    pair's (by 3.5 %), so it sets dt. Both limits by hand here; rel 1e-12 is float64 round-off of
+    the same formula evaluated in another order. Without the mesh (or with a rigid one, whose
+    contact has a's own k and e at m* = m_a) the a-a pair sets it."""
+    a = {"name": "a", "density": 2500.0, "stiffness": 1e4, "restitution": 0.9}
+    b = {"name": "b", "density": 7800.0, "stiffness": 3e4, "restitution": 0.5}
+
+    def scene(meshes):
+        return dw.Scene.from_dict({
+            "domain": {"lower": [-HALF] * 3, "upper": [HALF] * 3, "meshes": meshes},
+            "contact": {"model": "hooke"}, "materials": [a, b],
+            "particles": [{"kind": "list", "radius": R, "positions": [[0, 0, 0]], "material": "a"}],
+            "devices": {"kind": "cpu"}})
+
+    def limit(k, m_eff, e):
+        z = -math.log(e) / math.sqrt(math.pi**2 + math.log(e) ** 2)
+        return 2.0 / math.sqrt(k / m_eff) * (math.sqrt(1.0 + z * z) - z)
+
+    m_a = 2500.0 * 4.0 / 3.0 * math.pi * R**3
+    pair = limit(1e4, m_a / 2, 0.9)
+    on_mesh = limit(2 * 1e4 * 3e4 / (1e4 + 3e4), m_a, 0.5)
+    assert on_mesh < 0.97 * pair  # the case this test is for: the mesh's material sets the step
+    assert scene([]).critical_dt == pytest.approx(pair, rel=1e-12)
+    assert scene([{"file": box_file, "material": "rigid"}]).critical_dt == pytest.approx(pair, rel=1e-12)
+    assert scene([{"file": box_file, "material": "b"}]).critical_dt == pytest.approx(on_mesh, rel=1e-12)
+    assert scene([{"file": box_file, "material": "rigid"},  # every mesh counts, not only the first
+                  {"file": box_file, "material": "b"}]).critical_dt == pytest.approx(on_mesh, rel=1e-12)
