@@ -15,8 +15,10 @@ list (each triangle tagged with its mesh), so the devices hold one wp.Mesh (one 
 
 from __future__ import annotations
 
+import filecmp
 import math
 import os
+import shutil
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -26,13 +28,15 @@ import numpy as np
 DEGENERATE_AREA = 1e-12
 #: a mesh more than this many domain diagonals across is taken for a unit mistake (CAD files in mm)
 LARGEST_EXTENT = 100.0
+#: the run folder's copies of the mesh files (runner.py), so a moved run folder restarts
+RUN_MESHES = "meshes"
 
 
 @dataclass(frozen=True)
 class MeshSpec:
     """One [[domain.meshes]] entry (keys documented in scene.SCHEMA["domain.meshes"])."""
 
-    file: str  # absolute path (resolved against the scene file's folder when read)
+    file: str  # absolute path (resolved against the folder of the scene file or checkpoint when read)
     name: str
     scale: float = 1.0
     rotate: tuple = (0.0, 0.0, 0.0)  # rotation vector: axis * angle in degrees
@@ -49,6 +53,28 @@ class MeshSpec:
     @property
     def moves(self) -> bool:
         return (any(self.velocity) or self.angular_velocity != 0.0 or (any(self.amplitude) and self.frequency > 0.0))
+
+
+def copy_into(specs, folder) -> tuple:
+    """Copy each entry's file into folder/meshes/ and return the paths to write for them, relative
+    to `folder` ("meshes/plate.stl"): the run folder then holds the geometry it ran with, so it can
+    be moved to another machine and restarted, and editing the source file later changes nothing.
+    A file already there with the same bytes is reused (the run folder's own copy on a restart);
+    one with other bytes is never overwritten: the copy takes the next free name (plate_2.stl)."""
+    target = os.path.join(folder, RUN_MESHES)
+    os.makedirs(target, exist_ok=True)
+    written = []
+    for spec in specs:
+        stem, suffix = os.path.splitext(os.path.basename(spec.file))
+        name, k = stem + suffix, 1
+        while os.path.exists(os.path.join(target, name)) and not filecmp.cmp(spec.file, os.path.join(target, name),
+                                                                              shallow=False):
+            k += 1
+            name = f"{stem}_{k}{suffix}"
+        if not os.path.exists(os.path.join(target, name)):
+            shutil.copyfile(spec.file, os.path.join(target, name))
+        written.append(f"{RUN_MESHES}/{name}")
+    return tuple(written)
 
 
 def rotation_matrix(rotation_vector_degrees) -> np.ndarray:

@@ -4,7 +4,8 @@
     run_dir/traj.xdmf       XDMF index over traj.h5 for ParaView
     run_dir/traj.pvsm       ParaView state showing it (File > Load State)
     run_dir/checkpoint.h5   full state at the last checkpoint (every output.checkpoint_every frames, and the end)
-    run_dir/scene.toml      the resolved scene (overrides applied)
+    run_dir/scene.toml      the resolved scene (overrides applied; mesh files as meshes/..., relative to it)
+    run_dir/meshes/         copies of the scene's mesh files, so the folder can move and restart
     run_dir/summary.json    stats, command, versions, date, status
     run_dir/log.txt         what the run printed
 
@@ -18,6 +19,7 @@ checkpoint's state.
 from __future__ import annotations
 
 import datetime
+import hashlib
 import json
 import math
 import os
@@ -33,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from . import io as dio
-from . import mpi, report
+from . import mesh, mpi, report
 from .monitor import StabilityError
 from .scene import Scene, load_scene
 
@@ -201,10 +203,12 @@ def _scene_from_text(text: str, source: str, overrides=()) -> Scene:
 
 
 def _physics(scene: Scene) -> dict:
-    """What must match between a checkpoint's scene and the scene it restarts with."""
-    d = scene.to_dict()
+    """What must match between a checkpoint's scene and the scene it restarts with; a mesh file by
+    its bytes, not its path (the checkpoint's scene names the run folder's copy)."""
+    d = scene.to_dict([hashlib.sha256(Path(m.file).read_bytes()).hexdigest() for m in scene.domain.meshes])
     sim = {k: v for k, v in d["simulation"].items() if k not in ("steps", "duration", "output_every")}
-    return {"simulation": sim, "dt": scene.dt, "domain": d["domain"], "material": d.get("material"),
+    meshes = d["domain"].pop("meshes")
+    return {"simulation": sim, "dt": scene.dt, "domain": d["domain"], "meshes": meshes, "material": d.get("material"),
             "materials": d.get("materials"), "contact": d.get("contact"), "n_particles": scene.n_particles,
             "insertions": d.get("insertions"), "outlets": d.get("outlets")}
 
@@ -419,7 +423,7 @@ def execute(opts: RunOptions) -> int:
     hardware = {"choice": why, "slabs": [str(d.device) for d in sim.devices],
                 "names": {str(d.device): _warp.device_name(str(d.device)) for d in sim.devices},
                 "cuda_driver": _warp.cuda_driver_version()}
-    writer = None
+    writer = scene_toml = None
     if root:
         run_dir.mkdir(parents=True, exist_ok=True)
         if not append:
@@ -428,10 +432,12 @@ def execute(opts: RunOptions) -> int:
                 if path.exists() and not (ck is not None and path.resolve() == Path(opts.restart).resolve()):
                     path.unlink()
         log.open(run_dir / "log.txt", append)
-        (run_dir / "scene.toml").write_text(scene.to_toml())
+        # the run folder's files name its own copies of the meshes, relative to it: it can move
+        scene_toml = scene.to_toml(mesh.copy_into(scene.domain.meshes, run_dir) if scene.domain.meshes else None)
+        (run_dir / "scene.toml").write_text(scene_toml)
         writer = dio.TrajectoryWriter(run_dir / "traj.h5", scene, sim.n_devices, sim.model.rotation,
                                       versions["dem_warp"], append_after_step=start_step if append else None,
-                                      walls=sim.model.walls)
+                                      walls=sim.model.walls, scene_toml=scene_toml)
     else:
         log.quiet = True
     command = opts.command or ["dem-warp", "run", str(opts.scene)]
@@ -493,7 +499,7 @@ def execute(opts: RunOptions) -> int:
         state = sim.lifecycle_state() if varying else None  # collective under MPI
         if root:
             dio.write_checkpoint(run_dir / "checkpoint.h5", gathered, sim.step_count, sim.time, sim.dt,
-                                 sim.decomposition.splits, scene.to_toml(), run_dir, versions["dem_warp"], state)
+                                 sim.decomposition.splits, scene_toml, run_dir, versions["dem_warp"], state)
 
     try:
         with _Signals() as signals:

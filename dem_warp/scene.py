@@ -439,7 +439,8 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
     ),
     "domain.meshes": (
         Key("file", "string", "The mesh file: binary or ASCII STL, or OBJ (read with trimesh; shared vertices are "
-            "merged). A relative path is relative to the scene file's folder.", 'file = "meshes/plate.stl"'),
+            "merged). A relative path is relative to the scene file's folder (a run folder's scene.toml names its "
+            "copies in meshes/).", 'file = "meshes/plate.stl"'),
         Key("name", "string", "Names the mesh's load observables (mesh_<name>_force, mesh_<name>_torque).",
             'name = "floor"', None, default_text='"mesh<index>"', allowed="letters, digits and _, unique"),
         Key("scale", "number", "Factor on the file's coordinates (a CAD file in mm: 0.001); applied first.",
@@ -818,11 +819,16 @@ class Scene:
 
     # ---- export
 
-    def to_dict(self) -> dict:
-        """Plain Python types; absent optional keys are left out, so derived values stay derived."""
+    def to_dict(self, mesh_files: Sequence[str] | None = None) -> dict:
+        """Plain Python types; absent optional keys are left out, so derived values stay derived.
+        mesh_files: the `file` to write for each [[domain.meshes]] entry (a run folder's scene.toml
+        names its own copies, relative to itself); default the absolute path read."""
+        domain = _plain(self.domain)
+        if mesh_files is not None:
+            domain["meshes"] = [{**m, "file": str(f)} for m, f in zip(domain["meshes"], mesh_files, strict=True)]
         return {
             "simulation": _plain(self.simulation),
-            "domain": _plain(self.domain),
+            "domain": domain,
             **({"contact": _plain(self.contact), "materials": [_plain(m) for m in self.materials]} if self.materials
                else {"material": _plain(self.material)}),
             "particles": [_plain(b) for b in self.particles],
@@ -833,9 +839,10 @@ class Scene:
                if getattr(self, name)},
         }
 
-    def to_toml(self) -> str:
+    def to_toml(self, mesh_files: Sequence[str] | None = None) -> str:
+        """The scene as a TOML file (see to_dict for mesh_files)."""
         lines = []
-        for name, section in self.to_dict().items():
+        for name, section in self.to_dict(mesh_files).items():
             tables = section if isinstance(section, list) else [section]
             header = f"[[{name}]]" if isinstance(section, list) else f"[{name}]"
             for table in tables:

@@ -607,3 +607,68 @@ def test_critical_dt_includes_each_mesh_materials_contact(box_file):
     assert scene([{"file": box_file, "material": "b"}]).critical_dt == pytest.approx(on_mesh, rel=1e-12)
     assert scene([{"file": box_file, "material": "rigid"},  # every mesh counts, not only the first
                   {"file": box_file, "material": "b"}]).critical_dt == pytest.approx(on_mesh, rel=1e-12)
+
+
+def test_a_moved_run_folder_restarts_with_its_own_mesh_copies(tmp_path):
+    """A run folder holds copies of its mesh files (meshes/) and names them relative to itself in
+    scene.toml and the checkpoint, so it restarts after being moved to where neither the scene file,
+    its mesh nor the original folder exist (another machine), appending to the moved folder.
+    Independent answer: the uninterrupted 200-step run, bitwise (the vibrating plate's phase is a
+    function of the step). Also: an older checkpoint with absolute paths still restarts, and the
+    scene file given beside the checkpoint is accepted by the mesh's bytes, not its path."""
+    import shutil
+
+    import h5py
+
+    from dem_warp.cli import main
+
+    src = tmp_path / "project"
+    src.mkdir()
+    scene = bed_scene(src, steps=200, vibrate=True)  # writes project/plate.obj
+    (src / "bed.toml").write_text(scene.to_toml())
+
+    def run(*args):
+        return main(["run", *map(str, args), "--quiet"])
+
+    def assert_same_end(folder):
+        with h5py.File(tmp_path / "whole" / "traj.h5") as a, h5py.File(folder / "traj.h5") as b:
+            assert b["particles/all/position/step"][-1] == 200
+            for k in ("particles/all/position/value", "particles/all/velocity/value",
+                      "observables/mesh_plate_force/value", "meshes/points/value"):
+                np.testing.assert_array_equal(a[k][-1], b[k][-1], err_msg=f"{folder.name}: {k}")
+
+    assert run(src / "bed.toml", "--out", tmp_path / "whole") == 0
+    part = tmp_path / "machine_a" / "run"
+    assert run(src / "bed.toml", "--steps", 100, "--out", part) == 0
+    assert 'file = "meshes/plate.obj"' in (part / "scene.toml").read_text()
+    assert (part / "meshes" / "plate.obj").read_bytes() == (src / "plate.obj").read_bytes()
+    with h5py.File(part / "checkpoint.h5") as f:
+        assert 'file = "meshes/plate.obj"' in f.attrs["scene_toml"] and f.attrs["run_dir"] == "."
+
+    # an older checkpoint: absolute mesh path and run folder
+    old = tmp_path / "old" / "run"
+    shutil.copytree(part, old)
+    with h5py.File(old / "checkpoint.h5", "a") as f:
+        f.attrs["scene_toml"] = scene.to_toml()
+        f.attrs["run_dir"] = str(old.resolve())
+    assert run("--restart", old / "checkpoint.h5", "--steps", 200) == 0
+    assert_same_end(old)
+
+    # the scene file beside the checkpoint: its mesh path differs from the run folder's copy, its bytes do not
+    assert run(src / "bed.toml", "--restart", part / "checkpoint.h5", "--steps", 200, "--out", tmp_path / "given") == 0
+    assert_same_end(tmp_path / "given")
+    other = tmp_path / "other"
+    other.mkdir()
+    trimesh.creation.box(extents=(0.12, 0.04, 0.004)).apply_translation([0.06, 0.02, 0.004]).export(other / "plate.obj")
+    (other / "bed.toml").write_text((src / "bed.toml").read_text().replace(str(src), str(other)))
+    assert run(other / "bed.toml", "--restart", part / "checkpoint.h5", "--steps", 200, "--out", tmp_path / "x") == 2
+
+    # move the run folder alone; the scene, its mesh and the first folder are gone
+    moved = tmp_path / "machine_b" / "run"
+    shutil.copytree(part, moved)
+    shutil.rmtree(tmp_path / "machine_a")
+    shutil.rmtree(src)
+    assert run("--restart", moved / "checkpoint.h5", "--steps", 200) == 0
+    assert not (tmp_path / "machine_a").exists()  # it appended to the moved folder, not to the old path
+    assert_same_end(moved)
+    assert dw.load_scene(moved / "scene.toml").mesh_set.vertices.shape == scene.mesh_set.vertices.shape

@@ -3,10 +3,11 @@
 The engine sorts by (cell, id) every step, so the owned particles (sorted by id), the step
 count and the split planes are the whole state. Saved: x, v, id, radius[, omega] exactly as
 gathered (with the tangential contact history when the model keeps one), step, time, dt,
-splits, the resolved scene TOML, the run folder it belongs to and, for scenes with insertions
-or outlets, their state (`lifecycle`: generator states, counts, next id, outlet tallies, as
-JSON). Positions are stored as the
-devices hold them, float32 relative to the `origin` attribute (the domain centre), so that
+splits, the resolved scene TOML (mesh files relative to the checkpoint's folder), the run folder
+it belongs to (relative to the checkpoint's folder, so a moved run folder is still its own; older
+files hold absolute paths, read as such) and, for scenes with insertions or outlets, their state
+(`lifecycle`: generator states, counts, next id, outlet tallies, as JSON). Positions are stored
+as the devices hold them, float32 relative to the `origin` attribute (the domain centre), so that
 restarting reproduces them bit for bit wherever the domain lies.
 Written to a temporary name and renamed, so an interrupt never leaves half a checkpoint.
 """
@@ -43,13 +44,22 @@ def write_checkpoint(path: str | Path, frame: dict, step: int, time: float, dt: 
         if "origin" in frame:  # positions in the devices' frame (Simulation.gather(local=True))
             f.attrs["origin"] = np.asarray(frame["origin"], np.float64)
         f.attrs.create("scene_toml", scene_toml, dtype=h5py.string_dtype())
-        f.attrs.create("run_dir", str(Path(run_dir).resolve()), dtype=h5py.string_dtype())
+        f.attrs.create("run_dir", _relative(run_dir, path.parent), dtype=h5py.string_dtype())
         if lifecycle is not None:
             f.attrs.create("lifecycle", json.dumps(lifecycle), dtype=h5py.string_dtype())
         for key, name in GATHERED.items():
             if name in frame:
                 f.create_dataset(key, data=frame[name])
     os.replace(tmp, path)
+
+
+def _relative(folder, start) -> str:
+    """`folder` relative to `start` (the checkpoint's folder: "." for a run's own), so a moved run
+    folder is still the checkpoint's; absolute where no relative path exists (another drive)."""
+    try:
+        return os.path.relpath(Path(folder).resolve(), Path(start).resolve())
+    except ValueError:
+        return str(Path(folder).resolve())
 
 
 def read_checkpoint(path: str | Path) -> dict:
@@ -72,7 +82,7 @@ def read_checkpoint(path: str | Path) -> dict:
                 "dt": float(f.attrs["dt"]),
                 "splits": tuple(int(s) for s in f.attrs["splits"]),
                 "scene_toml": f.attrs["scene_toml"],
-                "run_dir": f.attrs["run_dir"],
+                "run_dir": str((path.parent / f.attrs["run_dir"]).resolve()),  # an absolute one (older files) stays
                 "lifecycle": json.loads(f.attrs["lifecycle"]) if "lifecycle" in f.attrs else None,
             }
     except CheckpointError:

@@ -130,11 +130,13 @@ def _time_dependent(group: h5py.Group, name: str, dtype, trailing: tuple, step, 
 class TrajectoryWriter:
     """Create (or reopen to append to) traj.h5 and write one frame at a time.
 
-    `walls` (Model.walls, absolute) are counted in the contact observables."""
+    `walls` (Model.walls, absolute) are counted in the contact observables; `scene_toml` is the
+    scene as the run folder's scene.toml holds it (default scene.to_toml())."""
 
     def __init__(self, path: str | Path, scene, n_devices: int, rotation: bool, version: str,
-                 append_after_step: int | None = None, walls=()):
+                 append_after_step: int | None = None, walls=(), scene_toml: str | None = None):
         self.path = Path(path)
+        self.scene_toml = scene.to_toml() if scene_toml is None else scene_toml
         self.wall_names = wall_names(scene)
         self.density = float(scene.material.density) if scene.contact_tables is None else \
             [m.density for m in scene.resolved_materials]  # per material index
@@ -211,7 +213,7 @@ class TrajectoryWriter:
                 _set_string(g.create_dataset("points", data=ms.vertices), "unit", "m")
         params = f.create_group("parameters")
         params.attrs["program"] = "dem_warp"
-        params.attrs.create("scene_toml", scene.to_toml(), dtype=STRINGS)
+        params.attrs.create("scene_toml", self.scene_toml, dtype=STRINGS)
         params.attrs.create("material_names", list(scene.material_names), dtype=STRINGS)
         params.create_dataset("domain_lower", data=lo)
         params.create_dataset("domain_upper", data=hi)
