@@ -578,12 +578,13 @@ def test_hertz_and_two_materials_on_a_mesh_floor_match_the_plane(box_file):
 
 def test_critical_dt_includes_each_mesh_materials_contact(box_file):
     """A sphere of a soft material a (hooke k = 1e4, e = 0.9) inside the triangulated box of a
-    stiffer material b (k = 3e4, e = 0.5): the sphere-mesh contact is a wall contact of the pair
-    (a, b), k_ab = 2 k_a k_b / (k_a + k_b) (springs in series), m* = m_a (the mesh is fixed),
-    e = min(e_a, e_b), and its symplectic-Euler limit 2/w0 (sqrt(1 + z^2) - z) is below the a-a
-    pair's (by 3.5 %), so it sets dt. Both limits by hand here; rel 1e-12 is float64 round-off of
-    the same formula evaluated in another order. Without the mesh (or with a rigid one, whose
-    contact has a's own k and e at m* = m_a) the a-a pair sets it."""
+    stiffer, lossier material b (k = 3e4, e = 0.5): the sphere-mesh contact is a wall contact of
+    the pair (a, b), k_ab = 2 k_a k_b / (k_a + k_b) (springs in series), m* = m_a (the mesh is
+    fixed), e = min(e_a, e_b), and its symplectic-Euler limit 2/w0 (sqrt(1 + z^2) - z) is below
+    the a-a pair's (by 3.5 %: its damping; k_ab / m_a < 2 k_a / m_a), so it sets dt. Both limits by
+    hand here; rel 1e-12 is float64 round-off of the same formula evaluated in another order.
+    Without the mesh (or with a rigid one, whose contact has a's own k and e at m* = m_a) the a-a
+    pair sets it."""
     a = {"name": "a", "density": 2500.0, "stiffness": 1e4, "restitution": 0.9}
     b = {"name": "b", "density": 7800.0, "stiffness": 3e4, "restitution": 0.5}
 
