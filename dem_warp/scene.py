@@ -440,7 +440,8 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
     ),
     "domain.meshes": (
         Key("file", "string", "The mesh file: binary or ASCII STL, or OBJ (read with trimesh; shared vertices are "
-            "merged). A relative path is relative to the scene file's folder.", 'file = "meshes/plate.stl"'),
+            "merged). A relative path is relative to the scene file's folder (a run folder's scene.toml names its "
+            "copies in meshes/).", 'file = "meshes/plate.stl"'),
         Key("name", "string", "Names the mesh's load observables (mesh_<name>_force, mesh_<name>_torque).",
             'name = "floor"', None, default_text='"mesh<index>"', allowed="letters, digits and _, unique"),
         Key("scale", "number", "Factor on the file's coordinates (a CAD file in mm: 0.001); applied first.",
@@ -819,11 +820,16 @@ class Scene:
 
     # ---- export
 
-    def to_dict(self) -> dict:
-        """Plain Python types; absent optional keys are left out, so derived values stay derived."""
+    def to_dict(self, mesh_files: Sequence[str] | None = None) -> dict:
+        """Plain Python types; absent optional keys are left out, so derived values stay derived.
+        mesh_files: the `file` to write for each [[domain.meshes]] entry (a run folder's scene.toml
+        names its own copies, relative to itself); default the absolute path read."""
+        domain = _plain(self.domain)
+        if mesh_files is not None:
+            domain["meshes"] = [{**m, "file": str(f)} for m, f in zip(domain["meshes"], mesh_files, strict=True)]
         return {
             "simulation": _plain(self.simulation),
-            "domain": _plain(self.domain),
+            "domain": domain,
             **({"contact": _plain(self.contact), "materials": [_plain(m) for m in self.materials]} if self.materials
                else {"material": _plain(self.material)}),
             "particles": [_plain(b) for b in self.particles],
@@ -834,9 +840,10 @@ class Scene:
                if getattr(self, name)},
         }
 
-    def to_toml(self) -> str:
+    def to_toml(self, mesh_files: Sequence[str] | None = None) -> str:
+        """The scene as a TOML file (see to_dict for mesh_files)."""
         lines = []
-        for name, section in self.to_dict().items():
+        for name, section in self.to_dict(mesh_files).items():
             tables = section if isinstance(section, list) else [section]
             header = f"[[{name}]]" if isinstance(section, list) else f"[{name}]"
             for table in tables:
@@ -905,6 +912,21 @@ class Scene:
             faces.update(dom.wall_material)
         return tuple(faces[f] for f in dom.walls) + tuple(p.material or default for p in dom.planes)
 
+    @property
+    def mesh_materials(self) -> tuple[str, ...]:
+        """A material name or "rigid" per mesh (domain.meshes order): its own, else domain.wall_material's
+        name (rigid when that is a per-face table)."""
+        dom = self.domain
+        default = dom.wall_material if isinstance(dom.wall_material, str) else RIGID
+        return tuple(m.material or default for m in dom.meshes)
+
+    def wall_tables(self, wall_materials: tuple) -> ContactTables:
+        """ContactTables of the scene's materials against these walls (a name or "rigid" each)."""
+        surfaces = {p.materials: (p.restitution, p.friction, p.rolling_friction)
+                    for p in (self.contact.pairs if self.contact else ())}
+        return ContactTables.build(self.material.model, self.resolved_materials, self.material_names,
+                                   tuple(wall_materials), surfaces, self.radius_min)
+
     @cached_property
     def contact_tables(self) -> ContactTables | None:
         """The per-pair tables when the kernels need them: several materials, or one material
@@ -912,10 +934,7 @@ class Scene:
         walls = set(self.wall_materials)
         if len(self.material_names) == 1 and len(walls) <= 1:
             return None
-        surfaces = {p.materials: (p.restitution, p.friction, p.rolling_friction)
-                    for p in (self.contact.pairs if self.contact else ())}
-        return ContactTables.build(self.material.model, self.resolved_materials, self.material_names,
-                                   self.wall_materials, surfaces, self.radius_min)
+        return self.wall_tables(self.wall_materials)
 
     @property
     def rigid_walls(self) -> bool:
@@ -925,15 +944,16 @@ class Scene:
     @property
     def critical_dt(self) -> float:
         """The stability limit of `dem_warp.materials.critical_time_step` (dt_fraction = 1); with
-        several materials, over every pair and wall (critical_time_step_tables)."""
-        tables = self.contact_tables
-        if tables is None:
+        several materials or with meshes, over every pair, wall and mesh (critical_time_step_tables:
+        a mesh contact has the constants of a wall of the mesh's material, mesh.from_scene)."""
+        if self.contact_tables is None and not self.domain.meshes:
             return critical_time_step(self.material, self.radius_min)
+        walls = self.wall_materials + self.mesh_materials
         names = self.material_names
         used = sorted({names[i] for i in self.particle_materials} | {names[i] for i in self.insertion_materials()},
                       key=names.index)
-        return critical_time_step_tables(self.material, dict(zip(names, self.resolved_materials)), tables,
-                                         tuple(used), len(self.wall_materials), self.radius_min)
+        return critical_time_step_tables(self.material, dict(zip(names, self.resolved_materials)),
+                                         self.wall_tables(walls), tuple(used), len(walls), self.radius_min)
 
     @property
     def dt(self) -> float:

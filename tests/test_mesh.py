@@ -6,6 +6,8 @@ smooth surface must give one contact whatever its triangulation. Two feature set
 frictionless, and hooke with friction and history) keep the kernel variants few.
 """
 
+import math
+
 import numpy as np
 import pytest
 import trimesh
@@ -572,3 +574,102 @@ def test_hertz_and_two_materials_on_a_mesh_floor_match_the_plane(box_file):
     assert np.all(plane_v[:, 2] > 0.2)  # both rebounded, each with its pair's restitution
     assert abs(plane_v[0, 2] - plane_v[1, 2]) > 0.01
     np.testing.assert_allclose(mesh_v, plane_v, rtol=0, atol=1e-5 * 0.5)
+
+
+def test_critical_dt_includes_each_mesh_materials_contact(box_file):
+    """A sphere of a soft material a (hooke k = 1e4, e = 0.9) inside the triangulated box of a
+    stiffer, lossier material b (k = 3e4, e = 0.5): the sphere-mesh contact is a wall contact of
+    the pair (a, b), k_ab = 2 k_a k_b / (k_a + k_b) (springs in series), m* = m_a (the mesh is
+    fixed), e = min(e_a, e_b), and its symplectic-Euler limit 2/w0 (sqrt(1 + z^2) - z) is below
+    the a-a pair's (by 3.5 %: its damping; k_ab / m_a < 2 k_a / m_a), so it sets dt. Both limits by
+    hand here; rel 1e-12 is float64 round-off of the same formula evaluated in another order.
+    Without the mesh (or with a rigid one, whose contact has a's own k and e at m* = m_a) the a-a
+    pair sets it."""
+    a = {"name": "a", "density": 2500.0, "stiffness": 1e4, "restitution": 0.9}
+    b = {"name": "b", "density": 7800.0, "stiffness": 3e4, "restitution": 0.5}
+
+    def scene(meshes):
+        return dw.Scene.from_dict({
+            "domain": {"lower": [-HALF] * 3, "upper": [HALF] * 3, "meshes": meshes},
+            "contact": {"model": "hooke"}, "materials": [a, b],
+            "particles": [{"kind": "list", "radius": R, "positions": [[0, 0, 0]], "material": "a"}],
+            "devices": {"kind": "cpu"}})
+
+    def limit(k, m_eff, e):
+        z = -math.log(e) / math.sqrt(math.pi**2 + math.log(e) ** 2)
+        return 2.0 / math.sqrt(k / m_eff) * (math.sqrt(1.0 + z * z) - z)
+
+    m_a = 2500.0 * 4.0 / 3.0 * math.pi * R**3
+    pair = limit(1e4, m_a / 2, 0.9)
+    on_mesh = limit(2 * 1e4 * 3e4 / (1e4 + 3e4), m_a, 0.5)
+    assert on_mesh < 0.97 * pair  # the case this test is for: the mesh's material sets the step
+    assert scene([]).critical_dt == pytest.approx(pair, rel=1e-12)
+    assert scene([{"file": box_file, "material": "rigid"}]).critical_dt == pytest.approx(pair, rel=1e-12)
+    assert scene([{"file": box_file, "material": "b"}]).critical_dt == pytest.approx(on_mesh, rel=1e-12)
+    assert scene([{"file": box_file, "material": "rigid"},  # every mesh counts, not only the first
+                  {"file": box_file, "material": "b"}]).critical_dt == pytest.approx(on_mesh, rel=1e-12)
+
+
+def test_a_moved_run_folder_restarts_with_its_own_mesh_copies(tmp_path):
+    """A run folder holds copies of its mesh files (meshes/) and names them relative to itself in
+    scene.toml and the checkpoint, so it restarts after being moved to where neither the scene file,
+    its mesh nor the original folder exist (another machine), appending to the moved folder.
+    Independent answer: the uninterrupted 200-step run, bitwise (the vibrating plate's phase is a
+    function of the step). Also: an older checkpoint with absolute paths still restarts, and the
+    scene file given beside the checkpoint is accepted by the mesh's bytes, not its path."""
+    import shutil
+
+    import h5py
+
+    from dem_warp.cli import main
+
+    src = tmp_path / "project"
+    src.mkdir()
+    scene = bed_scene(src, steps=200, vibrate=True)  # writes project/plate.obj
+    (src / "bed.toml").write_text(scene.to_toml())
+
+    def run(*args):
+        return main(["run", *map(str, args), "--quiet"])
+
+    def assert_same_end(folder):
+        with h5py.File(tmp_path / "whole" / "traj.h5") as a, h5py.File(folder / "traj.h5") as b:
+            assert b["particles/all/position/step"][-1] == 200
+            for k in ("particles/all/position/value", "particles/all/velocity/value",
+                      "observables/mesh_plate_force/value", "meshes/points/value"):
+                np.testing.assert_array_equal(a[k][-1], b[k][-1], err_msg=f"{folder.name}: {k}")
+
+    assert run(src / "bed.toml", "--out", tmp_path / "whole") == 0
+    part = tmp_path / "machine_a" / "run"
+    assert run(src / "bed.toml", "--steps", 100, "--out", part) == 0
+    assert 'file = "meshes/plate.obj"' in (part / "scene.toml").read_text()
+    assert (part / "meshes" / "plate.obj").read_bytes() == (src / "plate.obj").read_bytes()
+    with h5py.File(part / "checkpoint.h5") as f:
+        assert 'file = "meshes/plate.obj"' in f.attrs["scene_toml"] and f.attrs["run_dir"] == "."
+
+    # an older checkpoint: absolute mesh path and run folder
+    old = tmp_path / "old" / "run"
+    shutil.copytree(part, old)
+    with h5py.File(old / "checkpoint.h5", "a") as f:
+        f.attrs["scene_toml"] = scene.to_toml()
+        f.attrs["run_dir"] = str(old.resolve())
+    assert run("--restart", old / "checkpoint.h5", "--steps", 200) == 0
+    assert_same_end(old)
+
+    # the scene file beside the checkpoint: its mesh path differs from the run folder's copy, its bytes do not
+    assert run(src / "bed.toml", "--restart", part / "checkpoint.h5", "--steps", 200, "--out", tmp_path / "given") == 0
+    assert_same_end(tmp_path / "given")
+    other = tmp_path / "other"
+    other.mkdir()
+    trimesh.creation.box(extents=(0.12, 0.04, 0.004)).apply_translation([0.06, 0.02, 0.004]).export(other / "plate.obj")
+    (other / "bed.toml").write_text((src / "bed.toml").read_text().replace(str(src), str(other)))
+    assert run(other / "bed.toml", "--restart", part / "checkpoint.h5", "--steps", 200, "--out", tmp_path / "x") == 2
+
+    # move the run folder alone; the scene, its mesh and the first folder are gone
+    moved = tmp_path / "machine_b" / "run"
+    shutil.copytree(part, moved)
+    shutil.rmtree(tmp_path / "machine_a")
+    shutil.rmtree(src)
+    assert run("--restart", moved / "checkpoint.h5", "--steps", 200) == 0
+    assert not (tmp_path / "machine_a").exists()  # it appended to the moved folder, not to the old path
+    assert_same_end(moved)
+    assert dw.load_scene(moved / "scene.toml").mesh_set.vertices.shape == scene.mesh_set.vertices.shape
