@@ -11,11 +11,37 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
+import threading
 
 import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING  # no per-module compile/load lines
 wp.config.enable_backward = False
+
+
+def _serialise_module_loads():
+    """Put a lock around Warp's Module.load, which has none: two CPU device threads launching a
+    kernel of one module for the first time each load an executable, the later replaces the
+    earlier in the module's table and the earlier is unloaded while the first thread's recorded
+    launch still points into it (a segfault in the first step, 8 runs in 8, when two CPU
+    partitions record and replay launches; Warp issue 1705 is a relative). Once a module is
+    loaded the lock costs one acquire per launch."""
+    from warp._src.context import Module
+
+    if getattr(Module.load, "_dem_warp_locked", False):
+        return
+    lock = threading.RLock()
+    unlocked = Module.load
+
+    def load(self, *args, **kwargs):
+        with lock:
+            return unlocked(self, *args, **kwargs)
+
+    load._dem_warp_locked = True
+    Module.load = load
+
+
+_serialise_module_loads()
 
 #: What Warp's native library prints (to file descriptor 2, from C) about a missing or
 #: unusable CUDA driver while it starts.

@@ -55,7 +55,6 @@ class Device:
         self.pending_inserted = 0  # inserted into the slab since the last grid build (not migrations)
         self.merging = True  # entries wait for the next grid build (the loaded ones, arrivals: receive)
         self._recorded = {}  # launches replayed between list rebuilds (_replay)
-        self.replay = True  # off when several CPU partitions launch from threads (simulation.py)
         self.host_tallies = empty_tallies(len(outlets) if outlets else 0)
         self.times = defaultdict(float)
         self.counts = defaultdict(int)
@@ -151,9 +150,9 @@ class Device:
         """Launch make() -> (kernel, dim, inputs, outputs). With contact candidates the launch is
         recorded after each grid build and replayed until the next: between rebuilds the arrays
         are the same objects, and packing a force kernel's 40 arguments costs more host time
-        than the launch itself (0.3 ms of a 2 ms step at 10k on the CPU). Not from several threads:
-        recorded CPU launches replayed from two threads crashed (1 run in 8, in the first steps)."""
-        if not (self.model.listed and self.replay):
+        than the launch itself (0.3 ms of a 2 ms step at 10k on the CPU). Safe from several CPU
+        device threads once Warp's module loads are serialised (_warp.py)."""
+        if not self.model.listed:
             kernel, dim, inputs, outputs = make()
             wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs)
             return

@@ -196,8 +196,6 @@ class Simulation:
         self._pool = None
         if len(self.devices) > 1 and all(d.device.is_cpu for d in self.devices):
             self._pool = ThreadPoolExecutor(len(self.devices), thread_name_prefix="dem-device")
-            for d in self.devices:  # Warp's recorded CPU launches are not safe to replay from threads
-                d.replay = False
 
     def _to_local(self, particles: dict) -> dict:
         """Positions into the devices' frame; an "origin" entry marks them as local already
