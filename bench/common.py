@@ -168,6 +168,16 @@ def timed_steps(sim, n: int, device: str) -> float:
     return time.perf_counter() - t0
 
 
+def warm_up(sim, steps: int = 2):
+    """Steps that compile and load every kernel a timed window can launch: `steps`, and with
+    contact candidates a whole rebuild cycle (spring packing, exchange, grid, list build), which
+    a static bed may otherwise first reach inside the window."""
+    sim.step(steps)
+    if sim.model.listed:
+        sim.request_rebuild()
+        sim.step(2)
+
+
 def devices_for(device: str, k: int) -> list:
     return [device] * k
 
@@ -208,15 +218,15 @@ class PhaseTimer:
     """Times the phases of a step by wrapping each device's phase methods.
 
     compute (grid + force + integrate), monitor (read_back), select (compact_sends, the prefix
-    baseline's kernels, plus select), transfer (receive: the
-    copies of the neighbours' send sets). On CUDA each phase is synchronised after it, so the
+    baseline's kernels, plus select), transfer (receive: the copies of the neighbours' send sets;
+    refresh_ghosts: with contact candidates, the ghosts' copies between rebuilds). On CUDA each phase is synchronised after it, so the
     times are device times, and partitions of one GPU, which run one after another, add up; on
     the CPU the partitions run in parallel threads and a phase costs its slowest device.
     `other` = step time not in a phase.
     """
 
     PHASES = {"compute": "compute", "read_back": "monitor", "compact_sends": "select", "select": "select",
-              "receive": "transfer"}
+              "receive": "transfer", "refresh_ghosts": "transfer"}
 
     def __init__(self, sim, device: str):
         self.sim, self.device = sim, device

@@ -24,26 +24,31 @@ import common as C
 dw = C.dw
 
 
-def run_case(scene, initial, k, device, selection, warm, steps):
+def run_case(scene, initial, k, device, selection, warm, steps, listed=False):
+    if listed:
+        scene = scene.with_overrides(["neighbor.list='skin'"])
     sim = dw.Simulation(scene, devices=C.devices_for(device, k), selection=selection, initial=initial)
-    sim.step(warm)
+    C.warm_up(sim, warm)
     # uninstrumented step time
     t_plain = C.timed_steps(sim, steps, device) / steps
     r0, b0 = C.exchange_counts(sim)
     f0 = sim.counters["fallbacks"]
+    rebuilds = sim.devices[0].counts["rebuilds"]
     pt = C.PhaseTimer(sim, device)
     pt.run(steps)
+    rebuilds = sim.devices[0].counts["rebuilds"] - rebuilds
     pt.detach()
     r1, b1 = C.exchange_counts(sim)
     ph = pt.per_step()
     out = {
-        "selection": selection, "K": k, "N": scene.n_particles, "n_per_device": scene.n_particles // k,
+        "selection": selection + ("+list" if listed else ""), "K": k, "N": scene.n_particles, "n_per_device": scene.n_particles // k,
         "steps": steps, "step_s": t_plain, "phases_s": ph,
         "select_s": ph["select"], "transfer_s": ph["transfer"], "exchange_s": ph["select"] + ph["transfer"],
         "exchange_share": (ph["select"] + ph["transfer"]) / ph["total"],
         "received_per_step": (r1 - r0) / steps, "bytes_per_step": (b1 - b0) / steps,
         "fallbacks": sim.counters["fallbacks"] - f0, "max_courant": sim.counters["max_courant"],
         "owned": [d["owned"] for d in sim.stats["devices"]],
+        **({"rebuild_interval": steps / max(1, rebuilds)} if listed else {}),
     }
     sim.close()
     return out
@@ -74,6 +79,11 @@ def main():
                 row = run_case(scene, initial, k, args.device, sel, 3, steps)
                 pair[sel] = row
             g, p = pair["grid"], pair["prefix"]
+            # contact candidates: the exchange (grid columns) only at a rebuild, a ghost refresh between
+            listed = run_case(scene, initial, k, args.device, "grid", 3, steps, listed=True)
+            listed["step_ratio_grid_over_list"] = g["step_s"] / listed["step_s"]
+            res.add(listed)
+            rows.append(listed)
             for row in (g, p):
                 row["select_ratio_prefix_over_grid"] = p["select_s"] / g["select_s"] if g["select_s"] else float("inf")
                 row["exchange_ratio_prefix_over_grid"] = p["exchange_s"] / g["exchange_s"] if g["exchange_s"] else float("inf")
@@ -84,7 +94,8 @@ def main():
                 rows.append(row)
             print(f"K={k} n={n}: step grid {g['step_s'] * 1e3:.3f} ms, prefix {p['step_s'] * 1e3:.3f} ms "
                   f"(x{p['step_s'] / g['step_s']:.3f}); select grid {g['select_s'] * 1e6:.1f} us, prefix "
-                  f"{p['select_s'] * 1e6:.1f} us; share grid {g['exchange_share']:.3f} prefix {p['exchange_share']:.3f}",
+                  f"{p['select_s'] * 1e6:.1f} us; share grid {g['exchange_share']:.3f} prefix {p['exchange_share']:.3f}"
+                  f"; list: step {listed['step_s'] * 1e3:.3f} ms, share {listed['exchange_share']:.3f}",
                   flush=True)
     for r in rows:
         r["select us"] = r["select_s"] * 1e6
@@ -92,12 +103,15 @@ def main():
         r["step ms"] = r["step_s"] * 1e3
         r["KB/step"] = r["bytes_per_step"] / 1e3
         r["share %"] = 100 * r["exchange_share"]
-        r["prefix/grid sel"] = r["select_ratio_prefix_over_grid"]
-        r["prefix/grid exch"] = r["exchange_ratio_prefix_over_grid"]
-        r["prefix/grid step"] = r["step_ratio_prefix_over_grid"]
+        r["prefix/grid sel"] = r.get("select_ratio_prefix_over_grid", "")
+        r["prefix/grid exch"] = r.get("exchange_ratio_prefix_over_grid", "")
+        r["prefix/grid step"] = r.get("step_ratio_prefix_over_grid", "")
+        r["grid/list step"] = r.get("step_ratio_grid_over_list", "")
+        r["rebuild every"] = r.get("rebuild_interval", "")
     res.doc["table"] = C.table(rows, ["K", "n_per_device", "selection", "step ms", "select us", "transfer us",
                                       "share %", "received_per_step", "KB/step", "sent_ratio_vs_exact",
-                                      "prefix/grid sel", "prefix/grid exch", "prefix/grid step", "fallbacks"],
+                                      "prefix/grid sel", "prefix/grid exch", "prefix/grid step", "grid/list step",
+                                      "rebuild every", "fallbacks"],
                                f"exchange on {args.device} ({res.doc['machine']['device_name']})")
     res.save()
     plot(res, rows, ks)
@@ -108,7 +122,7 @@ def plot(res, rows, ks):
     plt = C.plt()
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
     for k, c in zip(ks, ("C0", "C1", "C2", "C3")):
-        for sel, style in (("grid", "o-"), ("prefix", "s--")):
+        for sel, style in (("grid", "o-"), ("prefix", "s--"), ("grid+list", "^:")):
             rs = [r for r in rows if r["K"] == k and r["selection"] == sel]
             if not rs:
                 continue

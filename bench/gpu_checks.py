@@ -2,7 +2,8 @@
 one partition (both selections, rebalancing with array growth, tangential history, fast
 particles across 1- and 2-column slabs at Courant up to 3), as the CPU tests assert; and with
 contact candidates (neighbor.list = "skin": slot-major rows, the rebuild flag read every step)
-the same, plus another skin (other rebuild steps) bitwise and the every-step grid to round-off."""
+the same, plus another skin (other rebuild steps) bitwise and the every-step grid to round-off;
+and periodic x on a ring of K partitions (domain.py) as one partition, both ways of finding contacts."""
 
 import json
 import sys
@@ -18,6 +19,7 @@ import dem_warp as dw
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from conftest import dam_break  # noqa: E402
 from test_fast_exchange import lanes_state  # noqa: E402
+from test_periodic import ring_beds  # noqa: E402
 
 
 def main():
@@ -89,6 +91,23 @@ def main():
                        "s": time.perf_counter() - t0}
                 rows.append(row)
                 res.add(row)
+    for listed_ring in (False, True):  # periodic x: the slabs form a ring
+        ref = dw.Simulation(ring_beds(listed=listed_ring), devices=[args.device])
+        ref.step(300)
+        a = ref.gather()
+        for k, selection, rebalance in ((2, "grid", 0), (3, "prefix", 50), (4, "grid", 40)):
+            t0 = time.perf_counter()
+            sim = dw.Simulation(ring_beds(k, selection, rebalance, listed_ring), devices=[args.device] * k)
+            sim.step(300)
+            b = sim.gather()
+            stats = sim.stats
+            row = {"case": "ring, periodic x, history" + (", candidate list" if listed_ring else ""), "partitions": k,
+                   "selection": selection, "bitwise_equal": all(np.array_equal(a[key], b[key]) for key in a),
+                   "migrated": sum(d["migrated"] for d in stats["devices"]),
+                   "grows": sum(d["grows"] for d in stats["devices"]), "fallbacks": stats["fallbacks"],
+                   "s": time.perf_counter() - t0}
+            rows.append(row)
+            res.add(row)
     res.doc["table"] = C.table(rows, list(rows[0]), f"K partitions on {args.device} == 1 partition")
     res.save()
     print(json.dumps(rows))

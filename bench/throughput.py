@@ -419,7 +419,7 @@ def main():
                 sc = sc.with_overrides([f"neighbor.list='{mode}'", f"neighbor.skin={args.skin}"])
                 sim = dw.Simulation(sc, devices=[args.device], initial=initial)
                 d = sim.devices[0]
-                sim.step(2)
+                C.warm_up(sim)
                 r0, s0 = d.counts["rebuilds"], sim.step_count
                 t_step, k = time_dem(sim, args.device, target)
                 listing = {}

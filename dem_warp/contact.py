@@ -929,8 +929,6 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
             e = row + k * col_stride
             c = cand[e]
             xi_old = wp.vec3()
-            if wp.static(history):
-                xi_old = cand_xi[e]
             xi_new = wp.vec3()
             if c >= 0:
                 d = image(xi_pos - x[c], period)
@@ -938,6 +936,8 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
                 rsum = ri + rj
                 dist2 = wp.dot(d, d)
                 if dist2 < rsum * rsum and dist2 > 0.0:
+                    if wp.static(history):  # read only in contact: a candidate apart just gets zero
+                        xi_old = cand_xi[e]
                     dist = wp.sqrt(dist2)
                     n = d / dist
                     delta = rsum - dist
@@ -963,6 +963,8 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
                 delta, nw = wall_overlap(xi_pos, vw, ri, dt, w, wall_point, wall_normal, wall_lo, wall_hi, pid[i],
                                          monitor)
                 if delta > 0.0:
+                    if wp.static(history):
+                        xi_old = cand_xi[e]
                     fi, ti, xi_new, f_wall, t_wall = wall_respond(
                         fi, ti, xi_pos, nw, delta, vw, wi, ri, mat_i, mi, w, wall_point.shape[0], wall_table,
                         stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, zeta_t, xi_old, dt,

@@ -142,6 +142,7 @@ class Simulation:
         self.counters = {"fallbacks": 0, "rebalances": 0, "courant_violations": 0, "max_courant": 0.0}
         self._peak_overlap = 0.0
         self._rebuild_next = True  # contact candidates (neighbour.py): the first step builds them
+        self._rebuild_requested = False  # request_rebuild
         self._merged = None  # the last monitor values judged (all devices and ranks)
         self._warned_unguarded = False
         self._warned_mesh_slots = False
@@ -442,9 +443,16 @@ class Simulation:
         walls_moved = 0.0
         if self.model.moving_walls:
             walls_moved = wall_displacement(self.model.wall_motion(), self._build_time, self.time)
+        requested, self._rebuild_requested = self._rebuild_requested, False
         return bool(flags[0] > 0.5 * self.model.skin or flags[1] > 0 or walls_moved > 0.5 * self.model.skin
-                    or (self.inserter and self.inserter.due(self.time))
+                    or requested or (self.inserter and self.inserter.due(self.time))
                     or (self.rebalance_every and self.step_count % self.rebalance_every == 0))
+
+    def request_rebuild(self):
+        """With contact candidates: the step after the next one rebuilds them whatever moved (the
+        next step packs the springs and exchanges as for any rebuild). Benchmarks warm up through
+        one, so that no rebuild kernel compiles inside their timed steps."""
+        self._rebuild_requested = True
 
     def _step_listed(self):
         """One step with contact candidates (neighbour.py): the grid, the exchange of migrants and
