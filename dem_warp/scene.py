@@ -236,7 +236,7 @@ class DeviceSpec:
 
 @dataclass(frozen=True)
 class NeighborSpec:
-    list: str = "every_step"  # "skin": contact candidates rebuilt when needed (dem_warp/neighbour.py)
+    list: str = "skin"  # contact candidates rebuilt when needed (dem_warp/neighbour.py); "every_step": the baseline
     skin: float = 0.1  # fraction of the largest diameter
 
 
@@ -596,8 +596,8 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("list", "choice", "How contacts are found: every_step (the grid rebuilt and searched every step, "
             "the method's baseline) or skin (a list of contact candidates within r_i + r_j + skin, built from "
             "a grid of voxel d (1 + skin) and rebuilt only when a particle has moved skin / 2 since the build, "
-            "or the particle set changed; the same trajectory to float32 round-off).", 'list = "skin"',
-            "every_step", choices=NEIGHBOR_LISTS),
+            "or the particle set changed; the same trajectory to float32 round-off).", 'list = "every_step"',
+            "skin", choices=NEIGHBOR_LISTS),
         Key("skin", "number", "The skin as a fraction of the largest diameter (skin list only): larger means "
             "fewer rebuilds but more candidates per particle and wider voxels.", "skin = 0.2", 0.1, "",
             {"gt": 0, "le": 1}),
