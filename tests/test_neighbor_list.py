@@ -30,6 +30,11 @@ def listed(sc, skin=None):
     return sc.with_overrides(["neighbor.list='skin'"] + ([f"neighbor.skin={skin}"] if skin is not None else []))
 
 
+def every_step(sc):
+    """The independent answer: the every-step grid (the method's baseline; skin is the default)."""
+    return sc.with_overrides(["neighbor.list='every_step'"])
+
+
 def history_break(devices=1, selection="grid", rebalance_every=0, skin=None):
     return listed(dam_break(devices, selection, rebalance_every, twin=True, tangential="history"), skin)
 
@@ -62,7 +67,7 @@ def test_list_equals_every_step_and_holds_every_contact():
     round-off, and at every check every pair in contact (NumPy brute force on the gathered
     positions) is a candidate; each row is in partner-id order with the walls last, and holds
     exactly the pairs within r_i + r_j + skin at the build (up to 1e-3 skin for float32)."""
-    ref = dw.Simulation(dam_break(1, twin=True, tangential="history"))
+    ref = dw.Simulation(every_step(dam_break(1, twin=True, tangential="history")))
     sim = dw.Simulation(history_break())
     skin = sim.model.skin
     seen = 0
@@ -149,7 +154,7 @@ def test_a_fast_pair_is_never_missed(skin, per_step):
     dt = base.dt
     v = per_step * r / dt
     sc = base.with_overrides([f"particles[0].velocities=[[{v}, 0, 0], [{-v}, 0, 0]]"])
-    ref, sim = dw.Simulation(sc), dw.Simulation(listed(sc, skin))
+    ref, sim = dw.Simulation(every_step(sc)), dw.Simulation(listed(sc, skin))
     steps = int(0.08 / (2 * v * dt)) + 200  # through the contact and out again
     ref.step(steps)
     sim.step(steps)
