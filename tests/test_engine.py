@@ -95,7 +95,9 @@ def test_monitor_trips_on_a_particle_faster_than_a_voxel_per_step():
     v[17] = [1.5 * 2 * R / sc.dt, 0, 0]  # 1.5 voxels per step
     initial = {"x": p["position"].astype(np.float32), "v": v, "id": np.arange(n, dtype=np.int32),
                "radius": p["radius"].astype(np.float32)}
-    sim = dw.Simulation(sc.with_overrides(["devices.strict_courant=true"]), initial=initial)
+    # The every-step grid (the method's baseline): its voxel is d, which the speed above counts in.
+    sim = dw.Simulation(sc.with_overrides(["devices.strict_courant=true", "neighbor.list='every_step'"]),
+                        initial=initial)
     with pytest.raises(dw.StabilityError, match="particle 17 moves 1.5"):
         sim.step(5)
 

@@ -12,13 +12,20 @@ import warnings
 import numpy as np
 import pytest
 
+import conftest
 import dem_warp as dw
-from conftest import HOOKE, scene
+from conftest import HOOKE
 
 R = 0.005
 D = 2 * R
 COLUMNS = 40
 STEPS = 4
+
+
+def scene(*args, **kwargs):
+    """conftest's scene on the every-step grid (the method's baseline): the splits and speeds here
+    are written in its voxel columns (voxel = d); test_neighbor_list runs these lanes with a skin."""
+    return conftest.scene(*args, **kwargs).with_overrides(["neighbor.list='every_step'"])
 
 
 def lanes_state(seed, courant_max):

@@ -83,14 +83,15 @@ def test_contact_forces_match_brute_force(name, x, r, box):
 
 
 def test_huge_domain_allocates_per_particle_not_per_voxel():
-    # 90 particles in a domain of 800^3 voxels: every device array is sized by the particle count.
+    # 90 particles in a domain of 728^3 voxels (the voxel d (1 + skin), the default skin 0.1 d:
+    # 16 m / 22 mm, rounded up): every device array is sized by the particle count.
     sc = scene([{"kind": "list", "radius": R, "positions": [[0, 0, 0]]}], HOOKE, lower=(-8,) * 3, upper=(8,) * 3, dt=1e-6)
     initial = {"x": np.zeros((90, 3), np.float32), "v": np.zeros((90, 3), np.float32),
                "id": np.arange(90, dtype=np.int32), "radius": np.full(90, R, np.float32)}
     initial["x"][:, 0] = np.linspace(-7.5, 7.5, 90)
     sim = dw.Simulation(sc, initial=initial)
     d = sim.devices[0]
-    assert sim.model.grid.dims[0] == 800
+    assert sim.model.grid.dims[0] == 728
     sizes = [a.size for a in (d.state.x, d.spare.x, d.keys, d.order)]
     assert max(sizes) < 1000
 

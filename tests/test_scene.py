@@ -56,7 +56,9 @@ def test_defaults_and_derived_values():
     assert s.simulation.gravity == (0.0, 0.0, 0.0) and s.material.poisson_ratio == 0.3
     assert s.material.density == 2500.0 and isinstance(s.material.density, float)
     assert s.devices.count == 1 and s.output.dir is None and s.domain.walls == ("z-",)
-    assert s.n_particles == 64 and s.radius_min == s.radius_max == 0.01 and s.voxel_size == 0.02
+    # the default neighbour list is the skin one: the voxel is d (1 + skin), skin 0.1 d by default
+    assert s.neighbor.list == "skin" and s.neighbor.skin == 0.1
+    assert s.n_particles == 64 and s.radius_min == s.radius_max == 0.01 and s.voxel_size == pytest.approx(0.022)
     assert s.dt == pytest.approx(0.1 * critical_time_step(s.material, 0.01))
     assert s.source == "<dict>"
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -141,7 +143,7 @@ def test_list_block_per_particle_radius_and_velocities():
          "velocities": [[0, 0, 1], [0, 0, -1]]}
     s = Scene.from_dict(scene_dict(particles=[BASE["particles"][0], b]))
     p = s.build_particles()
-    assert s.n_particles == 66 and s.radius_max == 0.02 and s.voxel_size == 0.04
+    assert s.n_particles == 66 and s.radius_max == 0.02 and s.voxel_size == pytest.approx(0.044)  # d (1 + skin 0.1)
     np.testing.assert_array_equal(p["radius"][-2:], [0.01, 0.02])
     np.testing.assert_array_equal(p["velocity"][-1], [0, 0, -1])
 
@@ -382,9 +384,13 @@ def test_dt_above_stability_limit():
 
 
 def test_too_many_devices():
-    # x extent 1, voxel 0.02 -> 50 columns -> at most 25 devices
-    assert Scene.from_dict(scene_dict(devices={"count": 25})).devices.count == 25
-    assert_message(error(scene_dict(devices={"count": 26})), "devices.count = 26", "50 voxel columns", "at most 25")
+    # x extent 1, voxel d (1 + skin) = 0.022 (the default skin 0.1 d) -> 45 whole columns -> at most 22
+    # devices; the every-step grid's voxel 0.02 -> 50 columns -> at most 25
+    assert Scene.from_dict(scene_dict(devices={"count": 22})).devices.count == 22
+    assert_message(error(scene_dict(devices={"count": 23})), "devices.count = 23", "45 voxel columns", "at most 22")
+    every_step = {"neighbor": {"list": "every_step"}}
+    assert Scene.from_dict(scene_dict(devices={"count": 25}, **every_step)).devices.count == 25
+    assert_message(error(scene_dict(devices={"count": 26}, **every_step)), "50 voxel columns", "at most 25")
 
 
 def test_toml_syntax_error_and_missing_file(tmp_path):
@@ -477,7 +483,7 @@ def test_override_order_later_wins_and_steps_duration_switch():
 
 def test_override_errors_name_their_origin():
     e = error_with(["material.friction=0.1", ("devices.count=26", "--devices 26")])
-    assert_message(e, "devices.count = 26 (from --devices 26)", "at most 25")
+    assert_message(e, "devices.count = 26 (from --devices 26)", "at most 22")  # test_too_many_devices
     e = error_with(["material.restitution=0.3", "material.restitution=7"])
     assert_message(e, "material.restitution = 7 (from --set)", "(0, 1]")
     # a file value that fails: no "(from ...)" on it, and the overrides applied are listed
