@@ -131,7 +131,8 @@ def test_info_and_render(shipped_runs, tmp_path):
     assert r.returncode == 0 and "4 frame(s), 1000 particles" in r.stdout and "kinetic_energy" in r.stdout
     r = dem("info", run_dir / "checkpoint.h5", cwd=tmp_path)
     assert r.returncode == 0 and "step 60" in r.stdout
-    assert "split columns [0, 12]" in r.stdout and "np." not in r.stdout  # plain numbers: settle has 12 columns
+    # plain numbers: settle's 0.12 m have 11 columns of d (1 + skin) = 11 mm
+    assert "split columns [0, 11]" in r.stdout and "np." not in r.stdout
     pytest.importorskip("matplotlib")
     png = tmp_path / "f.png"
     assert cli.main(["render", str(run_dir), "--frame", "2", "-o", str(png)]) == 0

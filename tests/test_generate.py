@@ -171,7 +171,8 @@ def test_dense_fill_reaches_its_packing_without_overlap(case):
     largest = 4.0 / 3.0 * math.pi * p["radius"].max() ** 3 / math.prod(BOX)
     assert 0.5 <= solid_fraction(p) <= 0.5 + largest
     assert_no_overlap_inside(p)
-    assert s.voxel_size == 2 * p["radius"].max()  # the voxel is the largest diameter
+    # the voxel is the largest diameter times 1 + skin (the default candidate list's skin 0.1 d)
+    assert s.voxel_size == pytest.approx(2 * p["radius"].max() * 1.1, rel=1e-12)
     if size is not None:
         assert len(np.unique(p["radius"])) > 1
 
