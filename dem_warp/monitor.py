@@ -58,7 +58,7 @@ def check(values: np.ndarray, step: int, model, snapshot, courant_limit: float |
         pid, speed = _fastest(snapshot())
         raise StabilityError(
             f"step {step}: particle {pid} moves {speed * dt / model.grid.voxel:.3g} voxels per step "
-            f"(|v| = {speed:.3g} m/s, dt = {dt:.3g} s, voxel d = {model.grid.voxel:.3g} m); the limit "
+            f"(|v| = {speed:.3g} m/s, dt = {dt:.3g} s, voxel {model.grid.voxel:.3g} m); the limit "
             f"is {courant_limit:g}. Lower dt, or set devices.strict_courant = false to let the "
             "exchange fall back to prefix-sum selection on such steps."
         )

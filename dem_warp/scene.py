@@ -1030,7 +1030,7 @@ class Scene:
             if math.floor(length / self.voxel_size) < 3:
                 raise SceneError(src, "domain.periodic", list(dom.periodic),
                                  f"the periodic axis {axis!r} is {length:g} m long, less than 3 voxels of "
-                                 f"{self.voxel_size:g} (2 * radius_max); lengthen it to at least "
+                                 f"{self.voxel_size:g} (2 * radius_max, times 1 + skin with a skin list); lengthen it to at least "
                                  f"{3 * self.voxel_size:g} m or make it non-periodic")
         _check_lifecycle(self, tol)
         self.mesh_set  # reads and checks the mesh files
