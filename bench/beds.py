@@ -51,7 +51,8 @@ def lattice_box(dims) -> tuple:
 
 def scene(upper, n: int, devices: int = 1, friction: float = FRICTION, tangential: str = "history",
           law: str = "hertz"):
-    """The settle's Scene in the box [0, upper] for n spheres (the positions come as `initial`)."""
+    """The settle's Scene in the box [0, upper] for n spheres (the positions come as `initial`), on
+    the every-step grid (the baseline these scripts time; contact candidates by override)."""
     d = {
         "simulation": {"dt": DT, "gravity": list(GRAVITY), "steps": 1},
         "domain": {"lower": [0.0, 0.0, 0.0], "upper": [float(u) for u in upper], "walls": list(WALLS)},
@@ -61,6 +62,7 @@ def scene(upper, n: int, devices: int = 1, friction: float = FRICTION, tangentia
         "particles": [{"kind": "lattice", "radius": RADIUS, "lower": [0.0, 0.0, 0.0],
                        "upper": [float(u) for u in upper], "count": int(n), "spacing": 2.0 * RADIUS}],
         "devices": {"count": devices},
+        "neighbor": {"list": "every_step"},
     }
     return dw.Scene.from_dict(d)
 

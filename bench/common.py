@@ -284,7 +284,8 @@ def exchange_counts(sim) -> tuple:
 def gas_scene(dims, k_devices: int, radius=0.01, spacing_factor=1.1, courant=0.005, seed=1, law="hooke",
               walls=True, extra=None):
     """A lattice gas in a walled box: spacing 2 r * spacing_factor, uniform random velocities in
-    [-v0, v0]^3 with v0 = courant * d / dt. Returns (scene, initial)."""
+    [-v0, v0]^3 with v0 = courant * d / dt, on the every-step grid (the exchange every step, which
+    exchange.py and scaling.py measure). Returns (scene, initial)."""
     r = radius
     s = 2 * r * spacing_factor
     ext = [n * s + 2 * r for n in dims]
@@ -297,6 +298,7 @@ def gas_scene(dims, k_devices: int, radius=0.01, spacing_factor=1.1, courant=0.0
         "particles": [{"kind": "lattice", "radius": r, "lower": [r, r, r], "upper": ext, "count": list(dims),
                        "spacing": s}],
         "devices": {"count": k_devices},
+        "neighbor": {"list": "every_step"},
     }
     if extra:
         for sec, kv in extra.items():

@@ -28,15 +28,16 @@ def main():
     wp.init()
     res = C.Results(args, "gpu_checks")
     rows = []
+    every_step = lambda sc: sc.with_overrides(["neighbor.list='every_step'"])  # the method's baseline
     for tangential in ("viscous", "history"):
-        ref = dw.Simulation(dam_break(1, twin=True, tangential=tangential), devices=[args.device])
+        ref = dw.Simulation(every_step(dam_break(1, twin=True, tangential=tangential)), devices=[args.device])
         ref.step(400)
         a = ref.gather()
         for k in (2, 4):
             for selection in ("grid", "prefix"):
                 t0 = time.perf_counter()
-                sim = dw.Simulation(dam_break(k, selection, rebalance_every=50, twin=True, tangential=tangential),
-                                    devices=[args.device] * k)
+                sim = dw.Simulation(every_step(dam_break(k, selection, rebalance_every=50, twin=True,
+                                                         tangential=tangential)), devices=[args.device] * k)
                 sim.step(400)
                 b = sim.gather()
                 equal = all(np.array_equal(a[key], b[key]) for key in a)
@@ -51,7 +52,7 @@ def main():
     ref = dw.Simulation(listed(dam_break(1, twin=True, tangential="history")), devices=[args.device])
     ref.step(400)
     a = ref.gather()
-    grid = dw.Simulation(dam_break(1, twin=True, tangential="history"), devices=[args.device])
+    grid = dw.Simulation(every_step(dam_break(1, twin=True, tangential="history")), devices=[args.device])
     grid.step(400)
     g = grid.gather()
     cases = [(k, selection, 0.1) for k in (2, 4) for selection in ("grid", "prefix")] + [(1, "grid", 0.3)]

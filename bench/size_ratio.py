@@ -74,7 +74,8 @@ def sampled_volume(size) -> float:
 
 
 def scene_in(n: int | None, size, side: float, seed: int = 1, packing: float | None = None):
-    """n spheres of `size` (or as many as fill `packing` of the box) at random in a walled cube of edge `side`."""
+    """n spheres of `size` (or as many as fill `packing` of the box) at random in a walled cube of edge `side`,
+    on the every-step grid (its 27 voxels of the largest diameter are what the size ratio costs)."""
     block = {"kind": "random", "lower": [0.0, 0.0, 0.0], "upper": [side] * 3, "seed": seed,
              **({"count": n} if packing is None else {"packing_fraction": packing})}
     block.update({"radius": R_MAX} if size is None else {"size": size})
@@ -84,6 +85,7 @@ def scene_in(n: int | None, size, side: float, seed: int = 1, packing: float | N
         "material": {"model": "hooke", "density": 2500.0, "youngs_modulus": 1e7, "restitution": 0.5,
                      "friction": 0.5},
         "particles": [block],
+        "neighbor": {"list": "every_step"},
     })
 
 
