@@ -28,7 +28,8 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
      and d["summary"]["list_vs_grid_window_1dev"] > 0),
     # the phases of 1 and 2 devices account for every owned particle
     ("cpu_work", lambda d: {r["K"] for r in d["rows"]} == {1, 2} and all(sum(r["owned"]) == d["n"] for r in d["rows"])),
-    ("exchange", lambda d: {r["selection"] for r in d["rows"]} == {"grid", "prefix"}),
+    # each case: the grid columns and the prefix baseline every step, and the grid with contact candidates
+    ("exchange", lambda d: {r["selection"] for r in d["rows"]} == {"grid", "prefix", "grid+list"}),
     # every particle owned exactly once, and slabs beyond the first hold ghosts
     ("scaling", lambda d: all(sum(r["owned"]) == r["N"] and (r["K"] == 1) == (r["ghosts"] == 0) for r in d["rows"])),
     ("accuracy", lambda d: min(r["restitution_error_mean"] for r in d["rows"]) < 0.01 and d["oblique"]),
