@@ -1,4 +1,9 @@
-"""The exchange: ghost sets, conservation under many crossings, the Courant guard."""
+"""The exchange: ghost sets, conservation under many crossings, the Courant guard.
+
+Harada's exchange of the every-step grid (the method's own form): every scene here pins
+neighbor.list = "every_step", whose voxel is d, since ghost sets are checked against the
+positions of each step and speeds are given in voxels of d. The list's exchange (at rebuilds,
+ghosts refreshed in between) is tested in test_neighbor_list.py."""
 
 import numpy as np
 import pytest
@@ -15,7 +20,7 @@ def gas(devices, selection="grid", n=300, speed=0.5, seed=3, **devices_keys):
     x, v = gas_state(n, BOX, R, seed, speed)
     sc = scene([{"kind": "list", "radius": R, "positions": x.tolist(), "velocities": v.tolist()}], HOOKE,
                lower=(BOX[0],) * 3, upper=(BOX[1],) * 3, walls=WALLS)
-    return sc.with_overrides([f"devices.count={devices}", f"devices.selection='{selection}'"]
+    return sc.with_overrides([f"devices.count={devices}", f"devices.selection='{selection}'", "neighbor.list='every_step'"]
                              + [f"devices.{k}={str(v).lower()}" for k, v in devices_keys.items()])
 
 
@@ -58,7 +63,8 @@ def lanes(devices, courant, steps_offset=0, rebalance_every=0):
                upper=(0.4, 0.18, 0.18), walls=["x-", "x+"], dt_fraction=0.6, max_overlap=1.0)
     vx = rng.uniform(-1, 1, n) * courant * 2 * R / sc.dt
     sc = sc.with_overrides([f"particles[0].velocities={[[float(v), 0.0, 0.0] for v in vx]}",
-                            f"devices.count={devices}", f"devices.rebalance_every={rebalance_every}"])
+                            f"devices.count={devices}", f"devices.rebalance_every={rebalance_every}",
+                            "neighbor.list='every_step'"])
     return sc
 
 

@@ -106,7 +106,8 @@ def test_contacts_across_the_wrap_match_minimum_image_brute_force(dense, monkeyp
     upper = -lower
     x, r = periodic_thin(rng.uniform(lower, upper, (n, 3)), rng.uniform(0.5 * radius, radius, n), upper - lower)
     sc = periodic_scene([{"kind": "list", "radius": radius, "positions": [list(lower + radius)]}], lower, upper,
-                        ["x", "y", "z"], dt=1e-6, max_overlap=1.0)
+                        ["x", "y", "z"], dt=1e-6, max_overlap=1.0,
+                        neighbor={"list": "every_step"})  # z is 3.15 voxels of d, under 3 of the list's d (1 + skin)
     length = (upper - lower).astype(np.float32).astype(np.float64)
     ref, pairs, wrapped = minimum_image_forces(x.astype(np.float32).astype(np.float64),
                                                r.astype(np.float32).astype(np.float64), HOOKE["stiffness"], length)
@@ -301,7 +302,8 @@ def test_fast_sphere_across_the_wrap_reaches_its_slab():
     x = [[0.5 * 2 * R, 0.075, 0.075], [0.09, 0.03, 0.075]]
     v = [[-2.5 * 2 * R / dt, 0, 0], [0, 0, 0]]
     sc = periodic_scene([{"kind": "list", "radius": R, "positions": x, "velocities": v}], (0,) * 3, (0.15,) * 3,
-                        ["x", "y", "z"], dt=dt, force_dt=True)
+                        ["x", "y", "z"], dt=dt, force_dt=True,
+                        neighbor={"list": "every_step"})  # the splits and the speed are in columns of d
     ref = dw.Simulation(sc)
     sims = [dw.Simulation(sc, devices=["cpu"] * 3, splits=splits) for splits in ((0, 2, 8, 15), (0, 7, 13, 15))]
     for step in range(3):
@@ -319,8 +321,9 @@ def test_fast_sphere_across_the_wrap_reaches_its_slab():
 def test_ring_splits_need_two_columns_per_slab():
     # a one-column slab's window would be as wide as a 3-column ring (domain.py): refused, clearly
     sc = gas()
-    with pytest.raises(ValueError, match=r"splits = \(0, 1, 15\).*at least 2 column\(s\) wide with periodic x"):
-        dw.Simulation(sc, devices=["cpu", "cpu"], splits=(0, 1, 15))
+    n = dw.Simulation(sc).model.grid.n_columns
+    with pytest.raises(ValueError, match=rf"splits = \(0, 1, {n}\).*at least 2 column\(s\) wide with periodic x"):
+        dw.Simulation(sc, devices=["cpu", "cpu"], splits=(0, 1, n))
 
 
 def test_periodic_axis_shorter_than_three_voxels_and_periodic_outlet_face_are_refused():
