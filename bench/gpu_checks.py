@@ -24,74 +24,76 @@ from test_periodic import ring_beds  # noqa: E402
 
 def main():
     ap = C.parser(__doc__.splitlines()[0])
+    ap.add_argument("--ring-only", action="store_true", help="only the periodic-x ring cases")
     args = ap.parse_args()
     wp.init()
     res = C.Results(args, "gpu_checks")
     rows = []
     every_step = lambda sc: sc.with_overrides(["neighbor.list='every_step'"])  # the method's baseline
-    for tangential in ("viscous", "history"):
-        ref = dw.Simulation(every_step(dam_break(1, twin=True, tangential=tangential)), devices=[args.device])
+    if not args.ring_only:
+        for tangential in ("viscous", "history"):
+            ref = dw.Simulation(every_step(dam_break(1, twin=True, tangential=tangential)), devices=[args.device])
+            ref.step(400)
+            a = ref.gather()
+            for k in (2, 4):
+                for selection in ("grid", "prefix"):
+                    t0 = time.perf_counter()
+                    sim = dw.Simulation(every_step(dam_break(k, selection, rebalance_every=50, twin=True,
+                                                             tangential=tangential)), devices=[args.device] * k)
+                    sim.step(400)
+                    b = sim.gather()
+                    equal = all(np.array_equal(a[key], b[key]) for key in a)
+                    stats = sim.stats
+                    row = {"case": f"dam break, {tangential}", "partitions": k, "selection": selection,
+                           "bitwise_equal": equal, "migrated": sum(d["migrated"] for d in stats["devices"]),
+                           "grows": sum(d["grows"] for d in stats["devices"]), "fallbacks": stats["fallbacks"],
+                           "s": time.perf_counter() - t0}
+                    rows.append(row)
+                    res.add(row)
+        listed = lambda sc, skin=0.1: sc.with_overrides(["neighbor.list='skin'", f"neighbor.skin={skin}"])
+        ref = dw.Simulation(listed(dam_break(1, twin=True, tangential="history")), devices=[args.device])
         ref.step(400)
         a = ref.gather()
-        for k in (2, 4):
-            for selection in ("grid", "prefix"):
-                t0 = time.perf_counter()
-                sim = dw.Simulation(every_step(dam_break(k, selection, rebalance_every=50, twin=True,
-                                                         tangential=tangential)), devices=[args.device] * k)
-                sim.step(400)
-                b = sim.gather()
-                equal = all(np.array_equal(a[key], b[key]) for key in a)
-                stats = sim.stats
-                row = {"case": f"dam break, {tangential}", "partitions": k, "selection": selection,
-                       "bitwise_equal": equal, "migrated": sum(d["migrated"] for d in stats["devices"]),
-                       "grows": sum(d["grows"] for d in stats["devices"]), "fallbacks": stats["fallbacks"],
-                       "s": time.perf_counter() - t0}
-                rows.append(row)
-                res.add(row)
-    listed = lambda sc, skin=0.1: sc.with_overrides(["neighbor.list='skin'", f"neighbor.skin={skin}"])
-    ref = dw.Simulation(listed(dam_break(1, twin=True, tangential="history")), devices=[args.device])
-    ref.step(400)
-    a = ref.gather()
-    grid = dw.Simulation(every_step(dam_break(1, twin=True, tangential="history")), devices=[args.device])
-    grid.step(400)
-    g = grid.gather()
-    cases = [(k, selection, 0.1) for k in (2, 4) for selection in ("grid", "prefix")] + [(1, "grid", 0.3)]
-    for k, selection, skin in cases:
-        t0 = time.perf_counter()
-        sim = dw.Simulation(listed(dam_break(k, selection, rebalance_every=50, twin=True, tangential="history"), skin),
-                            devices=[args.device] * k)
-        sim.step(400)
-        b = sim.gather()
-        stats = sim.stats
-        row = {"case": f"dam break, history, candidate list (skin {skin})", "partitions": k, "selection": selection,
-               "bitwise_equal": all(np.array_equal(a[key], b[key]) for key in a),
-               "migrated": sum(d["migrated"] for d in stats["devices"]),
-               "grows": sum(d["grows"] for d in stats["devices"]), "fallbacks": stats["fallbacks"],
-               "s": time.perf_counter() - t0, "rebuilds": stats["devices"][0]["rebuilds"],
-               "vs_every_step_max_dx": float(np.abs(b["position"] - g["position"]).max())}
-        rows.append(row)
-        res.add(row)
-    for courant in (1.5, 3.0):  # every step sent within reach; slabs of 1 and 2 columns
-        sc = lanes_state(7, courant)
-        ref = dw.Simulation(sc, devices=[args.device])
-        ref.step(4)
-        a = ref.gather()
-        for splits in [(0, 19, 20, 40), (0, 18, 20, 21, 40), (0, 17, 18, 19, 20, 40)]:
-            for selection in ("grid", "prefix"):
-                t0 = time.perf_counter()
-                k = len(splits) - 1
-                sim = dw.Simulation(sc.with_overrides([f"devices.count={k}"]), devices=[args.device] * k,
-                                    selection=selection, splits=splits)
-                sim.step(4)
-                b = sim.gather()
-                stats = sim.stats
-                row = {"case": f"fast lanes C<={courant}, splits {splits}", "partitions": k, "selection": selection,
-                       "bitwise_equal": all(np.array_equal(a[key], b[key]) for key in a),
-                       "migrated": sum(d["migrated"] for d in stats["devices"]),
-                       "grows": sum(d["grows"] for d in stats["devices"]), "fallbacks": stats["fallbacks"],
-                       "s": time.perf_counter() - t0}
-                rows.append(row)
-                res.add(row)
+        grid = dw.Simulation(every_step(dam_break(1, twin=True, tangential="history")), devices=[args.device])
+        grid.step(400)
+        g = grid.gather()
+        cases = [(k, selection, 0.1) for k in (2, 4) for selection in ("grid", "prefix")] + [(1, "grid", 0.3)]
+        for k, selection, skin in cases:
+            t0 = time.perf_counter()
+            sim = dw.Simulation(listed(dam_break(k, selection, rebalance_every=50, twin=True, tangential="history"), skin),
+                                devices=[args.device] * k)
+            sim.step(400)
+            b = sim.gather()
+            stats = sim.stats
+            row = {"case": f"dam break, history, candidate list (skin {skin})", "partitions": k, "selection": selection,
+                   "bitwise_equal": all(np.array_equal(a[key], b[key]) for key in a),
+                   "migrated": sum(d["migrated"] for d in stats["devices"]),
+                   "grows": sum(d["grows"] for d in stats["devices"]), "fallbacks": stats["fallbacks"],
+                   "s": time.perf_counter() - t0, "rebuilds": stats["devices"][0]["rebuilds"],
+                   "vs_every_step_max_dx": float(np.abs(b["position"] - g["position"]).max())}
+            rows.append(row)
+            res.add(row)
+        for courant in (1.5, 3.0):  # every step sent within reach; slabs of 1 and 2 columns
+            sc = lanes_state(7, courant)
+            ref = dw.Simulation(sc, devices=[args.device])
+            ref.step(4)
+            a = ref.gather()
+            for splits in [(0, 19, 20, 40), (0, 18, 20, 21, 40), (0, 17, 18, 19, 20, 40)]:
+                for selection in ("grid", "prefix"):
+                    t0 = time.perf_counter()
+                    k = len(splits) - 1
+                    sim = dw.Simulation(sc.with_overrides([f"devices.count={k}"]), devices=[args.device] * k,
+                                        selection=selection, splits=splits)
+                    sim.step(4)
+                    b = sim.gather()
+                    stats = sim.stats
+                    row = {"case": f"fast lanes C<={courant}, splits {splits}", "partitions": k, "selection": selection,
+                           "bitwise_equal": all(np.array_equal(a[key], b[key]) for key in a),
+                           "migrated": sum(d["migrated"] for d in stats["devices"]),
+                           "grows": sum(d["grows"] for d in stats["devices"]), "fallbacks": stats["fallbacks"],
+                           "s": time.perf_counter() - t0}
+                    rows.append(row)
+                    res.add(row)
     for listed_ring in (False, True):  # periodic x: the slabs form a ring
         ref = dw.Simulation(ring_beds(listed=listed_ring), devices=[args.device])
         ref.step(300)
