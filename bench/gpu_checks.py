@@ -29,18 +29,20 @@ def main():
     wp.init()
     res = C.Results(args, "gpu_checks")
     rows = []
+    # --quick (the bench smoke test on the CPU): few steps, 2 partitions, one case of each kind
+    steps, ring_steps, partitions = (40, 30, (2,)) if args.quick else (400, 300, (2, 4))
     every_step = lambda sc: sc.with_overrides(["neighbor.list='every_step'"])  # the method's baseline
     if not args.ring_only:
         for tangential in ("viscous", "history"):
             ref = dw.Simulation(every_step(dam_break(1, twin=True, tangential=tangential)), devices=[args.device])
-            ref.step(400)
+            ref.step(steps)
             a = ref.gather()
-            for k in (2, 4):
+            for k in partitions:
                 for selection in ("grid", "prefix"):
                     t0 = time.perf_counter()
                     sim = dw.Simulation(every_step(dam_break(k, selection, rebalance_every=50, twin=True,
                                                              tangential=tangential)), devices=[args.device] * k)
-                    sim.step(400)
+                    sim.step(steps)
                     b = sim.gather()
                     equal = all(np.array_equal(a[key], b[key]) for key in a)
                     stats = sim.stats
@@ -52,17 +54,17 @@ def main():
                     res.add(row)
         listed = lambda sc, skin=0.1: sc.with_overrides(["neighbor.list='skin'", f"neighbor.skin={skin}"])
         ref = dw.Simulation(listed(dam_break(1, twin=True, tangential="history")), devices=[args.device])
-        ref.step(400)
+        ref.step(steps)
         a = ref.gather()
         grid = dw.Simulation(every_step(dam_break(1, twin=True, tangential="history")), devices=[args.device])
-        grid.step(400)
+        grid.step(steps)
         g = grid.gather()
-        cases = [(k, selection, 0.1) for k in (2, 4) for selection in ("grid", "prefix")] + [(1, "grid", 0.3)]
+        cases = [(k, selection, 0.1) for k in partitions for selection in ("grid", "prefix")] + [(1, "grid", 0.3)]
         for k, selection, skin in cases:
             t0 = time.perf_counter()
             sim = dw.Simulation(listed(dam_break(k, selection, rebalance_every=50, twin=True, tangential="history"), skin),
                                 devices=[args.device] * k)
-            sim.step(400)
+            sim.step(steps)
             b = sim.gather()
             stats = sim.stats
             row = {"case": f"dam break, history, candidate list (skin {skin})", "partitions": k, "selection": selection,
@@ -73,7 +75,7 @@ def main():
                    "vs_every_step_max_dx": float(np.abs(b["position"] - g["position"]).max())}
             rows.append(row)
             res.add(row)
-        for courant in (1.5, 3.0):  # every step sent within reach; slabs of 1 and 2 columns
+        for courant in (1.5, 3.0)[:1 if args.quick else 2]:  # every step sent within reach; slabs of 1 and 2 columns
             sc = lanes_state(7, courant)
             ref = dw.Simulation(sc, devices=[args.device])
             ref.step(4)
@@ -96,12 +98,12 @@ def main():
                     res.add(row)
     for listed_ring in (False, True):  # periodic x: the slabs form a ring
         ref = dw.Simulation(ring_beds(listed=listed_ring), devices=[args.device])
-        ref.step(300)
+        ref.step(ring_steps)
         a = ref.gather()
-        for k, selection, rebalance in ((2, "grid", 0), (3, "prefix", 50), (4, "grid", 40)):
+        for k, selection, rebalance in ((2, "grid", 0), (3, "prefix", 50), (4, "grid", 40))[:1 if args.quick else 3]:
             t0 = time.perf_counter()
             sim = dw.Simulation(ring_beds(k, selection, rebalance, listed_ring), devices=[args.device] * k)
-            sim.step(300)
+            sim.step(ring_steps)
             b = sim.gather()
             stats = sim.stats
             row = {"case": "ring, periodic x, history" + (", candidate list" if listed_ring else ""), "partitions": k,

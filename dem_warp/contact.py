@@ -495,12 +495,13 @@ def wall_geometry():
 
 
 @functools.cache
-def wall_response(law: str, friction: bool, history: bool, rolling: bool, tables: bool, loads: bool):
+def wall_response(law: str, friction: bool, history: bool, rolling: bool, tables: bool):
     """respond(...) -> (fi, ti, xi, f_wall, t_wall): a wall contact of overlap delta and normal nw
     added to particle i's sums (contact_response with the wall's constants, vw the particle's
-    velocity relative to the wall's surface); with `loads` also the force the particle puts on the
-    wall and its torque about the wall's load point p (zero otherwise), from the same contact
-    evaluated apart, so the particle's sums stay exactly those of the kernel without loads."""
+    velocity relative to the wall's surface); with loads != 0 also the force the particle puts on
+    the wall and its torque about the wall's load point p (zero otherwise), from the same contact
+    evaluated apart, so the particle's sums stay exactly those of a step without loads. loads is a
+    launch argument, not a kernel variant: the frame steps that want loads run the same kernel."""
     respond = contact_response(law, friction, history, rolling)
     _, _, wall_constants = law_constants(law, tables)
 
@@ -508,7 +509,8 @@ def wall_response(law: str, friction: bool, history: bool, rolling: bool, tables
     def wall_respond(fi: wp.vec3, ti: wp.vec3, xi_pos: wp.vec3, nw: wp.vec3, delta: float, vw: wp.vec3, wi: wp.vec3,
                      ri: float, mat_i: int, mi: float, w: int, n_walls: int, wall_table: wp.array[TableRow],
                      stiffness: float, zeta: float, ln_e: float, modulus_wall: float, mu: float, shear_wall: float,
-                     mu_r: float, kt_ratio: float, zeta_t: float, xi_old: wp.vec3, dt: float, p: wp.vec3):
+                     mu_r: float, kt_ratio: float, zeta_t: float, xi_old: wp.vec3, dt: float, p: wp.vec3,
+                     loads: int):
         coef, k_w, zeta_w, mu_w, mu_r_w, ct_w = wall_constants(
             mat_i, mi, ri, w, n_walls, wall_table, stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r,
             kt_ratio, dt)
@@ -520,7 +522,7 @@ def wall_response(law: str, friction: bool, history: bool, rolling: bool, tables
                                  zeta_t, xi_old, dt)
         f_wall = wp.vec3()
         t_wall = wp.vec3()
-        if wp.static(loads):
+        if loads != 0:
             fc, tc, unused = respond(wp.vec3(), wp.vec3(), nw, delta, vn, vc, wi, ri, ri, coef, k_w, zeta_w, mu_w,
                                      mu_r_w, ct_w, zeta_t, xi_old, dt)
             lever = nw * (-ri)
@@ -552,7 +554,7 @@ def insert_candidate(cand: wp.array[wp.int32], pid: wp.array[wp.int32], base: in
 @functools.cache
 def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False, dense: bool = False,
                    tables: bool = False, periodic: tuple = (), moving: bool = False, ring: bool = False,
-                   build: bool = False, loads: bool = False):
+                   build: bool = False):
     """The contact_forces kernel for one feature set (cached: one module per variant).
 
     dense: the grid also has a cell-start table over the device's window (a count per cell and
@@ -572,9 +574,9 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     from the particle's slots (zero for a new one), and x_build records where the list was built.
     moving: walls move (walls.py places them each step): a wall contact takes the particle's velocity
     relative to the wall's surface (wall_velocity), in the laws and in the crossing check.
-    loads: also write each owned particle's force on each wall it touches, and its torque about the
-    wall's load point, to load_force / load_torque[w * load_stride + i] (rows zeroed before), for
-    walls.sum_loads; launched only on steps whose loads are wanted.
+    loads (a launch argument): not 0 on steps whose loads are wanted: also write each owned
+    particle's force on each wall it touches, and its torque about the wall's load point, to
+    load_force / load_torque[w * load_stride + i] (rows zeroed before), for walls.sum_loads.
     """
     wrap_x = "x" in periodic and not ring
     wrap_y = "y" in periodic
@@ -588,7 +590,7 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     respond = contact_response(law, friction, history, rolling)
     own_constants, pair_constants, _ = law_constants(law, tables)
     wall_overlap, wall_too_fast = wall_geometry()
-    wall_respond = wall_response(law, friction, history, rolling, tables, loads)
+    wall_respond = wall_response(law, friction, history, rolling, tables)
     image = minimum_image_of(periodic)
     SlotIds = wp.types.vector(length=max(slots, 1), dtype=wp.int32)
 
@@ -634,6 +636,7 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         wall_velocity: wp.array[wp.vec3],
         load_point: wp.array[wp.vec3],
         load_stride: int,
+        loads: int,
         hist_id: wp.array[wp.int32],
         hist_xi: wp.array[wp.vec3],
         skin: float,
@@ -789,8 +792,8 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                         fi, ti, xi_new, f_wall, t_wall = wall_respond(
                             fi, ti, xi_pos, nw, delta, vw, wi, ri, mat_i, mi, w, wall_point.shape[0], wall_table,
                             stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, zeta_t, xi_old, dt,
-                            load_point[w])
-                        if wp.static(loads):
+                            load_point[w], loads)
+                        if loads != 0:
                             load_force[w * load_stride + i] = f_wall
                             load_torque[w * load_stride + i] = t_wall
                         if wp.static(history):
@@ -836,7 +839,7 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
 
 @functools.cache
 def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False,
-                      tables: bool = False, periodic: tuple = (), moving: bool = False, loads: bool = False):
+                      tables: bool = False, periodic: tuple = (), moving: bool = False):
     """Forces from the contact candidates (neighbour.py) instead of the grid: for each owned i,
     its row of candidates in partner-id order (so the force sum does not depend on when the list
     was built, nor on the array order), each a pair or a wall with the laws of contact_kernel;
@@ -850,7 +853,7 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
     respond = contact_response(law, friction, history, rolling)
     own_constants, pair_constants, _ = law_constants(law, tables)
     wall_overlap, wall_too_fast = wall_geometry()
-    wall_respond = wall_response(law, friction, history, rolling, tables, loads)
+    wall_respond = wall_response(law, friction, history, rolling, tables)
     image = minimum_image_of(periodic)
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -887,6 +890,7 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
         wall_velocity: wp.array[wp.vec3],
         load_point: wp.array[wp.vec3],
         load_stride: int,
+        loads: int,
         cand: wp.array[wp.int32],
         cand_count: wp.array[wp.int32],
         row_stride: int,
@@ -968,8 +972,8 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
                     fi, ti, xi_new, f_wall, t_wall = wall_respond(
                         fi, ti, xi_pos, nw, delta, vw, wi, ri, mat_i, mi, w, wall_point.shape[0], wall_table,
                         stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, zeta_t, xi_old, dt,
-                        load_point[w])
-                    if wp.static(loads):
+                        load_point[w], loads)
+                    if loads != 0:
                         load_force[w * load_stride + i] = f_wall
                         load_torque[w * load_stride + i] = t_wall
                     used += 1

@@ -208,18 +208,19 @@ class Device:
                   shift_x, shift_y, c.density, c.stiffness, c.damping_ratio, c.log_restitution, m.dt,
                   c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping, c.shear_pair, c.shear_wall,
                   c.tangential_ratio, c.rolling_friction, *self.walls,
-                  s.material, len(m.densities), self.densities, *self.tables, self.period[1], *self._wall_args(),
+                  s.material, len(m.densities), self.densities, *self.tables, self.period[1], *self._wall_args(loads),
                   s.hist_id, s.hist_xi, m.skin, *cl.strides, cl.width]
         outputs = [s.f, s.torque, s.hist_id_next, s.hist_xi_next, cl.cand, cl.count, cl.xi, cl.x_build, self.monitor,
                    *rows]
         return inputs, outputs
 
-    def _wall_args(self) -> list:
-        """The kernels' wall surface velocities, load points and load row stride (walls.py)."""
-        return [self.motion.surface_velocity if self.motion else self.unused, self.load_points, self.load_stride]
+    def _wall_args(self, loads: bool) -> list:
+        """The kernels' wall surface velocities, load points, load row stride and loads flag (walls.py)."""
+        return [self.motion.surface_velocity if self.motion else self.unused, self.load_points, self.load_stride,
+                int(loads)]
 
     def _load_outputs(self, loads: bool) -> tuple:
-        """The loads variant's rows (zeroed: only contacts write them), else placeholders."""
+        """The load rows of a step with loads (zeroed: only contacts write them), else placeholders."""
         if not loads:
             return self.unused, self.unused
         if self.load_rows is None or self.load_stride != self.state.capacity:
@@ -268,12 +269,12 @@ class Device:
 
             def launch(loads=False):
                 rows = self._load_outputs(loads)  # first: it sets the stride the inputs pass
-                return (list_force_kernel(law, friction, walls, slots, rolling, tables, periodic, moving, loads), self.n,
+                return (list_force_kernel(law, friction, walls, slots, rolling, tables, periodic, moving), self.n,
                         [s.x, s.v, s.omega, s.radius, s.id, self.bounds, c.density, c.stiffness, c.damping_ratio,
                          c.log_restitution, m.dt, c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping,
                          c.shear_pair, c.shear_wall, c.tangential_ratio, c.rolling_friction, *self.walls,
                          s.material, len(m.densities), self.densities, *self.tables, self.period[1],
-                         *self._wall_args(), cl.cand, cl.count, *cl.strides, m.slots, cl.xi],
+                         *self._wall_args(loads), cl.cand, cl.count, *cl.strides, m.slots, cl.xi],
                         [s.f, s.torque, self.monitor, *rows])
             if loads:  # a frame's step: launched apart, the recorded launch stays as it is
                 kernel, dim, inputs, outputs = launch(True)
@@ -282,7 +283,7 @@ class Device:
                 self._replay("force", launch)
         else:
             inputs, outputs = self._contact_args(loads)
-            wp.launch(contact_kernel(*m.features, loads=loads), dim=self.n, inputs=inputs, outputs=outputs)
+            wp.launch(contact_kernel(*m.features), dim=self.n, inputs=inputs, outputs=outputs)
             if m.slots:
                 s.swap_history()
         self._timed("force", t0)

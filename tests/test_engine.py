@@ -125,6 +125,7 @@ def test_model_no_more_than_the_scene_needs():
     spin = generated_body(contact_kernel("hooke", True, True))
     # Without friction no cross product (spin) is computed and only the force is stored.
     assert "wp::cross(" not in plain and "wp::cross(" not in walls and "wp::cross(" in spin
-    assert walls.count("wp::array_store") == 1 and spin.count("wp::array_store") == 2
+    # (with walls, two more stores write the wall load rows, on the steps whose loads are wanted)
+    assert walls.count("wp::array_store") == 1 + 2 and spin.count("wp::array_store") == 2 + 2
     # Without walls the wall arrays are never read: their only mention is the signature.
     assert plain.count("var_wall_normal") == 1 and walls.count("var_wall_normal") > 1
