@@ -53,7 +53,8 @@ class GridSpec:
                 if n < 3:
                     raise ValueError(
                         f"domain.periodic: the periodic axis {'xyz'[a]!r} is {hi - lo:g} m long, less than 3 voxels of "
-                        f"side {voxel:g} (the largest diameter); lengthen it to at least {3 * voxel:g} m")
+                        f"side {voxel:g} (the largest diameter, times 1 + skin with contact candidates); lengthen it to at "
+                        f"least {3 * voxel:g} m")
                 dims.append(n)
             else:
                 dims.append(max(1, math.ceil((hi - lo) / voxel)))

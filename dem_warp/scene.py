@@ -430,7 +430,7 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
             allowed='a material name or "rigid", or a table {face = name}', default_text='"rigid"'),
         Key("periodic", "other", "Axes that wrap around: a sphere leaving through one face re-enters through the "
             "opposite one, and contacts across the faces use the minimum image. Neither face of a periodic axis "
-            "may be a wall or an outlet face, and its length must span at least 3 voxels (3 largest diameters). "
+            "may be a wall or an outlet face, and its length must span at least 3 voxels (3 largest diameters, times 1 + skin with the candidate list). "
             "Periodic x (the slab axis) on several devices closes the slabs into a ring: the first and the "
             "last slab exchange across the wrap.", 'periodic = ["y", "z"]', (),
             allowed="a list of distinct names from 'x', 'y', 'z'"),
