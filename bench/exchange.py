@@ -64,7 +64,7 @@ def main():
     elif cuda:
         ks, ns, steps = [2, 4, 8], [10_000, 100_000, 1_000_000], 20
     else:
-        ks, ns, steps = [2, 4, 8], [10_000, 100_000], 5
+        ks, ns, steps = [2, 4, 8], [10_000, 100_000], 20  # several rebuild cycles of the list rows
     res = C.Results(args, "exchange", K=ks, n_per_device=ns)
     rows = []
     for n in ns:
