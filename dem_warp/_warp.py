@@ -17,6 +17,14 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING  # no per-module compile/load lines
 wp.config.enable_backward = False
+# CPU kernels at -O3 with fused multiply-adds (CUDA's defaults: -O3, fmad on): on the settled 10k bed
+# with history the force kernel ran 3.65 -> 2.62 ms a step (bench/cpu_flags.py). Every slab of a
+# run uses the same kernels, so K devices stay bitwise one device.
+if wp.config.optimization_level is None:
+    wp.config.optimization_level = 3
+_flags = wp.config.cpu_compiler_flags if wp.config.cpu_compiler_flags is not None else "-march=native"
+if "-ffp-contract" not in _flags:
+    wp.config.cpu_compiler_flags = f"{_flags} -ffp-contract=fast"
 
 
 def _serialise_module_loads():

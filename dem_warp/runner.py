@@ -48,6 +48,17 @@ class UsageError(Exception):
     """Bad input (scene, options, files): reported as one line, exit status 2."""
 
 
+def _copy_meshes(scene, run_dir: Path) -> tuple:
+    """The run folder's own copies of the scene's meshes (mesh.copy_into); a copy that fails (disk
+    full, no permission) is bad input for the run: one line naming the file and the folder."""
+    try:
+        return mesh.copy_into(scene.domain.meshes, run_dir)
+    except OSError as e:
+        where = e.filename or run_dir
+        raise UsageError(f"{where}: cannot copy the scene's mesh files into the run folder {run_dir / mesh.RUN_MESHES} "
+                         f"({e.strerror or e}); free space there or choose another --out") from None
+
+
 @dataclass
 class RunOptions:
     scene: str | None = None
@@ -433,7 +444,7 @@ def execute(opts: RunOptions) -> int:
                     path.unlink()
         log.open(run_dir / "log.txt", append)
         # the run folder's files name its own copies of the meshes, relative to it: it can move
-        scene_toml = scene.to_toml(mesh.copy_into(scene.domain.meshes, run_dir) if scene.domain.meshes else None)
+        scene_toml = scene.to_toml(_copy_meshes(scene, run_dir) if scene.domain.meshes else None)
         (run_dir / "scene.toml").write_text(scene_toml)
         writer = dio.TrajectoryWriter(run_dir / "traj.h5", scene, sim.n_devices, sim.model.rotation,
                                       versions["dem_warp"], append_after_step=start_step if append else None,

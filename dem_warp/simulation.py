@@ -32,6 +32,7 @@ outlets' tallies, so it stays exact while the count changes.
 
 from __future__ import annotations
 
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -56,6 +57,9 @@ from .walls import wall_displacement
 
 LEFT, RIGHT, OWNED = range(3)  # a transport key's third part: a run travelling left, right, or an owned run
 SIDES = {LEFT: "left", RIGHT: "right"}
+#: How long a CPU device thread waits for the others to integrate before the ghost refresh (a
+#: failing device aborts the wait at once; this bounds only a hung one).
+REFRESH_WAIT_S = 600.0
 CUDA_MONITOR_EVERY = 10  # a monitor read is a host sync; on one GPU check every few steps
 
 
@@ -194,9 +198,11 @@ class Simulation:
                 d.meshes.step = step
         if isinstance(self.transport, LocalTransport):
             self.transport.connect(self.devices, self.model.ring)
-        self._pool = None
+        self._pool = self._integrated_all = None
         if len(self.devices) > 1 and all(d.device.is_cpu for d in self.devices):
             self._pool = ThreadPoolExecutor(len(self.devices), thread_name_prefix="dem-device")
+            if isinstance(self.transport, LocalTransport):  # the device threads refresh each other's ghosts
+                self._integrated_all = threading.Barrier(len(self.devices))
 
     def _to_local(self, particles: dict) -> dict:
         """Positions into the devices' frame; an "origin" entry marks them as local already
@@ -480,15 +486,29 @@ class Simulation:
             for d in self.devices:
                 d.compute(take, rebuild=rebuild, t=t, loads=loads)
 
+        threads_refresh = self._integrated_all is not None
+        if threads_refresh and self._integrated_all.broken:  # a device failed in an earlier step
+            self._integrated_all.reset()
+
         def local(d):
-            if self._pool is not None:
+            if self._pool is None:
+                return d.read_back()
+            try:
                 d.compute(take, rebuild=rebuild, t=t, loads=loads)
-            return d.read_back()
+                flags = d.read_back()
+                if threads_refresh:
+                    self._refresh_in_thread(d)
+                return flags
+            except BaseException:
+                if threads_refresh:
+                    self._integrated_all.abort()  # the other device threads stop waiting for this one
+                raise
 
         self._judge(self._map(local), take)
         self._rebuild_next = self._rebuild_due(self._merged[[DISPLACEMENT, REMOVED]])
         if not self._rebuild_next:
-            self._refresh_ghosts()
+            if not threads_refresh:
+                self._refresh_ghosts()
             return
 
         def pack(d):  # the springs into the slots before anything is sent (prefix compacts them: after)
@@ -515,6 +535,21 @@ class Simulation:
         dec = self.decomposition
         self._map(lambda d: d.refresh_ghosts(incoming.get((dec.left_of(d.index), d.index, RIGHT)),
                                              incoming.get((dec.right_of(d.index), d.index, LEFT)), copy_run))
+
+    def _refresh_in_thread(self, d: Device):
+        """The ghost refresh inside CPU device d's thread, once every device has integrated: its
+        ghosts from the neighbours' runs, as _refresh_ghosts does (one thread per device, so no
+        second round trip through the pool). Before a rebuild it is wasted but harmless: the grid
+        build drops last step's ghosts."""
+        try:
+            self._integrated_all.wait(timeout=REFRESH_WAIT_S)
+        except threading.BrokenBarrierError:
+            raise RuntimeError(f"device {d.index}: another device failed this step; its ghosts were not refreshed") \
+                from None
+        dec = self.decomposition
+        left, right = dec.left_of(d.index), dec.right_of(d.index)
+        d.refresh_ghosts(None if left is None else self._by_index[left].ghost_runs()["right"],
+                         None if right is None else self._by_index[right].ghost_runs()["left"], copy_run)
 
     def _neighbours(self, i: int) -> list:
         """(side, slab) of slab i's neighbours: LEFT across its lower plane, RIGHT across its upper

@@ -673,3 +673,25 @@ def test_a_moved_run_folder_restarts_with_its_own_mesh_copies(tmp_path):
     assert not (tmp_path / "machine_a").exists()  # it appended to the moved folder, not to the old path
     assert_same_end(moved)
     assert dw.load_scene(moved / "scene.toml").mesh_set.vertices.shape == scene.mesh_set.vertices.shape
+
+
+def test_a_failed_mesh_copy_is_one_line_of_error(tmp_path, monkeypatch, capsys):
+    """A run folder that cannot take the mesh copies (here: a full disk, as shutil reports it) stops
+    the run before any step with exit status 2 and one line naming the file and what happened, not
+    a traceback."""
+    import errno
+    import shutil
+
+    from dem_warp.cli import main
+
+    scene = bed_scene(tmp_path, steps=2)
+    (tmp_path / "bed.toml").write_text(scene.to_toml())
+
+    def full_disk(src, dst, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(dst))
+
+    monkeypatch.setattr(shutil, "copyfile", full_disk)
+    assert main(["run", str(tmp_path / "bed.toml"), "--out", str(tmp_path / "run"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "No space left on device" in err[0] and "plate.obj" in err[0], err
+    assert "Traceback" not in "\n".join(err) and not (tmp_path / "run" / "traj.h5").exists()

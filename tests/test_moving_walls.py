@@ -130,18 +130,24 @@ def test_vibrating_floor_loads_match_a_numpy_reference_and_the_momentum_balance(
 def test_resting_bed_on_a_still_floor_weighs_its_weight():
     """The floor's force of a settled bed equals its weight (the side walls carry no vertical load
     without friction). Frictionless spheres settle slowly: at 2 s the kinetic energy is ~1e-6 of
-    m g h and the floor force within 3e-4 of the weight (measured), so 1e-3."""
+    m g h and the floor force within 3e-4 of the weight (measured), so 1e-3. Sideways the walls
+    push back on the bed's pressure, and what is left over is the bed's own horizontal momentum
+    change in that step (pair forces cancel), to 1e-3 of the weight (float32 sums of ~1e3 contacts
+    are good to 1e-6 of the side loads; the rest is the velocities' float32 rounding over dt)."""
     sc = shaker_scene(amplitude=0.0)
     sim = dw.Simulation(sc)
     sim.step(int(2.0 / sim.dt))
+    before = sim.gather()
     sim.want_loads(sim.step_count + 1)
     sim.step(1)
     loads = sim.wall_loads()
-    weight = sim.gather()["radius"].size * MASS * G
+    dv = sim.gather()["velocity"].astype(np.float64) - before["velocity"]
+    weight = before["radius"].size * MASS * G
     assert loads["force"][len(sc.domain.walls)][2] == pytest.approx(-weight, rel=1e-3)
     side = loads["force"][:2 * 2, :2]  # x-, x+, y-, y+ push back on the bed's sideways pressure ...
     assert np.abs(side).max() > 0.01 * weight
-    assert np.abs(loads["force"][:, :2].sum(0)).max() < 1e-3 * weight  # ... in balance
+    on_bed = MASS * dv[:, :2].sum(0) / sim.dt  # ... in balance with the bed's own sideways momentum change
+    assert np.abs(loads["force"][:, :2].sum(0) + on_bed).max() < 1e-3 * weight
 
 
 @pytest.mark.parametrize("selection, neighbor", [("grid", "every_step"), ("prefix", "every_step"), ("grid", "skin")])
