@@ -7,7 +7,7 @@ Each build runs in its own process (Warp reads the flags when a module is create
 on 1 and 2 CPU devices, with contact candidates (the default) and the every-step grid. Accuracy: the largest position difference
 between the two builds after the window, in diameters (the same run, different rounding).
 
-    python bench/cpu_flags.py [--window 500] [--repeats 5] [--quick]
+    python bench/cpu_flags.py [--window 500] [--repeats 5] [--quick: 1 device, the list, 50 steps]
 """
 
 from __future__ import annotations
@@ -79,7 +79,8 @@ def main():
     diameter = 2 * B.RADIUS
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for neighbor, k in [(nb, k) for nb in NEIGHBORS for k in (1, 2)]:
+        cases = [("skin", 1)] if args.quick else [(nb, k) for nb in NEIGHBORS for k in (1, 2)]
+        for neighbor, k in cases:
             best, final = {}, {}
             for r in range(repeats):
                 for build in BUILDS:

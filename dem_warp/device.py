@@ -437,22 +437,29 @@ class Device:
         return {"left": (self.state, int(b[OWNED_START]), int(b[FIRST_COLUMN_END] - b[OWNED_START])),
                 "right": (self.state, int(b[LAST_COLUMN_START]), int(b[OWNED_END] - b[LAST_COLUMN_START]))}
 
-    def refresh_ghosts(self, left, right, copy_run):
-        """Copy the neighbours' runs (x, v, omega) over this slab's left and right ghosts."""
+    def refresh_ghosts(self, left, right, copy_run, strict: bool = True) -> str | None:
+        """Copy the neighbours' runs (x, v, omega) over this slab's left and right ghosts. A run
+        that does not match the ghosts it stands for is an error; with strict=False (a refresh
+        before the rebuild decision) the side is skipped and the message returned instead."""
         t0 = time.perf_counter()
         b = self.host_bounds
+        broken = None
         with self.scoped():
             for run, offset, count in ((left, 0, int(b[OWNED_START])), (right, int(b[OWNED_END]), int(b[LIVE] - b[OWNED_END]))):
                 if run is None:
                     continue
                 if run[2] != count:
-                    raise RuntimeError(f"device {self.index}: a neighbour's column holds {run[2]} particles, this slab "
-                                       f"has {count} ghosts of it (the list rebuild's ghost layout broke)")
+                    broken = (f"device {self.index}: a neighbour's column holds {run[2]} particles, this slab has "
+                              f"{count} ghosts of it (the list rebuild's ghost layout broke)")
+                    if strict:
+                        raise RuntimeError(broken)
+                    continue
                 self.counts["bytes_received"] += copy_run(*run, self.state, offset, stream=self.stream,
                                                           fields=self.state.dynamic)
             if self.stream is not None:  # the owners integrate in place next step, on their own streams:
                 wp.synchronize_stream(self.stream)  # the copies must have read this step's values first
         self._timed("transfer", t0)
+        return broken
 
     def held(self) -> dict:
         """Host copy of what the next grid build keeps (owned + ghosts), with "cols" and "owned"

@@ -199,6 +199,7 @@ class Simulation:
         if isinstance(self.transport, LocalTransport):
             self.transport.connect(self.devices, self.model.ring)
         self._pool = self._integrated_all = None
+        self._refresh_broken = {}  # device index -> a ghost layout mismatch seen by its thread's refresh
         if len(self.devices) > 1 and all(d.device.is_cpu for d in self.devices):
             self._pool = ThreadPoolExecutor(len(self.devices), thread_name_prefix="dem-device")
             if isinstance(self.transport, LocalTransport):  # the device threads refresh each other's ghosts
@@ -504,9 +505,13 @@ class Simulation:
                     self._integrated_all.abort()  # the other device threads stop waiting for this one
                 raise
 
+        self._refresh_broken = {}
         self._judge(self._map(local), take)
         self._rebuild_next = self._rebuild_due(self._merged[[DISPLACEMENT, REMOVED]])
         if not self._rebuild_next:
+            broken = [m for _, m in sorted(self._refresh_broken.items()) if m]
+            if broken:
+                raise RuntimeError(broken[0])
             if not threads_refresh:
                 self._refresh_ghosts()
             return
@@ -539,8 +544,10 @@ class Simulation:
     def _refresh_in_thread(self, d: Device):
         """The ghost refresh inside CPU device d's thread, once every device has integrated: its
         ghosts from the neighbours' runs, as _refresh_ghosts does (one thread per device, so no
-        second round trip through the pool). Before a rebuild it is wasted but harmless: the grid
-        build drops last step's ghosts."""
+        second round trip through the pool). It runs before the rebuild decision: before a rebuild
+        it is wasted but harmless (the grid build drops last step's ghosts), and a layout that does
+        not match (a lost ghost, which only a rebuild can mend) is reported by _step_listed only if
+        no rebuild follows."""
         try:
             self._integrated_all.wait(timeout=REFRESH_WAIT_S)
         except threading.BrokenBarrierError:
@@ -548,8 +555,9 @@ class Simulation:
                 from None
         dec = self.decomposition
         left, right = dec.left_of(d.index), dec.right_of(d.index)
-        d.refresh_ghosts(None if left is None else self._by_index[left].ghost_runs()["right"],
-                         None if right is None else self._by_index[right].ghost_runs()["left"], copy_run)
+        self._refresh_broken[d.index] = d.refresh_ghosts(
+            None if left is None else self._by_index[left].ghost_runs()["right"],
+            None if right is None else self._by_index[right].ghost_runs()["left"], copy_run, strict=False)
 
     def _neighbours(self, i: int) -> list:
         """(side, slab) of slab i's neighbours: LEFT across its lower plane, RIGHT across its upper
