@@ -553,8 +553,7 @@ def insert_candidate(cand: wp.array[wp.int32], pid: wp.array[wp.int32], base: in
 
 @functools.cache
 def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False, dense: bool = False,
-                   tables: bool = False, periodic: tuple = (), moving: bool = False, ring: bool = False,
-                   build: bool = False):
+                   tables: bool = False, periodic: tuple = (), ring: bool = False, build: bool = False):
     """The contact_forces kernel for one feature set (cached: one module per variant).
 
     dense: the grid also has a cell-start table over the device's window (a count per cell and
@@ -572,8 +571,10 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     (neighbour.py): every particle within r_i + r_j + skin in partner-id order, then every wall
     whose plane is nearer than r_i + skin (-2 - w, in wall order); each candidate's spring comes
     from the particle's slots (zero for a new one), and x_build records where the list was built.
-    moving: walls move (walls.py places them each step): a wall contact takes the particle's velocity
-    relative to the wall's surface (wall_velocity), in the laws and in the crossing check.
+    wall_velocity (a launch argument, zeros for walls at rest): each wall's surface velocity
+    (walls.py places moving walls each step); a wall contact takes the particle's velocity relative
+    to it, in the laws and in the crossing check. An argument, not a variant: a still and a moving
+    box share one kernel (one load per wall candidate).
     loads (a launch argument): not 0 on steps whose loads are wanted: also write each owned
     particle's force on each wall it touches, and its torque about the wall's load point, to
     load_force / load_torque[w * load_stride + i] (rows zeroed before), for walls.sum_loads.
@@ -774,9 +775,7 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                         used += 1
             else:
                 for w in range(wall_point.shape[0]):
-                    vw = vi  # the particle's velocity relative to the wall's surface
-                    if wp.static(moving):
-                        vw = vi - wall_velocity[w]
+                    vw = vi - wall_velocity[w]  # the particle's velocity relative to the wall's surface
                     step_r = wp.length(vw) * dt / ri
                     if step_r > WALL_STEP_LIMIT:  # how far in front of a contact a step is checked: only then
                         wall_too_fast(xi_pos, ri, WALL_REACH_STEPS * step_r * ri, step_r, w, wall_point, wall_normal,
@@ -839,13 +838,13 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
 
 @functools.cache
 def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False,
-                      tables: bool = False, periodic: tuple = (), moving: bool = False):
+                      tables: bool = False, periodic: tuple = ()):
     """Forces from the contact candidates (neighbour.py) instead of the grid: for each owned i,
     its row of candidates in partner-id order (so the force sum does not depend on when the list
     was built, nor on the array order), each a pair or a wall with the laws of contact_kernel;
     with history the spring lives in the candidate's own entry, read and written in place (only
     thread i touches row i; a candidate out of contact gets zero, as a slot that is dropped).
-    moving, loads: as in contact_kernel."""
+    wall_velocity, loads: as in contact_kernel."""
     history = friction and slots > 0
     rolling = friction and rolling
     from .integrate import SLOTS_NEEDED
@@ -922,9 +921,7 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
         row = i * row_stride
         if wp.static(walls):
             for w in range(wall_point.shape[0]):  # too fast near any wall (rare: checked against all of them)
-                vw = vi
-                if wp.static(moving):
-                    vw = vi - wall_velocity[w]
+                vw = vi - wall_velocity[w]
                 step_r = wp.length(vw) * dt / ri
                 if step_r > WALL_STEP_LIMIT:
                     wall_too_fast(xi_pos, ri, WALL_REACH_STEPS * step_r * ri, step_r, w, wall_point, wall_normal,
@@ -961,9 +958,7 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
                     max_overlap = wp.max(max_overlap, delta / wp.min(ri, rj))
             elif wp.static(walls):
                 w = -2 - c
-                vw = vi
-                if wp.static(moving):
-                    vw = vi - wall_velocity[w]
+                vw = vi - wall_velocity[w]
                 delta, nw = wall_overlap(xi_pos, vw, ri, dt, w, wall_point, wall_normal, wall_lo, wall_hi, pid[i],
                                          monitor)
                 if delta > 0.0:

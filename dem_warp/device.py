@@ -99,6 +99,7 @@ class Device:
             if model.moving_walls:
                 self.motion = WallMotion(model, [wp.clone(a) for a in self.walls], self.device)
             self.unused = wp.zeros(1, dtype=wp.vec3, device=self.device)  # for the kernels' absent arrays
+            self.still_walls = wp.zeros(max(1, len(model.walls)), dtype=wp.vec3, device=self.device)  # surface velocities
             self.load_points = wp.array(model.load_points(), dtype=wp.vec3, device=self.device)
             self.load_rows = None  # (force, torque) rows per wall, allocated when loads are first wanted
             self.load_stride = 0  # entries per row (the capacity when the rows were allocated)
@@ -216,7 +217,7 @@ class Device:
 
     def _wall_args(self, loads: bool) -> list:
         """The kernels' wall surface velocities, load points, load row stride and loads flag (walls.py)."""
-        return [self.motion.surface_velocity if self.motion else self.unused, self.load_points, self.load_stride,
+        return [self.motion.surface_velocity if self.motion else self.still_walls, self.load_points, self.load_stride,
                 int(loads)]
 
     def _load_outputs(self, loads: bool) -> tuple:
@@ -265,11 +266,11 @@ class Device:
         t0 = time.perf_counter()
         m, s, c, cl = self.model, self.state, self.model.contact, self.lists
         if m.listed:
-            law, friction, walls, slots, rolling, _, tables, periodic, moving, _ = m.features
+            law, friction, walls, slots, rolling, _, tables, periodic, _ = m.features
 
             def launch(loads=False):
                 rows = self._load_outputs(loads)  # first: it sets the stride the inputs pass
-                return (list_force_kernel(law, friction, walls, slots, rolling, tables, periodic, moving), self.n,
+                return (list_force_kernel(law, friction, walls, slots, rolling, tables, periodic), self.n,
                         [s.x, s.v, s.omega, s.radius, s.id, self.bounds, c.density, c.stiffness, c.damping_ratio,
                          c.log_restitution, m.dt, c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping,
                          c.shear_pair, c.shear_wall, c.tangential_ratio, c.rolling_friction, *self.walls,

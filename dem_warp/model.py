@@ -138,9 +138,10 @@ class Model:
     @property
     def features(self) -> tuple:
         """The compile-time feature set: (law, friction, walls, history slots, rolling resistance,
-        dense cell table, per-pair material tables, periodic axes, moving walls, ring of slabs)."""
+        dense cell table, per-pair material tables, periodic axes, ring of slabs); moving walls are
+        not one: their surface velocities are a launch argument."""
         return (self.law, self.rotation, self.has_walls, self.slots, self.contact.rolling_friction > 0, self.grid.dense,
-                self.tables is not None, self.periodic, self.moving_walls, self.ring)
+                self.tables is not None, self.periodic, self.ring)
 
     @property
     def extra_fields(self) -> tuple:

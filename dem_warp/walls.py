@@ -6,7 +6,7 @@ uninterrupted run had it (restart stays bitwise), and every device places it ide
 (K devices == 1 device). `place_walls` evaluates it on the device, in float64, before each
 step's forces: no host round trip, no per-step copy. The plane keeps its orientation; its
 bounds move with it; its surface velocity velocity + 2 pi f A cos(2 pi f t) enters each
-contact's relative velocity (contact.py, `moving`).
+contact's relative velocity (contact.py: the kernels' `wall_velocity` argument, zeros for a still wall).
 
 Loads: on a step whose loads are wanted, the contact kernel's `loads` variant writes every owned
 particle's force on every wall, and its torque about the wall's load point, to one row per wall;
