@@ -248,6 +248,33 @@ def move(src: State, dst: State, count: int, mode: str, index=None, flags=None, 
                   outputs=[getattr(dst, name)], device=dst.device)
 
 
+@wp.kernel(enable_backward=False)
+def copy_dynamic_kernel(
+    begin: int,
+    offset: int,
+    rotation: int,
+    x: wp.array[wp.vec3],
+    v: wp.array[wp.vec3],
+    omega: wp.array[wp.vec3],
+    x_out: wp.array[wp.vec3],
+    v_out: wp.array[wp.vec3],
+    omega_out: wp.array[wp.vec3],
+):
+    """dst[offset + i] = src[begin + i] for x, v (and omega with rotation): a ghost refresh in one
+    launch instead of one copy per field (a launch argument for rotation: one kernel for all)."""
+    i = wp.tid()
+    x_out[offset + i] = x[begin + i]
+    v_out[offset + i] = v[begin + i]
+    if rotation != 0:
+        omega_out[offset + i] = omega[begin + i]
+
+
+def copy_dynamic(src: State, begin: int, count: int, dst: State, offset: int):
+    """The step's changing fields (State.dynamic) of `count` entries, src to dst on one device."""
+    wp.launch(copy_dynamic_kernel, dim=count, inputs=[begin, offset, int(src.rotation), src.x, src.v, src.omega],
+              outputs=[dst.x, dst.v, dst.omega], device=dst.device)
+
+
 @functools.cache
 def move_field_kernel(mode: str, dtype):
     """An extra carried field (width elements per particle) follows its particles, (s, d) as move_kernel."""

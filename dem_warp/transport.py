@@ -20,21 +20,24 @@ import time
 import numpy as np
 import warp as wp
 
-from .state import State, move
+from .state import State, copy_dynamic, move
 
 
 def copy_run(src, begin: int, count: int, dst, offset: int, stream=None, fields: tuple | None = None) -> int:
     """Copy entries [begin, begin + count) of `src` to `dst` at `offset`; returns bytes moved.
 
-    Within one device (partitions) one kernel copies every field; between devices, or for a
-    subset `fields` (a ghost refresh: State.dynamic), each field is one wp.copy (a peer copy
-    between GPUs)."""
+    Within one device (partitions) one kernel copies every field, or the step's changing ones
+    (`fields` = State.dynamic: a ghost refresh); between devices each field is one wp.copy (a
+    peer copy between GPUs)."""
     if count <= 0:
         return 0
     names = fields or dst.carried
     moved = sum(count * src.width(n) * wp.types.type_size_in_bytes(getattr(src, n).dtype) for n in names)
     if src.device == dst.device and fields is None:
         move(src, dst, count, "copy", begin=begin, offset=offset)
+        return moved
+    if src.device == dst.device and tuple(fields) == dst.dynamic:  # a ghost refresh: one launch
+        copy_dynamic(src, begin, count, dst, offset)
         return moved
     for name in names:
         w = src.width(name)
