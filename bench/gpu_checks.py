@@ -22,6 +22,23 @@ from test_fast_exchange import lanes_state  # noqa: E402
 from test_periodic import ring_beds  # noqa: E402
 
 
+def check(res, rows: list, case: str, reference: dict, make_sim, steps: int, selection: str, extra=None):
+    """One row: the simulation make_sim() builds, run `steps`, against the reference gather, bitwise;
+    extra(sim, gathered) adds the case's own columns."""
+    t0 = time.perf_counter()
+    sim = make_sim()
+    sim.step(steps)
+    b = sim.gather()
+    stats = sim.stats
+    row = {"case": case, "partitions": len(sim.devices), "selection": selection,
+           "bitwise_equal": all(np.array_equal(reference[key], b[key]) for key in reference),
+           "migrated": sum(d["migrated"] for d in stats["devices"]),
+           "grows": sum(d["grows"] for d in stats["devices"]), "fallbacks": stats["fallbacks"],
+           "s": time.perf_counter() - t0, **(extra(sim, b) if extra else {})}
+    rows.append(row)
+    res.add(row)
+
+
 def main():
     ap = C.parser(__doc__.splitlines()[0])
     ap.add_argument("--ring-only", action="store_true", help="only the periodic-x ring cases")
@@ -39,19 +56,9 @@ def main():
             a = ref.gather()
             for k in partitions:
                 for selection in ("grid", "prefix"):
-                    t0 = time.perf_counter()
-                    sim = dw.Simulation(every_step(dam_break(k, selection, rebalance_every=50, twin=True,
-                                                             tangential=tangential)), devices=[args.device] * k)
-                    sim.step(steps)
-                    b = sim.gather()
-                    equal = all(np.array_equal(a[key], b[key]) for key in a)
-                    stats = sim.stats
-                    row = {"case": f"dam break, {tangential}", "partitions": k, "selection": selection,
-                           "bitwise_equal": equal, "migrated": sum(d["migrated"] for d in stats["devices"]),
-                           "grows": sum(d["grows"] for d in stats["devices"]), "fallbacks": stats["fallbacks"],
-                           "s": time.perf_counter() - t0}
-                    rows.append(row)
-                    res.add(row)
+                    check(res, rows, f"dam break, {tangential}", a, lambda: dw.Simulation(every_step(dam_break(
+                        k, selection, rebalance_every=50, twin=True, tangential=tangential)), devices=[args.device] * k),
+                        steps, selection)
         listed = lambda sc, skin=0.1: sc.with_overrides(["neighbor.list='skin'", f"neighbor.skin={skin}"])
         ref = dw.Simulation(listed(dam_break(1, twin=True, tangential="history")), devices=[args.device])
         ref.step(steps)
@@ -61,20 +68,11 @@ def main():
         g = grid.gather()
         cases = [(k, selection, 0.1) for k in partitions for selection in ("grid", "prefix")] + [(1, "grid", 0.3)]
         for k, selection, skin in cases:
-            t0 = time.perf_counter()
-            sim = dw.Simulation(listed(dam_break(k, selection, rebalance_every=50, twin=True, tangential="history"), skin),
-                                devices=[args.device] * k)
-            sim.step(steps)
-            b = sim.gather()
-            stats = sim.stats
-            row = {"case": f"dam break, history, candidate list (skin {skin})", "partitions": k, "selection": selection,
-                   "bitwise_equal": all(np.array_equal(a[key], b[key]) for key in a),
-                   "migrated": sum(d["migrated"] for d in stats["devices"]),
-                   "grows": sum(d["grows"] for d in stats["devices"]), "fallbacks": stats["fallbacks"],
-                   "s": time.perf_counter() - t0, "rebuilds": stats["devices"][0]["rebuilds"],
-                   "vs_every_step_max_dx": float(np.abs(b["position"] - g["position"]).max())}
-            rows.append(row)
-            res.add(row)
+            check(res, rows, f"dam break, history, candidate list (skin {skin})", a,
+                  lambda: dw.Simulation(listed(dam_break(k, selection, rebalance_every=50, twin=True,
+                                                         tangential="history"), skin), devices=[args.device] * k),
+                  steps, selection, lambda sim, b: {"rebuilds": sim.stats["devices"][0]["rebuilds"],
+                                                    "vs_every_step_max_dx": float(np.abs(b["position"] - g["position"]).max())})
         for courant in (1.5, 3.0)[:1 if args.quick else 2]:  # every step sent within reach; slabs of 1 and 2 columns
             sc = lanes_state(7, courant)
             ref = dw.Simulation(sc, devices=[args.device])
@@ -82,37 +80,18 @@ def main():
             a = ref.gather()
             for splits in [(0, 19, 20, 40), (0, 18, 20, 21, 40), (0, 17, 18, 19, 20, 40)]:
                 for selection in ("grid", "prefix"):
-                    t0 = time.perf_counter()
                     k = len(splits) - 1
-                    sim = dw.Simulation(sc.with_overrides([f"devices.count={k}"]), devices=[args.device] * k,
-                                        selection=selection, splits=splits)
-                    sim.step(4)
-                    b = sim.gather()
-                    stats = sim.stats
-                    row = {"case": f"fast lanes C<={courant}, splits {splits}", "partitions": k, "selection": selection,
-                           "bitwise_equal": all(np.array_equal(a[key], b[key]) for key in a),
-                           "migrated": sum(d["migrated"] for d in stats["devices"]),
-                           "grows": sum(d["grows"] for d in stats["devices"]), "fallbacks": stats["fallbacks"],
-                           "s": time.perf_counter() - t0}
-                    rows.append(row)
-                    res.add(row)
+                    check(res, rows, f"fast lanes C<={courant}, splits {splits}", a,
+                          lambda: dw.Simulation(sc.with_overrides([f"devices.count={k}"]), devices=[args.device] * k,
+                                                selection=selection, splits=splits), 4, selection)
     for listed_ring in (False, True):  # periodic x: the slabs form a ring
         ref = dw.Simulation(ring_beds(listed=listed_ring), devices=[args.device])
         ref.step(ring_steps)
         a = ref.gather()
         for k, selection, rebalance in ((2, "grid", 0), (3, "prefix", 50), (4, "grid", 40))[:1 if args.quick else 3]:
-            t0 = time.perf_counter()
-            sim = dw.Simulation(ring_beds(k, selection, rebalance, listed_ring), devices=[args.device] * k)
-            sim.step(ring_steps)
-            b = sim.gather()
-            stats = sim.stats
-            row = {"case": "ring, periodic x, history" + (", candidate list" if listed_ring else ""), "partitions": k,
-                   "selection": selection, "bitwise_equal": all(np.array_equal(a[key], b[key]) for key in a),
-                   "migrated": sum(d["migrated"] for d in stats["devices"]),
-                   "grows": sum(d["grows"] for d in stats["devices"]), "fallbacks": stats["fallbacks"],
-                   "s": time.perf_counter() - t0}
-            rows.append(row)
-            res.add(row)
+            check(res, rows, "ring, periodic x, history" + (", candidate list" if listed_ring else ""), a,
+                  lambda: dw.Simulation(ring_beds(k, selection, rebalance, listed_ring), devices=[args.device] * k),
+                  ring_steps, selection)
     res.doc["table"] = C.table(rows, list(rows[0]), f"K partitions on {args.device} == 1 partition")
     res.save()
     print(json.dumps(rows))

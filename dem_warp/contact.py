@@ -11,9 +11,14 @@ Normal laws, with n pointing from j to i, overlap delta > 0 and v_n = (v_i - v_j
   different phases, so the plain map rebounds with e C(b) / C(a) (C: a chord's slope over G's
   slope at its zero): up to 18 % off at e = 0.2 and 10 steps per contact, and exact only when
   the step count is an integer. So the first and the last step of a contact are corrected, from
-  what the step sees (no state): the first (approaching, delta <= -v_n dt: the last step was a
-  straight line from outside, the contact began tau = delta / |v_n| ago) gets the force that puts
-  the next overlap on the pulse of slope |v_n| / K at its zero that passes through this overlap;
+  what the step sees (no state): the first (approaching, 0.05 |v_n| dt < delta <= 1.05 |v_n| dt:
+  the steps since the contact began tau = delta / |v_n| ago were straight lines) gets the force
+  that puts the next overlap on the pulse of slope |v_n| / K at its zero that passes through this
+  overlap. A smaller first overlap gets no force, and the correction one step later: with the
+  window at (0, dt] a contact that begins on a step (spheres placed touching, or a gap of n
+  |v_n| dt) was decided by float32 rounding, corrected twice or never (21 % off at e = 0.5 and 7
+  steps per contact); a window's edge at 0.05 is decided with a margin, since the first
+  correction slows the approach (tests/test_entry_phase.py);
   the last (separating, and the plain step would leave) gets the force that makes the outgoing
   speed K x the slope at the zero of the pulse through this and the last overlap. So e holds for
   every entry phase (float32 leaves ~1e-4). K = max(1, e^(sigma dt) sin(w dt) / (w dt)), sigma =
@@ -22,9 +27,11 @@ Normal laws, with n pointing from j to i, overlap delta > 0 and v_n = (v_i - v_j
   the start as well: the first overlap is a straight line's while the pulse has already bent
   (no dashpot acted before the step), so contact times spread by ~ sigma dt^2 (|ln e| / S^2 of
   t_c at S steps per contact; the pulse is lengthened by half the spread, hooke_coefficients, so
-  they centre on pi / w_d): within 1 % for e >= 0.5 at 10 steps per contact, 2.2 % at e = 0.2
+  they centre on pi / w_d): within 0.84 % for e >= 0.5 at 10 steps per contact, 2.6 % at e = 0.2
   (tests/test_entry_phase.py). The correction is off (the plain matched law) below 6 steps per
-  contact or where the dashpot decays by more than 0.2 per step (END_STEPS_MIN, END_DECAY_MAX).
+  contact or where the dashpot decays by more than 0.2 per step (END_STEPS_MIN, END_DECAY_MAX);
+  there a contact that begins on a step meets the whole dashpot at zero overlap (+32 % at e = 0.5
+  and 5 steps per contact, bench/accuracy.py).
   The dashpot may pull at the very end of a contact; keeping that tension is what makes the
   rebound equal e.
 - hertz: F_n = 4/3 E* sqrt(R* delta) delta - 2 sqrt(5/6) zeta sqrt(S_n m*) v_c with
@@ -108,6 +115,7 @@ LawCoef = wp.types.vector(length=8, dtype=wp.float32)
 #: beyond, the first step's Newton solve can lose its root, and the plain discrete-matched law runs
 END_STEPS_MIN = 6.0
 END_DECAY_MAX = 0.2
+ENTRY_LAG = 0.05  # a contact first seen at an overlap <= ENTRY_LAG |v_n| dt is corrected one step later
 
 
 @wp.func
@@ -118,13 +126,26 @@ def unit_pulse(x: float, sigma: float, w: float):
 
 @wp.func
 def pulse_start(target: float, sigma: float, w: float):
-    """x with unit_pulse(x) = target (Newton from x = target; the pulse rises with slope <= 1)."""
-    x = target
+    """x with unit_pulse(x) = target, or the pulse's peak where it stays below target (a heavily
+    damped contact first corrected 1.05 steps in). Newton from x = target rises monotonically to the
+    root: the pulse is concave up to its peak and rises with slope <= 1."""
+    peak = wp.atan2(w, sigma) / w
+    x = wp.min(target, peak)
     for _ in range(4):
         decay = wp.exp(-sigma * x)
         rate = decay * (wp.cos(w * x) - sigma * wp.sin(w * x) / w)
-        x = x - (decay * wp.sin(w * x) / w - target) / rate
+        if rate > 0.0:
+            x = wp.min(x - (decay * wp.sin(w * x) / w - target) / rate, peak)
     return x
+
+
+@wp.func
+def entry_lead(tau: float, scale: float, sigma: float, w: float):
+    """How much older than tau the pulse the entry step puts a contact on is (one Newton step of
+    unit_pulse(tau + lead) = K tau)."""
+    decay = wp.exp(-sigma * tau)
+    s = wp.sin(w * tau)
+    return (scale * tau - decay * s / w) / (decay * (wp.cos(w * tau) - sigma * s / w))
 
 
 @wp.func
@@ -132,8 +153,8 @@ def hooke_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta
     """(k', c', sqrt(k m*), dt, m*, sigma, w, K) of the discrete-matched spring-dashpot for one
     (m*, R*) (module doc); K = 0: no end-step correction. sigma and w are the pulse's decay rate
     and frequency, lengthened by half the end steps' spread so that contact times centre on
-    pi / w_d: the first overlap is a straight line's, which starts the pulse up to `early`
-    sooner (unit_pulse(dt + early) = K dt, one Newton step), and the exit line through the last
+    pi / w_d: the first overlap is a straight line's, which starts the pulse `entry_lead`
+    sooner, over the first overlap's window (0.05, 1.05] steps, and the exit line through the last
     overlap crosses zero up to `late` before the pulse (at half or all of a step)."""
     w0 = wp.sqrt(k / m_eff)
     w = w0 * wp.sqrt(1.0 - zeta * zeta)
@@ -145,7 +166,7 @@ def hooke_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta
         s1 = wp.sin(theta)
         c1 = wp.cos(theta)
         scale = wp.max(1.0, grow * s1 / theta)
-        early = (scale * dt - s1 / (grow * w)) * grow / (c1 - sigma * s1 / w)
+        early = entry_lead((1.0 + ENTRY_LAG) * dt, scale, sigma, w) + entry_lead(ENTRY_LAG * dt, scale, sigma, w)
         rev_half = wp.sqrt(grow * 0.5 * (1.0 - c1)) / w
         late = wp.min(0.0, wp.min(rev_half / scale - 0.5 * dt, grow * s1 / (w * scale) - dt))
         theta = wp.pi * dt / (wp.pi / w + 0.5 * (early - late))
@@ -161,8 +182,8 @@ def hooke_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta
 
 @wp.func
 def hooke_entry(delta: float, speed: float, law: LawCoef):
-    """F_n of a contact's first step. It began tau = delta / speed ago (the last step was a
-    straight line from outside); the force puts the next overlap on the pulse of speed speed / K
+    """F_n of a contact's first corrected step. It began tau = delta / speed ago, 0.05 to
+    1.05 steps (the steps since were straight lines: no force); the force puts the next overlap on the pulse of speed speed / K
     at its zero that passes through this overlap."""
     dt = law[3]
     sigma = law[5]
@@ -196,8 +217,10 @@ def hooke_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
     fn = coef[0] * delta - coef[1] * vn
     if coef[7] > 0.0:
         dt = coef[3]
-        if vn < 0.0 and delta <= -vn * dt:
-            fn = hooke_entry(delta, -vn, coef)
+        if vn < 0.0 and delta <= -vn * dt * (1.0 + ENTRY_LAG):
+            fn = float(0.0)
+            if delta > -vn * dt * ENTRY_LAG:
+                fn = hooke_entry(delta, -vn, coef)
         elif vn > 0.0 and delta <= (vn + fn * dt / coef[4]) * dt:
             fn = hooke_exit(delta, vn, coef)
     return wp.vec3(fn, k, coef[2])
