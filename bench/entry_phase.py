@@ -10,9 +10,10 @@ module doc). Both in the same run:
   - cost: wall seconds per step of a granular gas (hooke, e = 0.5, random velocities, 6 walls:
     every particle collides every few steps, so end steps are frequent), per scheme. Cost of a
     point = S x the step time (wall seconds per contact time).
-  - hertz, old (the dashpot on the lagging v_n) and new (on the step's centred velocity; no
-    end-step correction), the same pairs against the continuous hertz + Tsuji law integrated by
-    RK4 in NumPy (e_reference, tc_reference).
+  - hertz, old (the dashpot on the step's centred velocity at every step) and new (the first and
+    last step of a contact on the continuous law), the same pairs against the continuous hertz +
+    Tsuji law integrated by RK4 in NumPy (e_reference, tc_reference); cost: the same gas with
+    hertz (E 1e7), per scheme.
   - dt_fraction: S as a function of dt_fraction and e (S = t_c / (f dt_crit), both analytic), and
     per e the largest dt_fraction whose S, and every larger S swept, holds both errors < 1 %.
 
@@ -57,16 +58,19 @@ def plain_hooke_normal(delta: float, vn: float, coef: CT.LawCoef, k: float, zeta
 @wp.func
 def plain_hertz_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float):
     c0 = 2.0 * e_star * wp.sqrt(r_eff)
-    return CT.LawCoef(c0, wp.sqrt(c0 * m_eff), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return CT.LawCoef(c0, wp.sqrt(c0 * m_eff), 0.5 * dt / m_eff, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 @wp.func
 def plain_hertz_normal(delta: float, vn: float, coef: CT.LawCoef, k: float, zeta: float):
-    """The hertz law before: the dashpot on the lagging v_n."""
+    """The hertz law before its end steps: the dashpot on the centred velocity at every step."""
     root = wp.sqrt(delta)
     s_n = coef[0] * root
     damp = coef[1] * wp.sqrt(root)
-    return wp.vec3(0.6666666666666666 * s_n * delta - 1.8257418583505538 * zeta * damp * vn, s_n, damp)
+    spring = 0.6666666666666666 * s_n * delta
+    dashpot = 1.8257418583505538 * zeta * damp
+    v_c = (vn + spring * coef[2]) / (1.0 + dashpot * coef[2])
+    return wp.vec3(spring - dashpot * v_c, s_n, damp)
 
 
 SHIPPED = (CT.hooke_coefficients, CT.hooke_normal, CT.hertz_coefficients, CT.hertz_normal)
@@ -153,7 +157,7 @@ def pairs(e, S, device, law="hooke", reference=None):
             "tc_mean": float(dtc.mean())}
 
 
-def gas_step_times(device, dims, steps, rounds=15, bidisperse=False):
+def gas_step_times(device, dims, steps, rounds=15, bidisperse=False, law="hooke"):
     """Wall seconds per step of a hooke gas in a walled box (e = 0.5, random velocities), per
     scheme: both simulations built first, then timed in alternation, best of `rounds` each (the
     machine is shared; alternation exposes both to the same load). bidisperse: every other
@@ -163,7 +167,8 @@ def gas_step_times(device, dims, steps, rounds=15, bidisperse=False):
     scene = dw.Scene.from_dict({
         "simulation": {"dt_fraction": 0.1, "steps": 1},
         "domain": {"lower": [0, 0, 0], "upper": ext, "walls": ["x-", "x+", "y-", "y+", "z-", "z+"]},
-        "material": {"model": "hooke", "density": RHO, "stiffness": K, "restitution": 0.5},
+        "material": ({"model": "hooke", "density": RHO, "stiffness": K, "restitution": 0.5} if law == "hooke" else
+                     {"model": "hertz", "density": RHO, "youngs_modulus": E_MOD, "poisson_ratio": NU, "restitution": 0.5}),
         "particles": [{"kind": "lattice", "radius": R, "lower": [0, 0, 0], "upper": ext, "count": list(dims), "spacing": s}],
     })
     p = scene.build_particles()
@@ -208,6 +213,11 @@ def main():
     res.doc["step_time_ratio_new_over_old_bidisperse"] = cost_bi["new"] / cost_bi["old"]
     print(f"bidisperse gas: step {cost_bi['old'] * 1e3:.3f} ms old, {cost_bi['new'] * 1e3:.3f} ms new "
           f"({cost_bi['new'] / cost_bi['old']:.3f}x)", flush=True)
+    cost_hz, _ = gas_step_times(args.device, dims, steps, law="hertz")
+    res.doc["step_time_s_hertz"] = cost_hz
+    res.doc["step_time_ratio_new_over_old_hertz"] = cost_hz["new"] / cost_hz["old"]
+    print(f"hertz gas: step {cost_hz['old'] * 1e3:.3f} ms old, {cost_hz['new'] * 1e3:.3f} ms new "
+          f"({cost_hz['new'] / cost_hz['old']:.3f}x)", flush=True)
     res.doc["step_time_s"] = cost
     res.doc["gas_particles"] = n
     res.doc["step_time_ratio_new_over_old"] = cost["new"] / cost["old"]
@@ -227,7 +237,7 @@ def main():
                 rows.append(r)
                 print(f"{scheme} e={e} S={S}: e worst {r['e_worst']:.2e}, t_c worst {r['tc_worst']:.2e}", flush=True)
     refs = {e: hertz_reference(e) for e in es}
-    for scheme in ("old", "new"):  # hertz against the continuous law (RK4); old: the dashpot on v_n
+    for scheme in ("old", "new"):  # hertz against the continuous law (RK4); old: no end steps
         use_scheme(scheme)
         for e in es:
             for S in spcs:
@@ -236,7 +246,7 @@ def main():
                 r = {"scheme": f"hertz {scheme}", "e": e, "S": S, "e_reference": refs[e][0], "tc_reference": refs[e][1],
                      **pairs(e, S, args.device, "hertz", refs[e])}
                 r["worst"] = max(r["e_worst"], r["tc_worst"])
-                r["cost_s_per_contact"] = float("nan")
+                r["cost_s_per_contact"] = S * cost_hz[scheme]
                 res.add(r)
                 rows.append(r)
                 print(f"hertz {scheme} e={e} S={S}: e worst {r['e_worst']:.2e}, t_c worst {r['tc_worst']:.2e}", flush=True)
@@ -300,7 +310,7 @@ def plot(res, rows, es):
     a.set_yscale("log")
     a.set_xlabel("steps per contact")
     a.set_ylabel("worst over 16 entry phases (vs RK4 of the continuous law)")
-    a.set_title(f"hertz, old (dashpot on v_n) vs new (on the centred velocity)\n{res.doc['machine']['device_name']}",
+    a.set_title(f"hertz, old (centred dashpot) vs new (end steps on the continuous law)\n{res.doc['machine']['device_name']}",
                 fontsize=9)
     a.grid(True, which="both", alpha=0.3)
     a.legend(fontsize=6, ncol=2)

@@ -39,9 +39,21 @@ Normal laws, with n pointing from j to i, overlap delta > 0 and v_n = (v_i - v_j
   is the velocity that moved the spheres over the last step, half a step old; the dashpot takes
   the velocity now, v_c = v_n + F_n dt / (2 m*) (the mean of the velocities before and after the
   step), so its error is second order in dt (with v_n it was first order: contact times 1.9 %
-  short at e = 0.5 and 20 steps per contact, now 0.5 %; bench/entry_phase.py). No end-step
-  correction: the rebound still scatters with the entry phase (about +-1.5 % at e = 0.5 and 20
-  steps per contact, +-3 % at 10).
+  short at e = 0.5 and 20 steps per contact). Between its ends that is all; the first and the
+  last step of a contact, where the dashpot's delta^(1/4) changes fastest, follow the continuous
+  law instead (RK4 in time over the step, and in s = delta^(1/4) from or to zero overlap, where
+  d/dt is singular and d/ds is not): the first (approaching, the same (0.05, 1.05] window as
+  hooke) puts the next overlap where the contact that met at |v_n| and passes this overlap is a
+  step later; the last (separating, and the plain step would leave) finds the rate now of the
+  contact through the last overlap and this one (two chord iterations of a step back; like
+  hooke's exit, it takes the last step's motion as this contact's alone), and
+  leaves at that contact's speed at zero overlap, or, if it does not leave within the step, puts
+  the next overlap on it. The rebound then holds within 0.66 % for every entry phase at e = 0.5
+  and 10 steps per contact (0.26 % at 0.9; 3.5 % and 0.54 % without), and contact times
+  within 1.04 % (the trajectory through the first overlap began a little before the contact
+  did; tests/test_entry_phase.py). At e = 0.2 the centred law between the ends still scatters
+  the rebound by 8.9 % at 10 steps (11.9 % without; 3.7 % at 20). Off where an elastic contact at
+  the entry speed (|v_n|, or |v_n| / e at the exit) lasts fewer than HERTZ_STEPS_MIN steps.
 Tangential (only compiled when mu > 0), on the relative velocity v_t at the contact point
 (spin included), with the matching torque -r_i n x F_t:
 - "viscous" (default): history-free regularised Coulomb friction,
@@ -108,13 +120,16 @@ def sphere_mass(r: float, density: float):
 
 
 #: a normal law's per-contact coefficients (hooke_coefficients: what its end steps need too;
-#: hertz_coefficients: the first three), one type for both so the contact funcs are law-generic
+#: hertz_coefficients: the first six), one type for both so the contact funcs are law-generic
 LawCoef = wp.types.vector(length=8, dtype=wp.float32)
 #: the end-step correction needs this many steps per contact (w dt <= pi / 6) and a dashpot that
 #: decays by at most this much per step (sigma dt <= 0.2, e >= 0.2 at 8 steps per contact):
 #: beyond, the first step's Newton solve can lose its root, and the plain discrete-matched law runs
 END_STEPS_MIN = 6.0
 END_DECAY_MAX = 0.2
+#: hertz's end steps run where an elastic contact at the entry speed lasts this many steps (below,
+#: at e = 0.2, the one-step integrations from the first overlap lose more than they correct)
+HERTZ_STEPS_MIN = 5.0
 ENTRY_LAG = 0.05  # a contact first seen at an overlap <= ENTRY_LAG |v_n| dt is corrected one step later
 
 
@@ -228,24 +243,104 @@ def hooke_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
 
 @wp.func
 def hertz_coefficients(m_eff: float, r_eff: float, e_star: float, k: float, zeta: float, ln_e: float, dt: float):
-    """(2 E* sqrt(R*), sqrt(2 E* sqrt(R*) m*), dt / (2 m*)): S_n = c0 sqrt(delta),
-    sqrt(S_n m*) = c1 delta^(1/4), and the half step of the dashpot's centred velocity."""
+    """(2 E* sqrt(R*), sqrt(2 E* sqrt(R*) m*), dt / (2 m*), dt, m*, e): S_n = c0 sqrt(delta),
+    sqrt(S_n m*) = c1 delta^(1/4), the half step of the dashpot's centred velocity, and what the
+    end steps need (e: a contact's entry speed from its exit speed)."""
     c0 = 2.0 * e_star * wp.sqrt(r_eff)
-    return LawCoef(c0, wp.sqrt(c0 * m_eff), 0.5 * dt / m_eff, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return LawCoef(c0, wp.sqrt(c0 * m_eff), 0.5 * dt / m_eff, dt, m_eff, wp.exp(ln_e), 0.0, 0.0)
+
+
+@wp.func
+def hertz_resolved(speed: float, dt: float, spring: float, m_eff: float):
+    """Whether an elastic hertz contact entered at speed lasts HERTZ_STEPS_MIN steps or more:
+    t_c = 2.9432 delta_max / speed, delta_max = (5 m* speed^2 / (4 k))^(2/5)."""
+    peak = wp.pow(1.25 * m_eff * speed * speed / spring, 0.4)
+    return 2.9432 * peak >= HERTZ_STEPS_MIN * speed * dt
+
+
+@wp.func
+def hertz_rate(delta: float, u: float, spring: float, dashpot: float, m_eff: float):
+    """d^2 delta / dt^2 of the continuous law at overlap delta and approach rate u (no force apart)."""
+    d = wp.max(delta, 0.0)
+    return -(spring * d * wp.sqrt(d) + dashpot * wp.sqrt(wp.sqrt(d)) * u) / m_eff
+
+
+@wp.func
+def hertz_advance(delta: float, u: float, span: float, spring: float, dashpot: float, m_eff: float):
+    """(overlap, approach rate) of the continuous law a time span later (RK4, 4 steps; span < 0 goes back)."""
+    h = 0.25 * span
+    for _ in range(4):
+        a1 = hertz_rate(delta, u, spring, dashpot, m_eff)
+        u2 = u + 0.5 * h * a1
+        a2 = hertz_rate(delta + 0.5 * h * u, u2, spring, dashpot, m_eff)
+        u3 = u + 0.5 * h * a2
+        a3 = hertz_rate(delta + 0.5 * h * u2, u3, spring, dashpot, m_eff)
+        u4 = u + h * a3
+        a4 = hertz_rate(delta + h * u3, u4, spring, dashpot, m_eff)
+        delta = delta + h / 6.0 * (u + 2.0 * u2 + 2.0 * u3 + u4)
+        u = u + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+    return wp.vec2(delta, u)
+
+
+@wp.func
+def hertz_slope(s: float, u: float, spring: float, dashpot: float, m_eff: float):
+    """du/ds of the continuous law along s = delta^(1/4) (smooth at delta = 0, where d/dt is not)."""
+    s3 = s * s * s
+    return -4.0 * s3 * (spring * s3 * s3 + dashpot * s * u) / (m_eff * u)
+
+
+@wp.func
+def hertz_speed_at(s_from: float, s_to: float, u: float, steps: int, spring: float, dashpot: float, m_eff: float):
+    """Approach rate at overlap s_to^4 of the contact moving at u at overlap s_from^4 (RK4 in s;
+    u keeps its sign: approaching u > 0 inwards, separating u < 0 outwards)."""
+    h = (s_to - s_from) / float(steps)
+    s = s_from
+    for _ in range(steps):
+        k1 = hertz_slope(s, u, spring, dashpot, m_eff)
+        k2 = hertz_slope(s + 0.5 * h, u + 0.5 * h * k1, spring, dashpot, m_eff)
+        k3 = hertz_slope(s + 0.5 * h, u + 0.5 * h * k2, spring, dashpot, m_eff)
+        k4 = hertz_slope(s + h, u + h * k3, spring, dashpot, m_eff)
+        u = u + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        s = s + h
+    return u
 
 
 @wp.func
 def hertz_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
     """(F_n, S_n, sqrt(S_n m*)) of the Hertz spring (2/3 S_n delta) with the Tsuji dashpot, which
     acts on the velocity at the step's time, v_c = v_n + F_n dt / (2 m*) (module doc), solved
-    in closed form: the force is linear in v_c."""
+    in closed form: the force is linear in v_c. The first and the last step of a contact follow
+    the continuous law instead (module doc)."""
     root = wp.sqrt(delta)
     s_n = coef[0] * root
     damp = coef[1] * wp.sqrt(root)
     spring = 0.6666666666666666 * s_n * delta
     dashpot = 1.8257418583505538 * zeta * damp
     v_c = (vn + spring * coef[2]) / (1.0 + dashpot * coef[2])
-    return wp.vec3(spring - dashpot * v_c, s_n, damp)
+    fn = spring - dashpot * v_c
+    dt = coef[3]
+    m_eff = coef[4]
+    k_hz = 0.6666666666666666 * coef[0]
+    g_hz = 1.8257418583505538 * zeta * coef[1]
+    if vn < 0.0 and delta <= -vn * dt * (1.0 + ENTRY_LAG) and hertz_resolved(-vn, dt, k_hz, m_eff):
+        fn = float(0.0)
+        if delta > -vn * dt * ENTRY_LAG:  # onto the contact that began at -vn and passes delta now
+            u_now = hertz_speed_at(0.0, wp.sqrt(root), -vn, 8, k_hz, g_hz, m_eff)
+            ahead = hertz_advance(delta, u_now, dt, k_hz, g_hz, m_eff)
+            fn = m_eff * (-vn - (ahead[0] - delta) / dt) / dt
+    elif vn > 0.0 and delta <= (vn + fn * dt / m_eff) * dt and hertz_resolved(vn / coef[5], dt, k_hz, m_eff):
+        # the contact through the last overlap and this one: its rate now, by two chord steps
+        last = delta + vn * dt
+        u = -v_c
+        slope = dt * (1.0 + dashpot * coef[2])
+        for _ in range(2):
+            u = u + (hertz_advance(delta, u, -dt, k_hz, g_hz, m_eff)[0] - last) / slope
+        ahead = hertz_advance(delta, u, dt, k_hz, g_hz, m_eff)
+        if u < 0.0 and ahead[0] <= 0.0:  # it leaves within the step: out at its speed at zero overlap
+            fn = m_eff * (-hertz_speed_at(wp.sqrt(root), 0.0, u, 4, k_hz, g_hz, m_eff) - vn) / dt
+        elif u < 0.0:
+            fn = m_eff * (-vn - (ahead[0] - delta) / dt) / dt
+    return wp.vec3(fn, s_n, damp)
 
 
 @wp.func

@@ -1,5 +1,5 @@
-"""Every entry phase: the hooke end-step correction at 10 steps per contact, and the hertz
-dashpot's centred velocity at 20 (contact.py module doc).
+"""Every entry phase: the end-step corrections of hooke and hertz at 10 steps per contact
+(contact.py module doc).
 
 One simulation per restitution holds 16 head-on pairs and 16 spheres falling (no gravity) onto a
 z- wall; the contact of each begins at its own fraction of a step (phases (p + 0.5) / 16), and
@@ -126,18 +126,24 @@ def hertz_reference(e):
 
 
 @pytest.mark.parametrize("e", [0.5, 0.9])
-def test_hertz_contact_time_every_entry_phase(e):
-    """Hertz at ~20 steps per contact (the default dt's count) against the continuous law: the
-    dashpot on the step's centred velocity keeps every contact time within 1 % (on the lagging
-    v_n: 1.9 % short at e = 0.5). The rebound has no end-step correction: it still scatters with
-    the entry phase, measured 2.6 % worst at e = 0.5, 0.4 % at 0.9; bounded here at 3 % / 1 %."""
+def test_hertz_every_entry_phase_at_10_steps(e):
+    """Hertz at 10.3 steps per contact against the continuous law, over the same starts as hooke
+    (16 phases and 5 starts on a step). The first step puts the contact on the continuous
+    trajectory that passes the first (straight-line) overlap, the last one leaves at that
+    trajectory's speed at zero overlap (contact.py module doc). Rebound: measured 0.66 % worst at
+    e = 0.5 and 0.26 % at 0.9 (the plain centred law: 3.5 % and 0.54 %); the residual is the
+    centred law's error between the end steps, which the exit step reads from the last two
+    overlaps; bound 1 %. Contact time: the trajectory through the first overlap began earlier than
+    the contact did (the straight line reaches that overlap sooner than the decelerating contact),
+    so contacts end early by that lead: measured -1.04 % worst at e = 0.5, -0.51 % at 0.9 (mean
+    -0.66 %, -0.44 %); bound 1.2 % / 0.75 %."""
     e_ref, t_c = hertz_reference(e)
-    dt = t_c / 19.9
+    dt = t_c / STEPS_PER_CONTACT
     pos, vel = [], []
-    for p in range(PHASES):
-        gap = V * dt * (1.0 + (p + 0.5) / PHASES)
-        y = -0.9 + 0.1 * p
-        pos += [[-R - gap / 2, y, 0.006], [R + gap / 2, y, 0.006]]
+    for p, (steps, x) in enumerate(STARTS):
+        gap = V * dt * steps
+        y = -0.95 + 0.08 * p
+        pos += [[x - R - gap / 2, y, 0.006], [x + R + gap / 2, y, 0.006]]
         vel += [[V / 2, 0, 0], [-V / 2, 0, 0]]
     sc = scene([{"kind": "list", "radius": R, "positions": pos, "velocities": vel}],
                {"model": "hertz", "density": RHO, "youngs_modulus": E_MOD, "poisson_ratio": NU, "restitution": e},
@@ -147,8 +153,9 @@ def test_hertz_contact_time_every_entry_phase(e):
     sim = dw.Simulation(sc)
     order = np.argsort(sim.gather()["id"])
     gaps = []
-    for _ in range(50):
-        sim.step(1)
+    for k in range(int(2.5 * STEPS_PER_CONTACT) + 1):  # gaps[k]: after k steps
+        if k:
+            sim.step(1)
         x = sim.gather()["position"].astype(np.float64)[order]
         gaps.append(x[1::2, 0] - x[0::2, 0] - 2 * R)
     v = sim.gather()["velocity"].astype(np.float64)[order]
@@ -158,6 +165,7 @@ def test_hertz_contact_time_every_entry_phase(e):
     for g in np.array(gaps).T:
         inside = np.flatnonzero(g < 0)
         a, b = inside[0], inside[-1]
-        times.append(((b + g[b] / (g[b] - g[b + 1])) - ((a - 1) + g[a - 1] / (g[a - 1] - g[a]))) * dt)
-    assert np.all(np.abs(np.array(times) / t_c - 1) < 0.01), np.array(times) / t_c
-    assert np.all(np.abs(rest / e_ref - 1) < (0.03 if e < 0.9 else 0.01)), rest / e_ref
+        t_in = (a - 1) + g[a - 1] / (g[a - 1] - g[a])
+        times.append(((b + g[b] / (g[b] - g[b + 1])) - t_in) * dt)
+    assert np.all(np.abs(rest / e_ref - 1) < 0.01), rest / e_ref
+    assert np.all(np.abs(np.array(times) / t_c - 1) < (0.012 if e < 0.9 else 0.0075)), np.array(times) / t_c
