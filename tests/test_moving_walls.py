@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import dem_warp as dw
+from hertz_law import hertz_step_force
 from dem_warp.state import GATHERED
 
 R = 0.01
@@ -68,22 +69,15 @@ def shaker_scene(devices=1, amplitude=0.002, frequency=10.0, selection="grid", n
 
 
 def hertz_wall_force(g, sim, point, normal, surface_velocity):
-    """NumPy reference of a frictionless hertz contact with a rigid wall, written out from the law
-    (contact.py's doc): E* = E / (1 - nu^2), R* = r, m* = m, S_n = 2 E* sqrt(R* delta), spring
-    2/3 S_n delta, the Tsuji dashpot 2 sqrt(5/6) beta sqrt(S_n m*) on the velocity at the step's
-    time v_c = v_n + F_n dt / (2 m*) (solved: F_n is linear in v_c). (n, 3) force on each particle."""
+    """NumPy reference of a frictionless hertz contact with a rigid wall (tests/hertz_law.py, from
+    contact.py's doc): E* = E / (1 - nu^2), R* = r, m* = m. (n, 3) force on each particle."""
     r = g["radius"].astype(np.float64)
     m = RHO * 4.0 / 3.0 * np.pi * r ** 3
-    e_star = E / (1.0 - NU ** 2)
-    beta = -np.log(0.5) / np.hypot(np.pi, np.log(0.5))
     h = (g["position"] - point) @ normal
     delta = np.maximum(r - h, 0.0)
     vn = (g["velocity"] - surface_velocity) @ normal
-    s_n = 2.0 * e_star * np.sqrt(r * delta)
-    spring = 2.0 / 3.0 * s_n * delta
-    dashpot = 2.0 * np.sqrt(5.0 / 6.0) * beta * np.sqrt(s_n * m)
-    half = sim.dt / (2.0 * m)
-    fn = np.where(delta > 0, spring - dashpot * (vn + spring * half) / (1.0 + dashpot * half), 0.0)
+    fn = np.array([hertz_step_force(d, v, mi, ri, E / (1.0 - NU ** 2), 0.5, sim.dt) if d > 0 else 0.0
+                   for d, v, mi, ri in zip(delta, vn, m, r)])
     return fn[:, None] * normal[None]
 
 
