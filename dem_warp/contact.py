@@ -51,9 +51,13 @@ Normal laws, with n pointing from j to i, overlap delta > 0 and v_n = (v_i - v_j
   the next overlap on it. The rebound then holds within 0.66 % for every entry phase at e = 0.5
   and 10 steps per contact (0.26 % at 0.9; 3.5 % and 0.54 % without), and contact times
   within 1.04 % (the trajectory through the first overlap began a little before the contact
-  did; tests/test_entry_phase.py). At e = 0.2 the centred law between the ends still scatters
-  the rebound by 8.9 % at 10 steps (11.9 % without; 3.7 % at 20). Off where an elastic contact at
-  the entry speed (|v_n|, or |v_n| / e at the exit) lasts fewer than HERTZ_STEPS_MIN steps.
+  did; tests/test_entry_phase.py). One kind of phase is left: where the dashpot's pull at the end
+  makes the exit speed smaller than the last step's travel, the step cannot leave, and the next
+  one reads the sliver of overlap left as a contact of its own (2.8 % at e = 0.5 and 12.7 steps
+  per contact, 8.9 % at e = 0.2 and 10.3; bench/entry_phase.py). Off where an elastic contact at
+  the entry speed (|v_n|, or |v_n| / e at the exit) lasts fewer than HERTZ_STEPS_MIN steps, and
+  without a dashpot (e = 1), where the centred law alone keeps the rebound within 0.18 % from 8.3
+  steps per contact (0.78 % at 6.1) and the end steps would not improve it.
 Tangential (only compiled when mu > 0), on the relative velocity v_t at the contact point
 (spin included), with the matching torque -r_i n x F_t:
 - "viscous" (default): history-free regularised Coulomb friction,
@@ -322,13 +326,14 @@ def hertz_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
     m_eff = coef[4]
     k_hz = 0.6666666666666666 * coef[0]
     g_hz = 1.8257418583505538 * zeta * coef[1]
-    if vn < 0.0 and delta <= -vn * dt * (1.0 + ENTRY_LAG) and hertz_resolved(-vn, dt, k_hz, m_eff):
+    ends = zeta > 0.0  # without a dashpot the centred law alone is within 0.2 % (module doc)
+    if ends and vn < 0.0 and delta <= -vn * dt * (1.0 + ENTRY_LAG) and hertz_resolved(-vn, dt, k_hz, m_eff):
         fn = float(0.0)
         if delta > -vn * dt * ENTRY_LAG:  # onto the contact that began at -vn and passes delta now
             u_now = hertz_speed_at(0.0, wp.sqrt(root), -vn, 8, k_hz, g_hz, m_eff)
             ahead = hertz_advance(delta, u_now, dt, k_hz, g_hz, m_eff)
             fn = m_eff * (-vn - (ahead[0] - delta) / dt) / dt
-    elif vn > 0.0 and delta <= (vn + fn * dt / m_eff) * dt and hertz_resolved(vn / coef[5], dt, k_hz, m_eff):
+    elif ends and vn > 0.0 and delta <= (vn + fn * dt / m_eff) * dt and hertz_resolved(vn / coef[5], dt, k_hz, m_eff):
         # the contact through the last overlap and this one: its rate now, by two chord steps
         last = delta + vn * dt
         u = -v_c

@@ -57,13 +57,14 @@ def hertz_step_force(delta, vn, m, r_eff, e_star, e, dt):
     half = dt / (2 * m)
     v_c = (vn + spring * half) / (1 + dashpot * half)
     fn = spring - dashpot * v_c
-    if vn < 0 and delta <= -vn * dt * (1 + ENTRY_LAG) and _resolved(-vn, dt, k, m):
+    ends = zeta > 0  # no end steps without a dashpot
+    if ends and vn < 0 and delta <= -vn * dt * (1 + ENTRY_LAG) and _resolved(-vn, dt, k, m):
         if delta <= -vn * dt * ENTRY_LAG:
             return 0.0
         u_now = _speed_at(0.0, delta**0.25, -vn, 8, k, g, m)
         ahead, _ = _advance(delta, u_now, dt, k, g, m)
         return m * (-vn - (ahead - delta) / dt) / dt
-    if vn > 0 and delta <= (vn + fn * dt / m) * dt and _resolved(vn / e, dt, k, m):
+    if ends and vn > 0 and delta <= (vn + fn * dt / m) * dt and _resolved(vn / e, dt, k, m):
         last = delta + vn * dt
         u = -v_c
         for _ in range(2):
