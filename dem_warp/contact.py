@@ -310,11 +310,39 @@ def hertz_speed_at(s_from: float, s_to: float, u: float, steps: int, spring: flo
 
 
 @wp.func
+def hertz_entry(delta: float, speed: float, dt: float, k_hz: float, g_hz: float, m_eff: float):
+    """F_n of a contact's first corrected step: the next overlap where the contact that met at
+    speed and passes delta now is a step later."""
+    u_now = hertz_speed_at(0.0, wp.sqrt(wp.sqrt(delta)), speed, 8, k_hz, g_hz, m_eff)
+    ahead = hertz_advance(delta, u_now, dt, k_hz, g_hz, m_eff)
+    return m_eff * (speed - (ahead[0] - delta) / dt) / dt
+
+
+@wp.func
+def hertz_exit(delta: float, vn: float, v_c: float, fn: float, slope: float, dt: float, k_hz: float, g_hz: float,
+               m_eff: float):
+    """F_n of a contact's last step (separating, and the plain step (force fn, centred velocity v_c)
+    would leave): the contact through the last overlap and this one, its rate now found by two
+    chord iterations of a step back; out at its speed at zero overlap if it leaves within the
+    step, else the next overlap on it. fn where that contact is not separating."""
+    last = delta + vn * dt
+    u = -v_c
+    for _ in range(2):
+        u = u + (hertz_advance(delta, u, -dt, k_hz, g_hz, m_eff)[0] - last) / slope
+    ahead = hertz_advance(delta, u, dt, k_hz, g_hz, m_eff)
+    if u < 0.0 and ahead[0] <= 0.0:
+        fn = m_eff * (-hertz_speed_at(wp.sqrt(wp.sqrt(delta)), 0.0, u, 4, k_hz, g_hz, m_eff) - vn) / dt
+    elif u < 0.0:
+        fn = m_eff * (-vn - (ahead[0] - delta) / dt) / dt
+    return fn
+
+
+@wp.func
 def hertz_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
     """(F_n, S_n, sqrt(S_n m*)) of the Hertz spring (2/3 S_n delta) with the Tsuji dashpot, which
     acts on the velocity at the step's time, v_c = v_n + F_n dt / (2 m*) (module doc), solved
     in closed form: the force is linear in v_c. The first and the last step of a contact follow
-    the continuous law instead (module doc)."""
+    the continuous law instead (module doc; none without a dashpot)."""
     root = wp.sqrt(delta)
     s_n = coef[0] * root
     damp = coef[1] * wp.sqrt(root)
@@ -326,25 +354,14 @@ def hertz_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
     m_eff = coef[4]
     k_hz = 0.6666666666666666 * coef[0]
     g_hz = 1.8257418583505538 * zeta * coef[1]
-    ends = zeta > 0.0  # without a dashpot the centred law alone is within 0.2 % (module doc)
-    if ends and vn < 0.0 and delta <= -vn * dt * (1.0 + ENTRY_LAG) and hertz_resolved(-vn, dt, k_hz, m_eff):
-        fn = float(0.0)
-        if delta > -vn * dt * ENTRY_LAG:  # onto the contact that began at -vn and passes delta now
-            u_now = hertz_speed_at(0.0, wp.sqrt(root), -vn, 8, k_hz, g_hz, m_eff)
-            ahead = hertz_advance(delta, u_now, dt, k_hz, g_hz, m_eff)
-            fn = m_eff * (-vn - (ahead[0] - delta) / dt) / dt
-    elif ends and vn > 0.0 and delta <= (vn + fn * dt / m_eff) * dt and hertz_resolved(vn / coef[5], dt, k_hz, m_eff):
-        # the contact through the last overlap and this one: its rate now, by two chord steps
-        last = delta + vn * dt
-        u = -v_c
-        slope = dt * (1.0 + dashpot * coef[2])
-        for _ in range(2):
-            u = u + (hertz_advance(delta, u, -dt, k_hz, g_hz, m_eff)[0] - last) / slope
-        ahead = hertz_advance(delta, u, dt, k_hz, g_hz, m_eff)
-        if u < 0.0 and ahead[0] <= 0.0:  # it leaves within the step: out at its speed at zero overlap
-            fn = m_eff * (-hertz_speed_at(wp.sqrt(root), 0.0, u, 4, k_hz, g_hz, m_eff) - vn) / dt
-        elif u < 0.0:
-            fn = m_eff * (-vn - (ahead[0] - delta) / dt) / dt
+    if zeta > 0.0 and vn < 0.0 and delta <= -vn * dt * (1.0 + ENTRY_LAG):
+        if hertz_resolved(-vn, dt, k_hz, m_eff):
+            fn = float(0.0)
+            if delta > -vn * dt * ENTRY_LAG:
+                fn = hertz_entry(delta, -vn, dt, k_hz, g_hz, m_eff)
+    elif zeta > 0.0 and vn > 0.0 and delta <= (vn + fn * dt / m_eff) * dt:
+        if hertz_resolved(vn / coef[5], dt, k_hz, m_eff):
+            fn = hertz_exit(delta, vn, v_c, fn, dt * (1.0 + dashpot * coef[2]), dt, k_hz, g_hz, m_eff)
     return wp.vec3(fn, s_n, damp)
 
 
