@@ -302,13 +302,14 @@ def plot(res, rows, es):
     for e, c in zip(es, ("C0", "C1", "C2", "C3")):
         for scheme, style in (("hertz old", "x:"), ("hertz new", "o-")):
             rs = sorted([r for r in rows if r["scheme"] == scheme and r["e"] == e], key=lambda r: r["S"])
-            a.plot([r["S"] for r in rs], [max(r["e_worst"], 1e-6) for r in rs], style, color=c, label=f"e = {e}, {scheme}: e")
-            a.plot([r["S"] for r in rs], [max(r["tc_worst"], 1e-6) for r in rs], style, color=c, alpha=0.4,
+            cost = [r["cost_s_per_contact"] for r in rs]
+            a.plot(cost, [max(r["e_worst"], 1e-6) for r in rs], style, color=c, label=f"e = {e}, {scheme}: e")
+            a.plot(cost, [max(r["tc_worst"], 1e-6) for r in rs], style, color=c, alpha=0.4,
                    label=f"e = {e}, {scheme}: t_c")
     a.axhline(0.01, color="gray", ls="--", lw=0.8)
     a.set_xscale("log")
     a.set_yscale("log")
-    a.set_xlabel("steps per contact")
+    a.set_xlabel(f"cost: wall s per contact time (S x step time of a {res.doc['gas_particles']}-particle hertz gas)")
     a.set_ylabel("worst over 16 entry phases (vs RK4 of the continuous law)")
     a.set_title(f"hertz, old (centred dashpot) vs new (end steps on the continuous law)\n{res.doc['machine']['device_name']}",
                 fontsize=9)
