@@ -13,7 +13,8 @@ module doc). Both in the same run:
   - hertz, old (the dashpot on the step's centred velocity at every step) and new (the first and
     last step of a contact on the continuous law), the same pairs against the continuous hertz +
     Tsuji law integrated by RK4 in NumPy (e_reference, tc_reference); cost: the same gas with
-    hertz (E 1e7), per scheme.
+    hertz (E 1e7), per scheme, and dense_bed's settled 10k bed (contact candidates, history; it
+    needs bench/results/dense_bed_settled.npz, which dense_bed.py writes; not in --quick).
   - dt_fraction: S as a function of dt_fraction and e (S = t_c / (f dt_crit), both analytic), and
     per e the largest dt_fraction whose S, and every larger S swept, holds both errors < 1 %.
 
@@ -28,6 +29,7 @@ import time
 import numpy as np
 import warp as wp
 
+import beds as B
 import common as C
 
 dw = C.dw
@@ -196,6 +198,28 @@ def gas_step_times(device, dims, steps, rounds=15, bidisperse=False, law="hooke"
     return best, n
 
 
+def bed_step_times(device, steps, rounds=8, skin=0.1):
+    """Wall seconds per step of dense_bed's settled 10k bed (hertz, e 0.5, mu 0.5 with history,
+    contact candidates with a skin of 0.1 d; the bed users run: few contacts begin or end), per
+    hertz scheme: both built from the settled positions at rest, warmed through a rebuild cycle
+    and 1000 steps, then timed in alternation, best of `rounds`."""
+    pos, upper = B.tiled(1, 1)
+    sims = {}
+    for scheme in ("old", "new"):
+        use_scheme(scheme)
+        scene = B.scene(upper, len(pos)).with_overrides(["neighbor.list='skin'", f"neighbor.skin={skin}"])
+        sims[scheme] = dw.Simulation(scene, devices=[device], initial=B.state(pos, True, scene.material.contact_slots))
+        C.warm_up(sims[scheme])
+        sims[scheme].step(1000)  # the saved bed starts at rest and settles again for a few hundred steps
+    best = {k: math.inf for k in sims}
+    for _ in range(rounds):
+        for scheme, sim in sims.items():
+            best[scheme] = min(best[scheme], C.timed_steps(sim, steps, device) / steps)
+    for sim in sims.values():
+        sim.close()
+    return best, len(pos)
+
+
 def main():
     ap = C.parser(__doc__.splitlines()[0])
     args = ap.parse_args()
@@ -218,6 +242,12 @@ def main():
     res.doc["step_time_ratio_new_over_old_hertz"] = cost_hz["new"] / cost_hz["old"]
     print(f"hertz gas: step {cost_hz['old'] * 1e3:.3f} ms old, {cost_hz['new'] * 1e3:.3f} ms new "
           f"({cost_hz['new'] / cost_hz['old']:.3f}x)", flush=True)
+    if not args.quick:
+        cost_bed, n_bed = bed_step_times(args.device, 200)
+        res.doc["step_time_s_hertz_bed"] = cost_bed
+        res.doc["step_time_ratio_new_over_old_hertz_bed"] = cost_bed["new"] / cost_bed["old"]
+        print(f"settled hertz bed of {n_bed}: step {cost_bed['old'] * 1e3:.3f} ms old, {cost_bed['new'] * 1e3:.3f} ms new "
+              f"({cost_bed['new'] / cost_bed['old']:.3f}x)", flush=True)
     res.doc["step_time_s"] = cost
     res.doc["gas_particles"] = n
     res.doc["step_time_ratio_new_over_old"] = cost["new"] / cost["old"]
