@@ -55,9 +55,11 @@ Normal laws, with n pointing from j to i, overlap delta > 0 and v_n = (v_i - v_j
   makes the exit speed smaller than the last step's travel, the step cannot leave, and the next
   one reads the sliver of overlap left as a contact of its own (2.8 % at e = 0.5 and 12.7 steps
   per contact, 8.9 % at e = 0.2 and 10.3; bench/entry_phase.py). Off where an elastic contact at
-  the entry speed (|v_n|, or |v_n| / e at the exit) lasts fewer than HERTZ_STEPS_MIN steps, and
-  without a dashpot (e = 1), where the centred law alone keeps the rebound within 0.18 % from 8.3
-  steps per contact (0.78 % at 6.1) and the end steps would not improve it.
+  the entry speed (|v_n|, or |v_n| / e at the exit) lasts fewer than HERTZ_STEPS_MIN steps, below
+  e = HERTZ_RESTITUTION_MIN (0.15: stronger damping can make the one-step integrations lose the
+  contact near that step count), and without a dashpot (e = 1), where the centred law alone keeps
+  the rebound within 0.18 % from 8.3 steps per contact (0.78 % at 6.1) and the end steps would
+  not improve it.
 Tangential (only compiled when mu > 0), on the relative velocity v_t at the contact point
 (spin included), with the matching torque -r_i n x F_t:
 - "viscous" (default): history-free regularised Coulomb friction,
@@ -134,6 +136,9 @@ END_DECAY_MAX = 0.2
 #: hertz's end steps run where an elastic contact at the entry speed lasts this many steps (below,
 #: at e = 0.2, the one-step integrations from the first overlap lose more than they correct)
 HERTZ_STEPS_MIN = 5.0
+#: and where e is at least this: with stronger damping (e 0.01 - 0.1) at 5-6 steps per contact the
+#: end steps' integrations lose the contact and can rebound it at up to 40 x e (NumPy map of the law)
+HERTZ_RESTITUTION_MIN = 0.15
 ENTRY_LAG = 0.05  # a contact first seen at an overlap <= ENTRY_LAG |v_n| dt is corrected one step later
 
 
@@ -342,7 +347,7 @@ def hertz_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
     """(F_n, S_n, sqrt(S_n m*)) of the Hertz spring (2/3 S_n delta) with the Tsuji dashpot, which
     acts on the velocity at the step's time, v_c = v_n + F_n dt / (2 m*) (module doc), solved
     in closed form: the force is linear in v_c. The first and the last step of a contact follow
-    the continuous law instead (module doc; none without a dashpot)."""
+    the continuous law instead (module doc; not for e = 1 or e < HERTZ_RESTITUTION_MIN)."""
     root = wp.sqrt(delta)
     s_n = coef[0] * root
     damp = coef[1] * wp.sqrt(root)
@@ -354,12 +359,13 @@ def hertz_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
     m_eff = coef[4]
     k_hz = 0.6666666666666666 * coef[0]
     g_hz = 1.8257418583505538 * zeta * coef[1]
-    if zeta > 0.0 and vn < 0.0 and delta <= -vn * dt * (1.0 + ENTRY_LAG):
+    ends = coef[5] < 1.0 and coef[5] >= HERTZ_RESTITUTION_MIN  # e: no end steps without a dashpot
+    if ends and vn < 0.0 and delta <= -vn * dt * (1.0 + ENTRY_LAG):
         if hertz_resolved(-vn, dt, k_hz, m_eff):
             fn = float(0.0)
             if delta > -vn * dt * ENTRY_LAG:
                 fn = hertz_entry(delta, -vn, dt, k_hz, g_hz, m_eff)
-    elif zeta > 0.0 and vn > 0.0 and delta <= (vn + fn * dt / m_eff) * dt:
+    elif ends and vn > 0.0 and delta <= (vn + fn * dt / m_eff) * dt:
         if hertz_resolved(vn / coef[5], dt, k_hz, m_eff):
             fn = hertz_exit(delta, vn, v_c, fn, dt * (1.0 + dashpot * coef[2]), dt, k_hz, g_hz, m_eff)
     return wp.vec3(fn, s_n, damp)

@@ -6,6 +6,7 @@ import math
 
 ENTRY_LAG = 0.05
 STEPS_MIN = 5.0  # an elastic contact at the entry speed must last this many steps for the end steps
+RESTITUTION_MIN = 0.15  # and e must be at least this (and below 1)
 
 
 def _rate(d, u, k, g, m):
@@ -57,7 +58,7 @@ def hertz_step_force(delta, vn, m, r_eff, e_star, e, dt):
     half = dt / (2 * m)
     v_c = (vn + spring * half) / (1 + dashpot * half)
     fn = spring - dashpot * v_c
-    ends = zeta > 0  # no end steps without a dashpot
+    ends = RESTITUTION_MIN <= e < 1  # no end steps without a dashpot, or with a very strong one
     if ends and vn < 0 and delta <= -vn * dt * (1 + ENTRY_LAG) and _resolved(-vn, dt, k, m):
         if delta <= -vn * dt * ENTRY_LAG:
             return 0.0

@@ -125,20 +125,8 @@ def hertz_reference(e):
         d, r, t = dn, rn, t + h
 
 
-@pytest.mark.parametrize("e", [0.5, 0.9])
-def test_hertz_every_entry_phase_at_10_steps(e):
-    """Hertz at 10.3 steps per contact against the continuous law, over the same starts as hooke
-    (16 phases and 5 starts on a step). The first step puts the contact on the continuous
-    trajectory that passes the first (straight-line) overlap, the last one leaves at that
-    trajectory's speed at zero overlap (contact.py module doc). Rebound: measured 0.66 % worst at
-    e = 0.5 and 0.26 % at 0.9 (the plain centred law: 3.5 % and 0.54 %); the residual is the
-    centred law's error between the end steps, which the exit step reads from the last two
-    overlaps; bound 1 %. Contact time: the trajectory through the first overlap began earlier than
-    the contact did (the straight line reaches that overlap sooner than the decelerating contact),
-    so contacts end early by that lead: measured -1.04 % worst at e = 0.5, -0.51 % at 0.9 (mean
-    -0.66 %, -0.44 %); bound 1.2 % / 0.75 %."""
-    e_ref, t_c = hertz_reference(e)
-    dt = t_c / STEPS_PER_CONTACT
+def hertz_pairs(e, dt, t_c):
+    """(restitution, contact time) of hertz pairs at the STARTS, one simulation of 2.5 t_c."""
     pos, vel = [], []
     for p, (steps, x) in enumerate(STARTS):
         gap = V * dt * steps
@@ -153,7 +141,7 @@ def test_hertz_every_entry_phase_at_10_steps(e):
     sim = dw.Simulation(sc)
     order = np.argsort(sim.gather()["id"])
     gaps = []
-    for k in range(int(2.5 * STEPS_PER_CONTACT) + 1):  # gaps[k]: after k steps
+    for k in range(int(2.5 * t_c / dt) + 1):  # gaps[k]: after k steps
         if k:
             sim.step(1)
         x = sim.gather()["position"].astype(np.float64)[order]
@@ -165,7 +153,38 @@ def test_hertz_every_entry_phase_at_10_steps(e):
     for g in np.array(gaps).T:
         inside = np.flatnonzero(g < 0)
         a, b = inside[0], inside[-1]
-        t_in = (a - 1) + g[a - 1] / (g[a - 1] - g[a])
-        times.append(((b + g[b] / (g[b] - g[b + 1])) - t_in) * dt)
+        times.append(((b + g[b] / (g[b] - g[b + 1])) - ((a - 1) + g[a - 1] / (g[a - 1] - g[a]))) * dt)
+    return rest, np.array(times)
+
+
+@pytest.mark.parametrize("e", [0.5, 0.9])
+def test_hertz_every_entry_phase_at_10_steps(e):
+    """Hertz at 10.3 steps per contact against the continuous law, over the same starts as hooke
+    (16 phases and 5 starts on a step). The first step puts the contact on the continuous
+    trajectory that passes the first (straight-line) overlap, the last one leaves at that
+    trajectory's speed at zero overlap (contact.py module doc). Rebound: measured 0.66 % worst at
+    e = 0.5 and 0.26 % at 0.9 (the plain centred law: 3.5 % and 0.54 %); the residual is the
+    centred law's error between the end steps, which the exit step reads from the last two
+    overlaps; bound 1 %. Contact time: the trajectory through the first overlap began earlier than
+    the contact did (the straight line reaches that overlap sooner than the decelerating contact),
+    so contacts end early by that lead: measured -1.04 % worst at e = 0.5, -0.51 % at 0.9 (mean
+    -0.66 %, -0.44 %); bound 1.2 % / 0.75 %."""
+    e_ref, t_c = hertz_reference(e)
+    rest, times = hertz_pairs(e, t_c / STEPS_PER_CONTACT, t_c)
     assert np.all(np.abs(rest / e_ref - 1) < 0.01), rest / e_ref
-    assert np.all(np.abs(np.array(times) / t_c - 1) < (0.012 if e < 0.9 else 0.0075)), np.array(times) / t_c
+    assert np.all(np.abs(times / t_c - 1) < (0.012 if e < 0.9 else 0.0075)), times / t_c
+
+
+@pytest.mark.parametrize("e, steps", [(0.01, 5.8), (0.05, 5.2)])
+def test_hertz_strong_damping_at_few_steps_stays_bounded(e, steps):
+    """Where the end steps fail: with e of 0.01 - 0.1 and a contact of 5-6 steps (elastic estimate
+    2.9432 delta_max / v), their one-step integrations lose a strongly damped contact and rebound it
+    at 8 x (e = 0.05) to 40 x (e = 0.01) e in a NumPy map of the law; the law keeps them off below
+    e = 0.15 (contact.HERTZ_RESTITUTION_MIN), and the centred law scatters by up to 39 % over phases
+    at these step counts (same map). Bound: within 50 % of the continuous law's rebound."""
+    e_ref, t_c = hertz_reference(e)
+    m = 0.5 * RHO * 4 / 3 * math.pi * R**3
+    e_star = E_MOD / (2 * (1 - NU**2))
+    d_max = (15 * m * V**2 / (16 * e_star * math.sqrt(0.5 * R))) ** 0.4
+    rest, _ = hertz_pairs(e, 2.9432 * d_max / V / steps, t_c)
+    assert np.all(np.abs(rest / e_ref - 1) < 0.5), rest / e_ref
