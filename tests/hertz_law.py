@@ -15,14 +15,17 @@ def _rate(d, u, k, g, m):
 
 
 def _advance(d, u, span, k, g, m, n=4):
+    """RK4 of (delta, rate) over span in n steps."""
     h = span / n
     for _ in range(n):
         a1 = _rate(d, u, k, g, m)
-        a2 = _rate(d + h / 2 * u, u + h / 2 * a1, k, g, m)
-        a3 = _rate(d + h / 2 * (u + h / 2 * a1), u + h / 2 * a2, k, g, m)
-        a4 = _rate(d + h * (u + h / 2 * a2), u + h * a3, k, g, m)
-        d, u = (d + h / 6 * (u + 2 * (u + h / 2 * a1) + 2 * (u + h / 2 * a2) + (u + h * a3)),
-                u + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4))
+        u2 = u + h / 2 * a1
+        a2 = _rate(d + h / 2 * u, u2, k, g, m)
+        u3 = u + h / 2 * a2
+        a3 = _rate(d + h / 2 * u2, u3, k, g, m)
+        u4 = u + h * a3
+        a4 = _rate(d + h * u3, u4, k, g, m)
+        d, u = d + h / 6 * (u + 2 * u2 + 2 * u3 + u4), u + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
     return d, u
 
 
