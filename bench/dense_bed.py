@@ -16,7 +16,9 @@ centre height, both measured on the final positions by the same NumPy function.
 Without LIGGGHTS installed the ratios use the figures quoted in issue 14. dem_warp runs both ways
 of finding contacts: the every-step grid (`dem_warp`, the method's baseline) and contact
 candidates with a skin (`dem_warp list`, neighbor.list = "skin", --skin of the diameter; its own
-settle too), with the list's rebuild interval and candidates per particle.
+settle too), with the list's rebuild interval and candidates per particle; and the list with each
+pair evaluated by both rows (`dem_warp list full`, neighbor.newton = false: windows only), the A/B
+of the half list (dem_warp/half_list.py) on the same bed in the same run.
 
     python bench/dense_bed.py [--n 20,20,25] [--window 2000] [--skin 0.1] [--quick]
 """
@@ -159,10 +161,12 @@ def liggghts_version(binary: str) -> str:
 
 
 # ---- dem_warp --------------------------------------------------------------------------------
-def dem_scene(dims, n: int, devices: int, skin: float | None):
-    """The settle's scene; skin: contact candidates with that skin (None: the every-step grid)."""
+def dem_scene(dims, n: int, devices: int, skin: float | None, newton: bool = True):
+    """The settle's scene; skin: contact candidates with that skin (None: the every-step grid);
+    newton: each listed pair evaluated once (false: by both rows, the full list)."""
     scene = B.scene(B.lattice_box(dims), n, devices)
-    return scene if skin is None else scene.with_overrides(["neighbor.list='skin'", f"neighbor.skin={skin}"])
+    return scene if skin is None else scene.with_overrides(
+        ["neighbor.list='skin'", f"neighbor.skin={skin}", f"neighbor.newton={str(newton).lower()}"])
 
 
 def list_stats(sim, steps: int) -> dict:
@@ -186,9 +190,10 @@ def dem_settle(dims, positions, devices: int, settle: int, warm: int, skin: floa
     return snap, t, stats
 
 
-def dem_window(dims, snap: dict, devices: int, window: int, warm: int, skin: float | None = None) -> tuple:
+def dem_window(dims, snap: dict, devices: int, window: int, warm: int, skin: float | None = None,
+               newton: bool = True) -> tuple:
     """(seconds, process CPU seconds, list stats) of `window` steps from the settled snapshot."""
-    scene = dem_scene(dims, len(snap["id"]), devices, skin)
+    scene = dem_scene(dims, len(snap["id"]), devices, skin, newton)
     sim = dw.Simulation(scene, devices=["cpu"] * devices, initial=B.as_initial(snap))
     sim.step(warm)
     c0 = time.process_time()
@@ -248,10 +253,11 @@ def main():
         if not args.quick and dims == (20, 20, 25) and settle >= 25000:  # only the whole settle
             B.save_settled(snap, B.lattice_box(dims))  # the bed throughput.py and gpu_dense.sh tile
         list_snap, t_list, settle_list = dem_settle(dims, positions, 2, settle, warm, args.skin)
-        for code, skin in (("dem_warp", None), ("dem_warp list", args.skin)):
+        for code, skin, newton in (("dem_warp", None, True), ("dem_warp list", args.skin, True),
+                                   ("dem_warp list full", args.skin, False)):
             for k in (1, 2):
                 rows[(code, k)] = {"code": code, "procs": k, "n_final": len(snap["id"]), "window_s_all": [],
-                                   "cores_all": [], "skin": skin}
+                                   "cores_all": [], "skin": skin, "newton": newton}
         rows[("dem_warp", 2)].update(settle_s=t_settle, settle_pss=n * (settle - warm) / t_settle, bed=bed)
         rows[("dem_warp list", 2)].update(settle_s=t_list, settle_pss=n * (settle - warm) / t_list,
                                           bed=B.metrics(list_snap["position"], list_snap["radius"]), settle_list=settle_list)
@@ -262,7 +268,7 @@ def main():
                     t = lig.window(k, window)
                     cores = (children_cpu() - c0) / (time.perf_counter() - t0)  # the process, start-up included
                 else:
-                    t, cpu, stats = dem_window(dims, snap, k, window, warm, row["skin"])
+                    t, cpu, stats = dem_window(dims, snap, k, window, warm, row["skin"], row["newton"])
                     cores = cpu / t
                     row.update(stats)
                 row["window_s_all"].append(t)
@@ -274,11 +280,13 @@ def main():
         res.add(row)
     dem = {k: r for (c, k), r in rows.items() if c == "dem_warp"}
     lst = {k: r for (c, k), r in rows.items() if c == "dem_warp list"}
+    full = {k: r for (c, k), r in rows.items() if c == "dem_warp list full"}
     peer = {k: r for (c, k), r in rows.items() if c == "liggghts"}
     summary = {"speedup_2_vs_1": dem[2]["window_pss"] / dem[1]["window_pss"],
                "list_speedup_2_vs_1": lst[2]["window_pss"] / lst[1]["window_pss"]}
     for k in (1, 2):
         summary[f"list_vs_grid_window_{k}dev"] = lst[k]["window_pss"] / dem[k]["window_pss"]
+        summary[f"newton_vs_full_list_window_{k}dev"] = lst[k]["window_pss"] / full[k]["window_pss"]
         summary[f"list_ratio_window_vs_quoted_np{k}"] = lst[k]["window_pss"] / QUOTED[k]
         if k in peer:
             summary[f"list_ratio_window_vs_liggghts_np{k}"] = lst[k]["window_pss"] / peer[k]["window_pss"]

@@ -35,6 +35,7 @@ import common as C
 dw = C.dw
 M = dw.materials
 from dem_warp import contact as CT  # noqa: E402
+from dem_warp import half_list as HL  # noqa: E402
 
 R, RHO, K, V = 0.005, 2500.0, 1e4, 0.1
 E_MOD, NU = 1e7, 0.3  # hertz
@@ -82,7 +83,8 @@ PLAIN = (plain_hooke_coefficients, plain_hooke_normal, plain_hertz_coefficients,
 def use_scheme(name: str):
     """Point contact.py's laws at the old or the new functions; kernels built after this use them."""
     CT.hooke_coefficients, CT.hooke_normal, CT.hertz_coefficients, CT.hertz_normal = SHIPPED if name == "new" else PLAIN
-    for factory in (CT.contact_kernel, CT.list_force_kernel, CT.contact_response, CT.law_constants, CT.wall_response):
+    for factory in (CT.contact_kernel, CT.list_force_kernel, CT.contact_response, CT.law_constants, CT.wall_response,
+                    HL.pair_kernel, HL.pair_response):
         factory.cache_clear()
 
 

@@ -16,8 +16,9 @@ Three dem_warp variants: frictionless (no spin), with Coulomb friction mu = 0.5 
 which is the like-for-like one (the example has friction too: viscous k_f = 1 capped by
 k_mu |F_n|, and no spin), and with tangential history (12 contact slots per particle); each
 with the every-step grid (the method's baseline) and with contact candidates (`_list`,
-neighbor.list = "skin", --skin of the largest diameter; --neighbor picks which), with the
-rebuild interval and candidates per particle of the timed steps.
+neighbor.list = "skin", --skin of the largest diameter, each pair evaluated once; `_list_full`,
+neighbor.newton = false, by both rows; --neighbor picks which), with the rebuild interval and
+candidates per particle of the timed steps.
 
 Also: a per-phase breakdown of one dem_warp step (synchronised after each phase), the radix sort
 alone, the device's measured copy bandwidth, the bytes a step moves per particle and the floor
@@ -52,6 +53,9 @@ try:  # the CPU machine's wheel has the examples; the GPU machine's copy of Warp
 except Exception:  # noqa: BLE001
     _ex = None
     EX_SOURCE = "bench/throughput.py: verbatim copy of warp 1.19 examples/core/example_dem.py kernels"
+
+#: the row label's suffix of each --neighbor mode
+SUFFIX = {"every_step": "", "skin": "_list", "skin_full": "_list_full"}
 
 
 @wp.func
@@ -373,7 +377,8 @@ def main():
     ap = C.parser(__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="", help="comma-separated N for every scene (default: by device and scene)")
     ap.add_argument("--scenes", default="bed,lattice", help="comma-separated: bed (settled dense bed), lattice")
-    ap.add_argument("--neighbor", default="every_step,skin", help="comma-separated neighbor.list modes to time")
+    ap.add_argument("--neighbor", default="every_step,skin", help="comma-separated neighbor.list modes to time "
+                    "(every_step, skin; skin_full: the list with neighbor.newton = false)")
     ap.add_argument("--skin", type=float, default=0.1, help="neighbor.skin of the skin rows (fraction of d)")
     args = ap.parse_args()
     wp.init()
@@ -409,14 +414,15 @@ def main():
                            ratio_vs_example_5r=t_5r / row["s_per_step"])
                 res.add(row)
                 rows.append(row)
-            variants = [(label + ("_list" if mode == "skin" else ""), mu, tangential, mode)
+            variants = [(label + SUFFIX[mode], mu, tangential, mode)
                         for label, mu, tangential in (("dem_warp_frictionless", 0.0, "viscous"),
                                                       ("dem_warp_friction", 0.5, "viscous"),
                                                       ("dem_warp_history", 0.5, "history"))
                         for mode in args.neighbor.split(",")]
             for label, mu, tangential, mode in variants:
                 sc, initial = case["dem"](mu, tangential)
-                sc = sc.with_overrides([f"neighbor.list='{mode}'", f"neighbor.skin={args.skin}"])
+                sc = sc.with_overrides([f"neighbor.list='{mode.split('_full')[0]}'", f"neighbor.skin={args.skin}",
+                                        f"neighbor.newton={'false' if mode == 'skin_full' else 'true'}"])
                 sim = dw.Simulation(sc, devices=[args.device], initial=initial)
                 d = sim.devices[0]
                 C.warm_up(sim)
@@ -470,7 +476,8 @@ def plot(res, rows):
     fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5))
     colors = {"warp_example": "k", "warp_example_5r": "gray", "dem_warp_frictionless": "C0", "dem_warp_friction": "C1",
               "dem_warp_history": "C2", "dem_warp_frictionless_list": "C3", "dem_warp_friction_list": "C4",
-              "dem_warp_history_list": "C5"}
+              "dem_warp_history_list": "C5", "dem_warp_frictionless_list_full": "C6",
+              "dem_warp_friction_list_full": "C7", "dem_warp_history_list_full": "C8"}
     for scene, style in (("bed", "o-"), ("lattice", "s--")):
         for m, color in colors.items():
             rs = [r for r in rows if r["method"] == m and r["scene"] == scene]

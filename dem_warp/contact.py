@@ -43,18 +43,24 @@ Normal laws, with n pointing from j to i, overlap delta > 0 and v_n = (v_i - v_j
   last step of a contact, where the dashpot's delta^(1/4) changes fastest, follow the continuous
   law instead (RK4 in time over the step, and in s = delta^(1/4) from or to zero overlap, where
   d/dt is singular and d/ds is not): the first (approaching, the same (0.05, 1.05] window as
-  hooke) puts the next overlap where the contact that met at |v_n| and passes this overlap is a
-  step later; the last (separating, and the plain step would leave) finds the rate now of the
-  contact through the last overlap and this one (two chord iterations of a step back; like
-  hooke's exit, it takes the last step's motion as this contact's alone), and
-  leaves at that contact's speed at zero overlap, or, if it does not leave within the step, puts
-  the next overlap on it. The rebound then holds within 0.66 % for every entry phase at e = 0.5
-  and 10 steps per contact (0.26 % at 0.9; 3.5 % and 0.54 % without), and contact times
-  within 1.04 % (the trajectory through the first overlap began a little before the contact
-  did; tests/test_entry_phase.py). One kind of phase is left: where the dashpot's pull at the end
-  makes the exit speed smaller than the last step's travel, the step cannot leave, and the next
-  one reads the sliver of overlap left as a contact of its own (2.8 % at e = 0.5 and 12.7 steps
-  per contact, 8.9 % at e = 0.2 and 10.3; bench/entry_phase.py). Off where an elastic contact at
+  hooke) puts the next overlap where the contact that met at |v_n| / K and passes this overlap
+  is a step later; the last (separating, and the plain step would leave) finds the rate now of
+  the contact through the last overlap and this one (two chord iterations of a step back; like
+  hooke's exit, it takes the last step's motion as this contact's alone), and leaves at K x that
+  contact's speed w at zero overlap, or, if it does not leave within the step, puts the next
+  overlap on it. K is hooke's idea for the Tsuji dashpot, whose pull near zero overlap makes a
+  contact's exit speed smaller than its mean speed over its last step: a step that left at w
+  could not leave, and the next one read the sliver of overlap left as a contact of its own
+  (2.8 % off at e = 0.5 and 12.7 steps per contact, 8.9 % at e = 0.2 and 10.3). K(w) =
+  max(1, 1.002 x that mean speed / w) (hertz_lead: from zero overlap back over one step), so the
+  last step always leaves; since the Tsuji law's e does not depend on the impact speed, the
+  contact entered at |v_n| / K leaves at e |v_n| / K, the exit finds K from that w, and the
+  rebound is e |v_n| again; the entry solves K = K(e |v_n| / K) by two fixed-point passes. The
+  rebound then holds within 0.66 % for every entry phase at e = 0.5 and 10 steps per contact
+  (0.26 % at 0.9, 1.5 % at 0.2; 3.5 %, 0.54 % and 11.9 % without end steps), and contact times
+  within 0.81 % at e = 0.5 (the slower entry lasts K^(1/5) longer, which offsets the lead of the
+  trajectory through the first, straight-line, overlap; tests/test_entry_phase.py,
+  bench/entry_phase.py). Off where an elastic contact at
   the entry speed (|v_n|, or |v_n| / e at the exit) lasts fewer than HERTZ_STEPS_MIN steps, below
   e = HERTZ_RESTITUTION_MIN (0.15: stronger damping can make the one-step integrations lose the
   contact near that step count), and without a dashpot (e = 1), where the centred law alone keeps
@@ -139,6 +145,9 @@ HERTZ_STEPS_MIN = 5.0
 #: and where e is at least this: with stronger damping (e 0.01 - 0.1) at 5-6 steps per contact the
 #: end steps' integrations lose the contact and can rebound it at up to 40 x e (NumPy map of the law)
 HERTZ_RESTITUTION_MIN = 0.15
+#: hertz's K: the last step must leave with room for float32 (K = this x the mean speed over the
+#: contact's last step / its exit speed)
+HERTZ_LEAD_MARGIN = 1.002
 ENTRY_LAG = 0.05  # a contact first seen at an overlap <= ENTRY_LAG |v_n| dt is corrected one step later
 
 
@@ -315,10 +324,46 @@ def hertz_speed_at(s_from: float, s_to: float, u: float, steps: int, spring: flo
 
 
 @wp.func
-def hertz_entry(delta: float, speed: float, dt: float, k_hz: float, g_hz: float, m_eff: float):
+def hertz_lead(w: float, dt: float, spring: float, dashpot: float, m_eff: float):
+    """K of the contact that leaves at speed w: max(1, HERTZ_LEAD_MARGIN x its mean speed over
+    its last step / w), so that a last step at K w always leaves. Back from zero overlap in
+    s = delta^(1/4) (RK4, 2 steps), with the time since the exit, d tau / ds = 4 s^3 / w; two
+    secant passes bring the span to dt (it starts at a straight line's w dt)."""
+    s_end = wp.sqrt(wp.sqrt(w * dt))
+    ratio = float(1.0)
+    for _ in range(2):
+        h = 0.5 * s_end
+        s = float(0.0)
+        u = -w  # separating
+        tau = float(0.0)
+        for _ in range(2):
+            k1 = hertz_slope(s, u, spring, dashpot, m_eff)
+            u2 = u + 0.5 * h * k1
+            k2 = hertz_slope(s + 0.5 * h, u2, spring, dashpot, m_eff)
+            u3 = u + 0.5 * h * k2
+            k3 = hertz_slope(s + 0.5 * h, u3, spring, dashpot, m_eff)
+            u4 = u + h * k3
+            k4 = hertz_slope(s + h, u4, spring, dashpot, m_eff)
+            sm = s + 0.5 * h
+            se = s + h
+            tau = tau - h / 6.0 * 4.0 * (s * s * s / u + 2.0 * sm * sm * sm / u2 + 2.0 * sm * sm * sm / u3
+                                         + se * se * se / u4)
+            u = u + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            s = se
+        ratio = s_end * s_end * s_end * s_end / (w * tau)
+        s_end = s_end * wp.sqrt(wp.sqrt(dt / tau))
+    return wp.max(1.0, HERTZ_LEAD_MARGIN * ratio)
+
+
+@wp.func
+def hertz_entry(delta: float, speed: float, e: float, dt: float, k_hz: float, g_hz: float, m_eff: float):
     """F_n of a contact's first corrected step: the next overlap where the contact that met at
-    speed and passes delta now is a step later."""
-    u_now = hertz_speed_at(0.0, wp.sqrt(wp.sqrt(delta)), speed, 8, k_hz, g_hz, m_eff)
+    speed / K and passes delta now is a step later; K = hertz_lead of that contact's exit speed
+    e speed / K (two fixed-point passes), the K its last step will find."""
+    lead = float(1.0)
+    for _ in range(2):
+        lead = hertz_lead(e * speed / lead, dt, k_hz, g_hz, m_eff)
+    u_now = hertz_speed_at(0.0, wp.sqrt(wp.sqrt(delta)), speed / lead, 8, k_hz, g_hz, m_eff)
     ahead = hertz_advance(delta, u_now, dt, k_hz, g_hz, m_eff)
     return m_eff * (speed - (ahead[0] - delta) / dt) / dt
 
@@ -328,15 +373,17 @@ def hertz_exit(delta: float, vn: float, v_c: float, fn: float, slope: float, dt:
                m_eff: float):
     """F_n of a contact's last step (separating, and the plain step (force fn, centred velocity v_c)
     would leave): the contact through the last overlap and this one, its rate now found by two
-    chord iterations of a step back; out at its speed at zero overlap if it leaves within the
-    step, else the next overlap on it. fn where that contact is not separating."""
+    chord iterations of a step back; out at K x its speed w at zero overlap (K = hertz_lead(w))
+    if it leaves within the step, else the next overlap on it. fn where that contact is not
+    separating."""
     last = delta + vn * dt
     u = -v_c
     for _ in range(2):
         u = u + (hertz_advance(delta, u, -dt, k_hz, g_hz, m_eff)[0] - last) / slope
     ahead = hertz_advance(delta, u, dt, k_hz, g_hz, m_eff)
     if u < 0.0 and ahead[0] <= 0.0:
-        fn = m_eff * (-hertz_speed_at(wp.sqrt(wp.sqrt(delta)), 0.0, u, 4, k_hz, g_hz, m_eff) - vn) / dt
+        w = -hertz_speed_at(wp.sqrt(wp.sqrt(delta)), 0.0, u, 4, k_hz, g_hz, m_eff)
+        fn = m_eff * (hertz_lead(w, dt, k_hz, g_hz, m_eff) * w - vn) / dt
     elif u < 0.0:
         fn = m_eff * (-vn - (ahead[0] - delta) / dt) / dt
     return fn
@@ -364,7 +411,7 @@ def hertz_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
         if hertz_resolved(-vn, dt, k_hz, m_eff):
             fn = float(0.0)
             if delta > -vn * dt * ENTRY_LAG:
-                fn = hertz_entry(delta, -vn, dt, k_hz, g_hz, m_eff)
+                fn = hertz_entry(delta, -vn, coef[5], dt, k_hz, g_hz, m_eff)
     elif ends and vn > 0.0 and delta <= (vn + fn * dt / m_eff) * dt:
         if hertz_resolved(vn / coef[5], dt, k_hz, m_eff):
             fn = hertz_exit(delta, vn, v_c, fn, dt * (1.0 + dashpot * coef[2]), dt, k_hz, g_hz, m_eff)

@@ -24,6 +24,7 @@ import warp as wp
 from . import grid as grid_mod
 from .census import CENSUS_SIZE, owned_census
 from .contact import TableRow, contact_kernel, list_force_kernel, pack_springs
+from .half_list import gather_kernel, link_pairs, pair_kernel
 from .exchange import PrefixSelector
 from .integrate import DISPLACEMENT, LIST_NEEDED, MONITOR_SIZE, REMOVED, integrate_kernel
 from .neighbour import FIRST_WIDTH, CandidateList
@@ -71,7 +72,8 @@ class Device:
             self.bounds = wp.array(np.array([0, n, n, 0, 0, 0, 0], np.int32), device=self.device)
             self.queries = wp.zeros(N_BOUNDS, dtype=wp.int64, device=self.device)
             # contact candidates (one-element arrays, never read, without a list)
-            self.lists = CandidateList(self.device, model.rotation and model.slots > 0)
+            self.lists = CandidateList(self.device, model.rotation and model.slots > 0,
+                                       halves=model.listed and model.newton, rotation=model.rotation)
             self.monitor = wp.zeros(MONITOR_SIZE, dtype=wp.float32, device=self.device)
             self.census = wp.zeros(CENSUS_SIZE, dtype=wp.uint64, device=self.device)
             if self.stream is not None:  # page-locked mirrors: the read-back is async copies and one sync
@@ -259,6 +261,8 @@ class Device:
                 break
             cl.ensure(self.state.capacity, cl.grow_to(needed))
             self.counts["list_grows"] += 1
+        if self.model.newton:
+            link_pairs(cl, self.state.id, self.bounds, self.n)
         self.counts["rebuilds"] += 1
         self._timed("list", t0)
 
@@ -270,18 +274,28 @@ class Device:
 
             def launch(loads=False):
                 rows = self._load_outputs(loads)  # first: it sets the stride the inputs pass
-                return (list_force_kernel(law, friction, walls, slots, rolling, tables, periodic), self.n,
+                kernel = (pair_kernel if m.newton else list_force_kernel)(law, friction, walls, slots, rolling,
+                                                                          tables, periodic)
+                halves = [cl.link, s.f, s.torque, cl.pair_f, cl.pair_t, cl.pair_xi, cl.springs] if m.newton else []
+                return (kernel, self.n,
                         [s.x, s.v, s.omega, s.radius, s.id, self.bounds, c.density, c.stiffness, c.damping_ratio,
                          c.log_restitution, m.dt, c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping,
                          c.shear_pair, c.shear_wall, c.tangential_ratio, c.rolling_friction, *self.walls,
                          s.material, len(m.densities), self.densities, *self.tables, self.period[1],
                          *self._wall_args(loads), cl.cand, cl.count, *cl.strides, m.slots, cl.xi],
-                        [s.f, s.torque, self.monitor, *rows])
+                        [*(halves or [s.f, s.torque]), self.monitor, *rows])
+
+            def gather():  # half_list.py's second launch: each row's lower ids from their slots
+                return (gather_kernel(friction, cl.history), self.n,
+                        [self.bounds, cl.count, *cl.strides, m.slots, cl.link, cl.pair_f, cl.pair_t, cl.pair_xi,
+                         cl.springs], [cl.xi, s.f, s.torque, self.monitor])
             if loads:  # a frame's step: launched apart, the recorded launch stays as it is
                 kernel, dim, inputs, outputs = launch(True)
                 wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs)
             else:
                 self._replay("force", launch)
+            if m.newton:
+                self._replay("gather", gather)
         else:
             inputs, outputs = self._contact_args(loads)
             wp.launch(contact_kernel(*m.features), dim=self.n, inputs=inputs, outputs=outputs)

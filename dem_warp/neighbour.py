@@ -38,11 +38,15 @@ GROW_MARGIN = 1.25
 
 class CandidateList:
     """The candidate rows of one device: index of each candidate, its spring (history), the
-    candidate count and the build position of each entry."""
+    candidate count and the build position of each entry; with `halves` (half_list.py) also
+    each entry's link and the pairs' slots."""
 
-    def __init__(self, device, history: bool, rows: int = 1, width: int = 1):
+    def __init__(self, device, history: bool, rows: int = 1, width: int = 1, halves: bool = False,
+                 rotation: bool = False):
         self.device = device
         self.history = history
+        self.halves = halves
+        self.rotation = rotation
         self.width = width
         self.rows = 0
         self._allocate(rows)
@@ -53,6 +57,15 @@ class CandidateList:
         self.count = wp.zeros(rows, dtype=wp.int32, device=self.device)
         self.xi = wp.zeros(rows * self.width if self.history else 1, dtype=wp.vec3, device=self.device)
         self.x_build = wp.zeros(rows, dtype=wp.vec3, device=self.device)
+        entries = rows * self.width if self.halves else 1  # half_list.py's links, and its slots (at most one per entry)
+        per_row = rows if self.halves else 1
+        self.link = wp.zeros(entries, dtype=wp.int32, device=self.device)
+        self.slot_count = wp.zeros(per_row, dtype=wp.int32, device=self.device)
+        self.slot_first = wp.zeros(per_row, dtype=wp.int32, device=self.device)
+        self.springs = wp.zeros(per_row if self.history else 1, dtype=wp.int32, device=self.device)
+        self.pair_f = wp.zeros(entries, dtype=wp.vec3, device=self.device)
+        self.pair_t = wp.zeros(entries if self.rotation else 1, dtype=wp.vec3, device=self.device)
+        self.pair_xi = wp.zeros(entries if self.history else 1, dtype=wp.vec3, device=self.device)
 
     def ensure(self, rows: int, width: int | None = None):
         """Room for `rows` particles of `width` entries; contents are dropped (a build follows)."""

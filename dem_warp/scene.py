@@ -238,6 +238,7 @@ class DeviceSpec:
 class NeighborSpec:
     list: str = "skin"  # contact candidates rebuilt when needed (dem_warp/neighbour.py); "every_step": the baseline
     skin: float = 0.1  # fraction of the largest diameter
+    newton: bool = True  # each listed pair evaluated once (dem_warp/half_list.py); false: by both rows
 
 
 @dataclass(frozen=True)
@@ -601,6 +602,9 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("skin", "number", "The skin as a fraction of the largest diameter (skin list only): larger means "
             "fewer rebuilds but more candidates per particle and wider voxels.", "skin = 0.2", 0.1, "",
             {"gt": 0, "le": 1}),
+        Key("newton", "boolean", "With the skin list, evaluate each pair once, in the row of its lower id, and "
+            "give the partner minus its force (Newton's third law; dem_warp/half_list.py), instead of once from "
+            "each side: the same trajectory to float32 round-off.", "newton = false", True),
     ),
     "output": (
         Key("dir", "string", "Run folder (relative to the working directory); --out wins.",

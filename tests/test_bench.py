@@ -20,12 +20,12 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
      == {(s, m) for s in ("bed", "lattice") for m in ("warp_example", "warp_example_5r") + tuple(
          v + suffix for v in ("dem_warp_frictionless", "dem_warp_friction", "dem_warp_history") for suffix in ("", "_list"))}
      and all(r["rebuild_interval"] >= 1 for r in d["rows"] if r["method"].endswith("_list"))),
-    # 1 and 2 devices timed, both ways of finding contacts, the 2-device bed counted against the same
-    # lattice (no particle lost)
+    # 1 and 2 devices timed, both ways of finding contacts and the full list, the 2-device bed counted
+    # against the same lattice (no particle lost)
     ("dense_bed", lambda d: {(r["code"], r["procs"]) for r in d["rows"]}
-     == {(c, k) for c in ("dem_warp", "dem_warp list") for k in (1, 2)}
+     == {(c, k) for c in ("dem_warp", "dem_warp list", "dem_warp list full") for k in (1, 2)}
      and all(r["n_final"] == d["n"] for r in d["rows"]) and d["summary"]["ratio_window_vs_quoted_np1"] > 0
-     and d["summary"]["list_vs_grid_window_1dev"] > 0),
+     and d["summary"]["list_vs_grid_window_1dev"] > 0 and d["summary"]["newton_vs_full_list_window_1dev"] > 0),
     # both builds timed in the same run, and the trajectories agree to float32 rounding (positions
     # within 1e-3 d after the quick window on the settled bed)
     ("cpu_flags", lambda d: {r["build"] for r in d["rows"]} == {"dem_warp", "warp_default"}

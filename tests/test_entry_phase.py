@@ -157,22 +157,23 @@ def hertz_pairs(e, dt, t_c):
     return rest, np.array(times)
 
 
-@pytest.mark.parametrize("e", [0.5, 0.9])
-def test_hertz_every_entry_phase_at_10_steps(e):
-    """Hertz at 10.3 steps per contact against the continuous law, over the same starts as hooke
-    (16 phases and 5 starts on a step). The first step puts the contact on the continuous
-    trajectory that passes the first (straight-line) overlap, the last one leaves at that
-    trajectory's speed at zero overlap (contact.py module doc). Rebound: measured 0.66 % worst at
-    e = 0.5 and 0.26 % at 0.9 (the plain centred law: 3.5 % and 0.54 %); the residual is the
-    centred law's error between the end steps, which the exit step reads from the last two
-    overlaps; bound 1 %. Contact time: the trajectory through the first overlap began earlier than
-    the contact did (the straight line reaches that overlap sooner than the decelerating contact),
-    so contacts end early by that lead: measured -1.04 % worst at e = 0.5, -0.51 % at 0.9 (mean
-    -0.66 %, -0.44 %); bound 1.2 % / 0.75 %."""
+@pytest.mark.parametrize("e, steps", [(0.5, 10.3), (0.9, 10.3), (0.5, 12.7), (0.2, 19.9)])
+def test_hertz_every_entry_phase_at_10_steps(e, steps):
+    """Hertz against the continuous law, over the same starts as hooke (16 phases and 5 starts on
+    a step). The first step puts the contact on the continuous trajectory of speed |v_n| / K that
+    passes the first (straight-line) overlap, the last one leaves at K x that trajectory's speed
+    at zero overlap (contact.py module doc). Rebound, measured worst: 0.66 % at e = 0.5 and 10.3
+    steps per contact, 0.26 % at e = 0.9, 0.50 % at e = 0.5 and 12.7 (2.8 % before K: one phase
+    left a sliver of overlap for a step), 0.57 % at e = 0.2 and 19.9 (3.7 % before K; the plain
+    centred law: 3.5 %, 0.54 %, 3.3 %, 5.4 %); the residual is the centred law's error between the
+    end steps, which the exit step reads from the last two overlaps; bound 1 %, the issue's
+    target. Contact time, measured worst: 0.81 %, 0.48 %, 0.41 %, 0.47 % (the slower entry's
+    longer contact offsets the lead of the trajectory through the first overlap, which begins
+    before the contact did); bound 1 %."""
     e_ref, t_c = hertz_reference(e)
-    rest, times = hertz_pairs(e, t_c / STEPS_PER_CONTACT, t_c)
+    rest, times = hertz_pairs(e, t_c / steps, t_c)
     assert np.all(np.abs(rest / e_ref - 1) < 0.01), rest / e_ref
-    assert np.all(np.abs(times / t_c - 1) < (0.012 if e < 0.9 else 0.0075)), times / t_c
+    assert np.all(np.abs(times / t_c - 1) < 0.01), times / t_c
 
 
 @pytest.mark.parametrize("e, steps", [(0.01, 5.8), (0.05, 5.2)])

@@ -96,6 +96,29 @@ def test_list_equals_every_step_and_holds_every_contact():
     assert 5 < sim.devices[0].counts["rebuilds"] < 400  # the list was rebuilt, but not every step
 
 
+def test_each_pair_once_equals_both_rows():
+    """neighbor.newton (each pair evaluated once, by its lower id's row: dem_warp/half_list.py)
+    against the full list (every pair evaluated by both rows, contact.list_force_kernel) on the
+    same dam break: the same trajectory to float32 round-off, and the same springs."""
+    full = dw.Simulation(history_break().with_overrides(["neighbor.newton=false"]))
+    once = dw.Simulation(history_break())
+    full.step(400)
+    once.step(400)
+    a, g = full.gather(), once.gather()
+    # As in test_list_equals_every_step_and_holds_every_contact (the same 400 steps): the force
+    # sums differ in order (and the higher id gets exactly -F instead of its own evaluation), ulps
+    # that the contacts amplify (measured: 2e-8 m at 400 steps, and 3e-6 m at 600 between the full
+    # list and the every-step grid too); the bounds are 1e-4 of the 4 mm radius and of the ~0.5 m/s
+    # speeds.
+    assert np.abs(a["position"] - g["position"]).max() < 4e-7
+    assert np.abs(a["velocity"] - g["velocity"]).max() < 5e-5
+    assert np.array_equal(a["contact_partner"], g["contact_partner"])
+    springs = np.abs(g["contact_displacement"]).max()
+    assert springs > 0  # history is in use
+    # springs within 1e-3 of the largest (they are ~1e-6 m: rounding is relatively larger)
+    assert np.abs(a["contact_displacement"] - g["contact_displacement"]).max() < 1e-3 * springs
+
+
 @pytest.fixture(scope="module")
 def reference():
     sim = dw.Simulation(history_break())
