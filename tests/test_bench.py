@@ -30,6 +30,10 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
     # within 1e-3 d after the quick window on the settled bed)
     ("cpu_flags", lambda d: {r["build"] for r in d["rows"]} == {"dem_warp", "warp_default"}
      and all(r["speedup"] > 0 and r["max_dx_d"] < 1e-3 for r in d["rows"])),
+    # the half and the full list timed in the same run, and their trajectories agree to float32
+    # rounding (positions within 1e-3 d after the quick window on the settled bed; measured 6e-6 d)
+    ("half_list", lambda d: {r["list"] for r in d["rows"]} == {"half (newton)", "full"}
+     and all(r["speedup"] > 0 and r["max_dx_d"] < 1e-3 for r in d["rows"])),
     # the phases of 1 and 2 devices account for every owned particle
     ("cpu_work", lambda d: {r["K"] for r in d["rows"]} == {1, 2} and all(sum(r["owned"]) == d["n"] for r in d["rows"])),
     # each case: the grid columns and the prefix baseline every step, and the grid with contact candidates
