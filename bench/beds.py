@@ -1,8 +1,8 @@
 """The dense bed of the benchmarks: issue 14's settle (material, lattice, box, scene) and larger
 beds tiled from its settled state.
 
-dense_bed.py settles 10,000 spheres and saves the settled bed to results/dense_bed_settled.npz;
-`tiled` lays copies of it side by side in x and y (each copy keeps its walls' clearance, so no two
+dense_bed.py settles 10,000 spheres and, with --save-settled, saves the settled bed to
+results/dense_bed_settled.npz; `tiled` lays copies of it side by side in x and y (each copy keeps its walls' clearance, so no two
 copies overlap), which gives a settled bed of any multiple of 10,000 with the same contacts per
 particle, cheaply: throughput.py and gpu_dense.py time every method on it.
 """

@@ -3,7 +3,7 @@ defaults (-O2, no fusion across statements) on the settled 10k bed with tangenti
 
 Each build runs in its own process (Warp reads the flags when a module is created), interleaved
 `--repeats` times: `--window` steps from the settled bed (bench/results/dense_bed_settled.npz, which
-`python bench/dense_bed.py` writes) after a warm-up through a list rebuild, compilation excluded,
+`python bench/dense_bed.py --save-settled` writes) after a warm-up through a list rebuild, compilation excluded,
 on 1 and 2 CPU devices, with contact candidates (the default) and the every-step grid. Accuracy: the largest position difference
 between the two builds after the window, in diameters (the same run, different rounding).
 

@@ -20,7 +20,7 @@ settle too), with the list's rebuild interval and candidates per particle; and t
 pair evaluated by both rows (`dem_warp list full`, neighbor.newton = false: windows only), the A/B
 of the half list (dem_warp/half_list.py) on the same bed in the same run.
 
-    python bench/dense_bed.py [--n 20,20,25] [--window 2000] [--skin 0.1] [--quick]
+    python bench/dense_bed.py [--n 20,20,25] [--window 2000] [--skin 0.1] [--save-settled] [--quick]
 """
 
 from __future__ import annotations
@@ -222,6 +222,8 @@ def main():
     ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats of every window")
     ap.add_argument("--no-liggghts", action="store_true", help="skip LIGGGHTS even if installed")
     ap.add_argument("--skin", type=float, default=0.1, help="neighbor.skin of the list rows (fraction of d)")
+    ap.add_argument("--save-settled", action="store_true",
+                    help="replace results/dense_bed_settled.npz (the bed the GPU rows tile) with this settle's")
     args = ap.parse_args()
     if args.device != "cpu":
         raise SystemExit(f"--device {args.device}: this benchmark is the CPU comparison (gpu_dense.sh is the GPU one)")
@@ -250,7 +252,7 @@ def main():
                                             **out, "window_s_all": [], "cores_all": []}
         snap, t_settle, _ = dem_settle(dims, positions, 2, settle, warm)
         bed = B.metrics(snap["position"], snap["radius"])
-        if not args.quick and dims == (20, 20, 25) and settle >= 25000:  # only the whole settle
+        if args.save_settled and not args.quick and dims == (20, 20, 25) and settle >= 25000:  # the whole settle
             B.save_settled(snap, B.lattice_box(dims))  # the bed throughput.py and gpu_dense.sh tile
         list_snap, t_list, settle_list = dem_settle(dims, positions, 2, settle, warm, args.skin)
         for code, skin, newton in (("dem_warp", None, True), ("dem_warp list", args.skin, True),

@@ -14,7 +14,7 @@ module doc). Both in the same run:
     last step of a contact on the continuous law), the same pairs against the continuous hertz +
     Tsuji law integrated by RK4 in NumPy (e_reference, tc_reference); cost: the same gas with
     hertz (E 1e7), per scheme, and dense_bed's settled 10k bed (contact candidates, history; it
-    needs bench/results/dense_bed_settled.npz, which dense_bed.py writes; not in --quick).
+    needs bench/results/dense_bed_settled.npz, which dense_bed.py --save-settled writes; not in --quick).
   - dt_fraction: S as a function of dt_fraction and e (S = t_c / (f dt_crit), both analytic), and
     per e the largest dt_fraction whose S, and every larger S swept, holds both errors < 1 %.
 
