@@ -355,7 +355,7 @@ def hertz_lead(w: float, dt: float, spring: float, dashpot: float, m_eff: float)
     return wp.max(1.0, HERTZ_LEAD_MARGIN * ratio)
 
 
-@wp.func
+@wp.func(inline=False)  # a contact's first / last step only: out of the per-pair loop
 def hertz_entry(delta: float, speed: float, e: float, dt: float, k_hz: float, g_hz: float, m_eff: float):
     """F_n of a contact's first corrected step: the next overlap where the contact that met at
     speed / K and passes delta now is a step later; K = hertz_lead of that contact's exit speed
@@ -368,7 +368,7 @@ def hertz_entry(delta: float, speed: float, e: float, dt: float, k_hz: float, g_
     return m_eff * (speed - (ahead[0] - delta) / dt) / dt
 
 
-@wp.func
+@wp.func(inline=False)  # a contact's first / last step only: out of the per-pair loop
 def hertz_exit(delta: float, vn: float, v_c: float, fn: float, slope: float, dt: float, k_hz: float, g_hz: float,
                m_eff: float):
     """F_n of a contact's last step (separating, and the plain step (force fn, centred velocity v_c)
