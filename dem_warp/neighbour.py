@@ -5,7 +5,8 @@ rebuild step does today's grid build (keys, sort, reorder, the exchange merged),
 build (contact.contact_kernel with build=True): for each owned particle every particle within
 r_i + r_j + s, in partner-id order, then every wall plane nearer than r_i + s (-2 - w, in wall
 order), in a row of `width` entries. The steps between rebuilds do no keys, no sort and no
-move: contact.list_force_kernel walks the rows. A rebuild comes when the largest displacement
+move: half_list.py walks the rows (each pair evaluated once; contact.list_force_kernel with
+neighbor.newton = false, by both rows). A rebuild comes when the largest displacement
 of an owned centre since the build exceeds s / 2 (integrate.py's DISPLACEMENT slot, over all
 devices), so at every force evaluation both partners of a contact moved at most s / 2 and every
 pair within r_i + r_j was within r_i + r_j + s at the build: the list is complete. The particle
