@@ -54,8 +54,9 @@ except Exception:  # noqa: BLE001
     _ex = None
     EX_SOURCE = "bench/throughput.py: verbatim copy of warp 1.19 examples/core/example_dem.py kernels"
 
-#: the row label's suffix of each --neighbor mode
-SUFFIX = {"every_step": "", "skin": "_list", "skin_full": "_list_full"}
+#: each --neighbor mode: (row label suffix, neighbor.list, neighbor.newton)
+MODES = {"every_step": ("", "every_step", True), "skin": ("_list", "skin", True),
+         "skin_full": ("_list_full", "skin", False)}
 
 
 @wp.func
@@ -381,6 +382,9 @@ def main():
                     "(every_step, skin; skin_full: the list with neighbor.newton = false)")
     ap.add_argument("--skin", type=float, default=0.1, help="neighbor.skin of the skin rows (fraction of d)")
     args = ap.parse_args()
+    unknown = set(args.neighbor.split(",")) - set(MODES)
+    if unknown:
+        ap.error(f"--neighbor {args.neighbor}: {', '.join(sorted(unknown))} not one of {', '.join(MODES)}")
     wp.init()
     cuda = wp.get_device(args.device).is_cuda
     scenes = [s for s in args.scenes.split(",") if s]
@@ -414,15 +418,16 @@ def main():
                            ratio_vs_example_5r=t_5r / row["s_per_step"])
                 res.add(row)
                 rows.append(row)
-            variants = [(label + SUFFIX[mode], mu, tangential, mode)
+            variants = [(label + MODES[mode][0], mu, tangential, mode)
                         for label, mu, tangential in (("dem_warp_frictionless", 0.0, "viscous"),
                                                       ("dem_warp_friction", 0.5, "viscous"),
                                                       ("dem_warp_history", 0.5, "history"))
                         for mode in args.neighbor.split(",")]
             for label, mu, tangential, mode in variants:
                 sc, initial = case["dem"](mu, tangential)
-                sc = sc.with_overrides([f"neighbor.list='{mode.split('_full')[0]}'", f"neighbor.skin={args.skin}",
-                                        f"neighbor.newton={'false' if mode == 'skin_full' else 'true'}"])
+                _, listing_mode, newton = MODES[mode]
+                sc = sc.with_overrides([f"neighbor.list='{listing_mode}'", f"neighbor.skin={args.skin}",
+                                        f"neighbor.newton={str(newton).lower()}"])
                 sim = dw.Simulation(sc, devices=[args.device], initial=initial)
                 d = sim.devices[0]
                 C.warm_up(sim)

@@ -645,7 +645,8 @@ def wall_geometry():
     """overlap(...) -> (delta, n) of particle i and wall w (delta 0: no contact); a centre that
     crossed the plane within the step (crossed_plane) gets delta = r - h >= r and is written to
     the monitor's CROSSED slots. too_fast(...) marks a particle moving more than WALL_STEP_LIMIT
-    radii per step within WALL_REACH_STEPS such steps of the wall (reach > 0: only then)."""
+    radii per step within WALL_REACH_STEPS such steps of the wall (reach > 0: only then);
+    too_fast_any(...) checks it against every wall (the candidate lists: rare, so all of them)."""
     from .integrate import CROSSED, CROSSED_STEP, CROSSED_WALL, WALL_STEP, WALL_STEP_ID
 
     @wp.func
@@ -684,7 +685,17 @@ def wall_geometry():
                 wp.atomic_max(monitor, WALL_STEP, step_r)
                 wp.atomic_max(monitor, WALL_STEP_ID, float(pid_i) + 1.0)
 
-    return overlap, too_fast
+    @wp.func
+    def too_fast_any(xi_pos: wp.vec3, vi: wp.vec3, ri: float, dt: float, pid_i: int, wall_point: wp.array[wp.vec3],
+                     wall_normal: wp.array[wp.vec3], wall_lo: wp.array[wp.vec3], wall_hi: wp.array[wp.vec3],
+                     wall_velocity: wp.array[wp.vec3], monitor: wp.array[wp.float32]):
+        for w in range(wall_point.shape[0]):
+            step_r = wp.length(vi - wall_velocity[w]) * dt / ri
+            if step_r > WALL_STEP_LIMIT:
+                too_fast(xi_pos, ri, WALL_REACH_STEPS * step_r * ri, step_r, w, wall_point, wall_normal, wall_lo,
+                         wall_hi, pid_i, monitor)
+
+    return overlap, too_fast, too_fast_any
 
 
 @functools.cache
@@ -783,7 +794,7 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     rolling = friction and rolling
     respond = contact_response(law, friction, history, rolling)
     own_constants, pair_constants, _ = law_constants(law, tables)
-    wall_overlap, wall_too_fast = wall_geometry()
+    wall_overlap, wall_too_fast, _ = wall_geometry()
     wall_respond = wall_response(law, friction, history, rolling, tables)
     image = minimum_image_of(periodic)
     SlotIds = wp.types.vector(length=max(slots, 1), dtype=wp.int32)
@@ -1044,7 +1055,7 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
 
     respond = contact_response(law, friction, history, rolling)
     own_constants, pair_constants, _ = law_constants(law, tables)
-    wall_overlap, wall_too_fast = wall_geometry()
+    wall_overlap, _, wall_too_fast_any = wall_geometry()
     wall_respond = wall_response(law, friction, history, rolling, tables)
     image = minimum_image_of(periodic)
 
@@ -1113,12 +1124,8 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
         used = int(0)
         row = i * row_stride
         if wp.static(walls):
-            for w in range(wall_point.shape[0]):  # too fast near any wall (rare: checked against all of them)
-                vw = vi - wall_velocity[w]
-                step_r = wp.length(vw) * dt / ri
-                if step_r > WALL_STEP_LIMIT:
-                    wall_too_fast(xi_pos, ri, WALL_REACH_STEPS * step_r * ri, step_r, w, wall_point, wall_normal,
-                                  wall_lo, wall_hi, pid[i], monitor)
+            wall_too_fast_any(xi_pos, vi, ri, dt, pid[i], wall_point, wall_normal, wall_lo, wall_hi, wall_velocity,
+                              monitor)
         for k in range(cand_count[i]):
             e = row + k * col_stride
             c = cand[e]

@@ -282,7 +282,8 @@ class Device:
                          c.log_restitution, m.dt, c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping,
                          c.shear_pair, c.shear_wall, c.tangential_ratio, c.rolling_friction, *self.walls,
                          s.material, len(m.densities), self.densities, *self.tables, self.period[1],
-                         *self._wall_args(loads), cl.cand, cl.count, *cl.strides, m.slots, cl.xi],
+                         *self._wall_args(loads), cl.cand, cl.count, *cl.strides, *([] if m.newton else [m.slots]),
+                         cl.xi],
                         [*(halves or [s.f, s.torque]), self.monitor, *rows])
 
             def gather():  # half_list.py's second launch: each row's lower ids from their slots

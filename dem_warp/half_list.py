@@ -26,8 +26,8 @@ import functools
 
 from . import contact
 from ._warp import wp
-from .contact import (WALL_REACH_STEPS, WALL_STEP_LIMIT, LawCoef, TableRow, coulomb_friction, history_friction,
-                      minimum_image_of, rolling_torque, tangential_spring, wall_geometry)
+from .contact import (LawCoef, TableRow, coulomb_friction, history_friction, minimum_image_of, rolling_torque,
+                      tangential_spring, wall_geometry)
 
 
 @functools.cache
@@ -73,13 +73,14 @@ def pair_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: 
     """The first launch (module doc): f and torque of each owned row from its walls and its pairs
     with higher ids, and the slots (pair_f, pair_t, pair_xi: the lower id's force, the higher
     id's torque, the lower id's spring) that gather_kernel reads. Arguments as
-    contact.list_force_kernel's, with the links and slots added."""
+    contact.list_force_kernel's without slots_cap (gather_kernel checks the springs kept), with the
+    links and slots added."""
     history = friction and slots > 0
     rolling = friction and rolling
 
     respond_pair = pair_response(law, friction, history, rolling)
     own_constants, pair_constants, _ = contact.law_constants(law, tables)
-    wall_overlap, wall_too_fast = wall_geometry()
+    wall_overlap, _, wall_too_fast_any = wall_geometry()
     wall_respond = contact.wall_response(law, friction, history, rolling, tables)
     image = minimum_image_of(periodic)
 
@@ -122,7 +123,6 @@ def pair_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: 
         cand_count: wp.array[wp.int32],
         row_stride: int,
         col_stride: int,
-        slots_cap: int,
         cand_xi: wp.array[wp.vec3],
         link: wp.array[wp.int32],
         f: wp.array[wp.vec3],
@@ -154,12 +154,8 @@ def pair_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: 
         max_overlap = float(0.0)
         row = i * row_stride
         if wp.static(walls):
-            for w in range(wall_point.shape[0]):  # too fast near any wall (rare: checked against all of them)
-                vw = vi - wall_velocity[w]
-                step_r = wp.length(vw) * dt / ri
-                if step_r > WALL_STEP_LIMIT:
-                    wall_too_fast(xi_pos, ri, WALL_REACH_STEPS * step_r * ri, step_r, w, wall_point, wall_normal,
-                                  wall_lo, wall_hi, pid_i, monitor)
+            wall_too_fast_any(xi_pos, vi, ri, dt, pid_i, wall_point, wall_normal, wall_lo, wall_hi, wall_velocity,
+                              monitor)
         for k in range(cand_count[i]):
             e = row + k * col_stride
             c = cand[e]
