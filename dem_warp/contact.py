@@ -244,6 +244,25 @@ def hooke_exit(delta: float, vn: float, law: LawCoef):
 
 
 @wp.func
+def hooke_plain(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
+    """hooke_normal away from a contact's first and last step (PASSES' "plain" pass)."""
+    return wp.vec3(coef[0] * delta - coef[1] * vn, k, coef[2])
+
+
+@wp.func
+def hooke_ends_due(delta: float, vn: float, coef: LawCoef, zeta: float):
+    """Whether hooke_normal would take an end step here (its conditions, nothing computed)."""
+    due = False
+    if coef[7] > 0.0:
+        dt = coef[3]
+        if vn < 0.0:
+            due = delta <= -vn * dt * (1.0 + ENTRY_LAG)
+        elif vn > 0.0:
+            due = delta <= (vn + (coef[0] * delta - coef[1] * vn) * dt / coef[4]) * dt
+    return due
+
+
+@wp.func
 def hooke_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
     """(F_n, k_eff, sqrt(k_eff m*)) of the linear spring-dashpot from its coefficients, the
     first and last step of a contact corrected for where within the step it begins and ends."""
@@ -390,18 +409,46 @@ def hertz_exit(delta: float, vn: float, v_c: float, fn: float, slope: float, dt:
 
 
 @wp.func
-def hertz_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
-    """(F_n, S_n, sqrt(S_n m*)) of the Hertz spring (2/3 S_n delta) with the Tsuji dashpot, which
-    acts on the velocity at the step's time, v_c = v_n + F_n dt / (2 m*) (module doc), solved
-    in closed form: the force is linear in v_c. The first and the last step of a contact follow
-    the continuous law instead (module doc; not for e = 1 or e < HERTZ_RESTITUTION_MIN)."""
+def hertz_centred(delta: float, vn: float, coef: LawCoef, zeta: float):
+    """(F_n, S_n, sqrt(S_n m*), v_c, dashpot) of the Hertz spring (2/3 S_n delta) with the Tsuji
+    dashpot, which acts on the velocity at the step's time, v_c = v_n + F_n dt / (2 m*) (module
+    doc), solved in closed form: the force is linear in v_c."""
     root = wp.sqrt(delta)
     s_n = coef[0] * root
     damp = coef[1] * wp.sqrt(root)
     spring = 0.6666666666666666 * s_n * delta
     dashpot = 1.8257418583505538 * zeta * damp
     v_c = (vn + spring * coef[2]) / (1.0 + dashpot * coef[2])
-    fn = spring - dashpot * v_c
+    return spring - dashpot * v_c, s_n, damp, v_c, dashpot
+
+
+@wp.func
+def hertz_plain(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
+    """hertz_normal away from a contact's first and last step (PASSES' "plain" pass)."""
+    fn, s_n, damp, v_c, dashpot = hertz_centred(delta, vn, coef, zeta)
+    return wp.vec3(fn, s_n, damp)
+
+
+@wp.func
+def hertz_ends_due(delta: float, vn: float, coef: LawCoef, zeta: float):
+    """Whether hertz_normal may take an end step here: its conditions before the resolution check
+    (a superset: the second pass decides)."""
+    due = False
+    if coef[5] < 1.0 and coef[5] >= HERTZ_RESTITUTION_MIN:
+        dt = coef[3]
+        if vn < 0.0:
+            due = delta <= -vn * dt * (1.0 + ENTRY_LAG)
+        elif vn > 0.0:
+            fn, s_n, damp, v_c, dashpot = hertz_centred(delta, vn, coef, zeta)
+            due = delta <= (vn + fn * dt / coef[4]) * dt
+    return due
+
+
+@wp.func
+def hertz_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
+    """(F_n, S_n, sqrt(S_n m*)) of hertz_centred, except that the first and the last step of a
+    contact follow the continuous law (module doc; not for e = 1 or e < HERTZ_RESTITUTION_MIN)."""
+    fn, s_n, damp, v_c, dashpot = hertz_centred(delta, vn, coef, zeta)
     dt = coef[3]
     m_eff = coef[4]
     k_hz = 0.6666666666666666 * coef[0]
@@ -523,8 +570,16 @@ def minimum_image_of(periodic: tuple):
     return image
 
 
+def normal_law(law: str, ends: bool = True):
+    """The law's F_n func (looked up when a kernel is built: bench/entry_phase.py swaps them);
+    ends = False: without the end steps (PASSES' "plain" pass)."""
+    if law == "hooke":
+        return hooke_normal if ends else hooke_plain
+    return hertz_normal if ends else hertz_plain
+
+
 @functools.cache
-def contact_response(law: str, friction: bool, history: bool, rolling: bool):
+def contact_response(law: str, friction: bool, history: bool, rolling: bool, ends: bool = True):
     """The part of every contact after its geometry (pair, plane, and mesh contacts later):
     normal law -> tangential law (viscous or history) -> rolling -> force and torque on i.
 
@@ -534,15 +589,16 @@ def contact_response(law: str, friction: bool, history: bool, rolling: bool):
     (history; zero otherwise). n: unit normal towards i; delta: overlap; vn: normal relative
     velocity of the centres; vc: relative velocity at the contact point (spin included; read with
     friction); w_rel: relative spin (rolling); ri: i's lever arm; (r_eff, coef, k, zeta, mu,
-    mu_r, ct): the contact's constants (pair_constants / wall_constants); xi_old: its spring."""
-    normal_law = hooke_normal if law == "hooke" else hertz_normal
+    mu_r, ct): the contact's constants (pair_constants / wall_constants); xi_old: its spring.
+    ends = False: the normal law without its end steps (PASSES' "plain" pass)."""
+    normal = normal_law(law, ends)
     viscous = friction and not history
 
     @wp.func
     def respond(fi: wp.vec3, ti: wp.vec3, n: wp.vec3, delta: float, vn: float, vc: wp.vec3, w_rel: wp.vec3,
                 ri: float, r_eff: float, coef: LawCoef, k: float, zeta: float, mu: float, mu_r: float, ct: wp.vec2,
                 zeta_t: float, xi_old: wp.vec3, dt: float):
-        fk = normal_law(delta, vn, coef, k, zeta)
+        fk = normal(delta, vn, coef, k, zeta)
         fi = fi + n * fk[0]
         xi = wp.vec3()
         if wp.static(friction):
@@ -689,9 +745,11 @@ def wall_geometry():
     def too_fast_any(xi_pos: wp.vec3, vi: wp.vec3, ri: float, dt: float, pid_i: int, wall_point: wp.array[wp.vec3],
                      wall_normal: wp.array[wp.vec3], wall_lo: wp.array[wp.vec3], wall_hi: wp.array[wp.vec3],
                      wall_velocity: wp.array[wp.vec3], monitor: wp.array[wp.float32]):
+        limit = WALL_STEP_LIMIT * ri / dt  # squared below: the sqrt only for a particle that is too fast
         for w in range(wall_point.shape[0]):
-            step_r = wp.length(vi - wall_velocity[w]) * dt / ri
-            if step_r > WALL_STEP_LIMIT:
+            vw = vi - wall_velocity[w]
+            if wp.dot(vw, vw) > limit * limit:
+                step_r = wp.length(vw) * dt / ri
                 too_fast(xi_pos, ri, WALL_REACH_STEPS * step_r * ri, step_r, w, wall_point, wall_normal, wall_lo,
                          wall_hi, pid_i, monitor)
 
@@ -699,14 +757,15 @@ def wall_geometry():
 
 
 @functools.cache
-def wall_response(law: str, friction: bool, history: bool, rolling: bool, tables: bool):
+def wall_response(law: str, friction: bool, history: bool, rolling: bool, tables: bool, ends: bool = True):
     """respond(...) -> (fi, ti, xi, f_wall, t_wall): a wall contact of overlap delta and normal nw
     added to particle i's sums (contact_response with the wall's constants, vw the particle's
     velocity relative to the wall's surface); with loads != 0 also the force the particle puts on
     the wall and its torque about the wall's load point p (zero otherwise), from the same contact
     evaluated apart, so the particle's sums stay exactly those of a step without loads. loads is a
-    launch argument, not a kernel variant: the frame steps that want loads run the same kernel."""
-    respond = contact_response(law, friction, history, rolling)
+    launch argument, not a kernel variant: the frame steps that want loads run the same kernel.
+    ends: as contact_response's."""
+    respond = contact_response(law, friction, history, rolling, ends)
     _, _, wall_constants = law_constants(law, tables)
 
     @wp.func
@@ -1040,24 +1099,78 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     return contact_forces
 
 
+#: How a list force kernel meets the end steps of contacts: "one" pass with them inline; or
+#: "plain", every row with the law without them, queueing (end_rows) the rows where a contact is
+#: due one (the law's *_ends_due), then "ends", the queued rows again as "one" does them, reading
+#: the same springs (double-buffered: neighbour.CandidateList) and overwriting what "plain" wrote
+#: for them. On a GPU the end steps' registers slowed every warp's contacts 2-2.4x
+#: (bench/end_steps.py); in their own launch they cost only the rows that take them.
+PASSES = ("one", "plain", "ends")
+
+
+def ends_due_of(law: str):
+    """due(delta, vn, coef, zeta) -> whether the law may take an end step (the "plain" pass)."""
+    return hooke_ends_due if law == "hooke" else hertz_ends_due
+
+
+@functools.cache
+def wall_ends_due(law: str, tables: bool):
+    """due(vw, nw, delta, ...) -> whether a wall contact may take an end step (PASSES' "plain"
+    pass): the law's *_ends_due with the wall's constants."""
+    _, _, wall_constants = law_constants(law, tables)
+    ends_due = ends_due_of(law)
+
+    @wp.func
+    def due(vw: wp.vec3, nw: wp.vec3, delta: float, mat_i: int, mi: float, ri: float, w: int, n_walls: int,
+            wall_table: wp.array[TableRow], stiffness: float, zeta: float, ln_e: float, modulus_wall: float,
+            mu: float, shear_wall: float, mu_r: float, kt_ratio: float, dt: float):
+        coef, k_w, zeta_w, mu_w, mu_r_w, ct_w = wall_constants(mat_i, mi, ri, w, n_walls, wall_table, stiffness, zeta,
+                                                               ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, dt)
+        return ends_due(delta, wp.dot(vw, nw), coef, zeta_w)
+
+    return due
+
+
+@wp.func
+def end_step_row(passes: int, tid: int, end_rows: wp.array[wp.int32], end_count: wp.array[wp.int32]):
+    """The row thread tid works on: tid itself, or in the "ends" pass (passes 2) the tid-th queued
+    row (-1: none)."""
+    i = tid
+    if passes == 2:
+        i = -1
+        if tid < end_count[0]:
+            i = end_rows[tid]
+    return i
+
+
+@wp.func
+def queue_end_step_row(i: int, end_rows: wp.array[wp.int32], end_count: wp.array[wp.int32]):
+    """The "plain" pass leaves row i to the "ends" pass."""
+    end_rows[wp.atomic_add(end_count, 0, 1)] = i
+
+
 @functools.cache
 def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False,
-                      tables: bool = False, periodic: tuple = ()):
+                      tables: bool = False, periodic: tuple = (), passes: str = "one"):
     """Forces from the contact candidates (neighbour.py) instead of the grid: for each owned i,
     its row of candidates in partner-id order (so the force sum does not depend on when the list
     was built, nor on the array order), each a pair or a wall with the laws of contact_kernel;
     with history the spring lives in the candidate's own entry, read and written in place (only
     thread i touches row i; a candidate out of contact gets zero, as a slot that is dropped).
-    wall_velocity, loads: as in contact_kernel."""
+    wall_velocity, loads: as in contact_kernel. passes: PASSES (end_rows, end_count: its queue)."""
     history = friction and slots > 0
     rolling = friction and rolling
     from .integrate import SLOTS_NEEDED
 
-    respond = contact_response(law, friction, history, rolling)
+    ends = passes != "plain"
+    pass_code = PASSES.index(passes)
+    respond = contact_response(law, friction, history, rolling, ends)
     own_constants, pair_constants, _ = law_constants(law, tables)
     wall_overlap, _, wall_too_fast_any = wall_geometry()
-    wall_respond = wall_response(law, friction, history, rolling, tables)
+    wall_respond = wall_response(law, friction, history, rolling, tables, ends)
     image = minimum_image_of(periodic)
+    ends_due = ends_due_of(law)
+    wall_due = wall_ends_due(law, tables)
 
     @wp.kernel(enable_backward=False, module="unique")
     def list_forces(
@@ -1105,8 +1218,11 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
         monitor: wp.array[wp.float32],
         load_force: wp.array[wp.vec3],
         load_torque: wp.array[wp.vec3],
+        end_rows: wp.array[wp.int32],
+        end_count: wp.array[wp.int32],
+        xi_out: wp.array[wp.vec3],
     ):
-        i = wp.tid()
+        i = end_step_row(wp.static(pass_code), wp.tid(), end_rows, end_count)
         if i < bounds[0] or i >= bounds[1]:
             return
         xi_pos = x[i]
@@ -1115,6 +1231,8 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
         own_law, mat_i, mi, coef_same, ct_same = own_constants(
             i, ri, material, n_materials, densities, pair_table, density, stiffness, zeta, ln_e, modulus_pair, mu,
             shear_pair, mu_r, kt_ratio, dt)
+        row = i * row_stride
+        due = bool(False)
         wi = wp.vec3()
         if wp.static(friction):
             wi = omega[i]
@@ -1122,7 +1240,6 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
         ti = wp.vec3()
         max_overlap = float(0.0)
         used = int(0)
-        row = i * row_stride
         if wp.static(walls):
             wall_too_fast_any(xi_pos, vi, ri, dt, pid[i], wall_point, wall_normal, wall_lo, wall_hi, wall_velocity,
                               monitor)
@@ -1152,8 +1269,11 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
                         wj = omega[c]
                         vc = vrel - wp.cross(wi * ri + wj * rj, n)
                         w_rel = wi - wj
-                    fi, ti, xi_new = respond(fi, ti, n, delta, wp.dot(vrel, n), vc, w_rel, ri, r_eff, coef, k_c,
-                                             zeta_c, mu_c, mu_r_c, ct_c, zeta_t, xi_old, dt)
+                    vn = wp.dot(vrel, n)
+                    fi, ti, xi_new = respond(fi, ti, n, delta, vn, vc, w_rel, ri, r_eff, coef, k_c, zeta_c, mu_c,
+                                             mu_r_c, ct_c, zeta_t, xi_old, dt)
+                    if wp.static(passes == "plain"):
+                        due = due or ends_due(delta, vn, coef, zeta_c)
                     used += 1
                     max_overlap = wp.max(max_overlap, delta / wp.min(ri, rj))
             elif wp.static(walls):
@@ -1168,13 +1288,19 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
                         fi, ti, xi_pos, nw, delta, vw, wi, ri, mat_i, mi, w, wall_point.shape[0], wall_table,
                         stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, zeta_t, xi_old, dt,
                         load_point[w], loads)
+                    if wp.static(passes == "plain"):
+                        due = due or wall_due(vw, nw, delta, mat_i, mi, ri, w, wall_point.shape[0], wall_table,
+                                              stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, dt)
                     if loads != 0:
                         load_force[w * load_stride + i] = f_wall
                         load_torque[w * load_stride + i] = t_wall
                     used += 1
                     max_overlap = wp.max(max_overlap, delta / ri)
             if wp.static(history):
-                cand_xi[e] = xi_new
+                xi_out[e] = xi_new
+        if wp.static(passes == "plain"):
+            if due:  # the "ends" pass does this row again, from the same springs
+                queue_end_step_row(i, end_rows, end_count)
         f[i] = fi
         if wp.static(friction):
             torque[i] = ti

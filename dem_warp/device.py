@@ -41,6 +41,12 @@ def _capacity_for(n: int) -> int:
     return max(64, int(n * 1.25) + 64)
 
 
+def splits_end_steps(device) -> bool:
+    """contact.PASSES: the end steps of contacts in a launch of their own on a GPU, where they cost
+    every warp 1.5-2.4x (bench/end_steps.py); on a CPU one pass is faster."""
+    return device.is_cuda
+
+
 class Device:
     def __init__(self, model, index: int, warp_device, slab: tuple, window: tuple, particles: dict, outlets=None):
         self.model = model
@@ -56,6 +62,9 @@ class Device:
         self.pending_inserted = 0  # inserted into the slab since the last grid build (not migrations)
         self.merging = True  # entries wait for the next grid build (the loaded ones, arrivals: receive)
         self._recorded = {}  # launches replayed between list rebuilds (_replay)
+        self.split_end_steps = splits_end_steps(self.device)
+        # neighbor.newton = "auto": the half list on a CPU, both rows on a GPU (the faster on each: bench/README.md)
+        self.newton = model.newton if model.newton is not None else not self.device.is_cuda
         self.host_tallies = empty_tallies(len(outlets) if outlets else 0)
         self.times = defaultdict(float)
         self.counts = defaultdict(int)
@@ -73,7 +82,8 @@ class Device:
             self.queries = wp.zeros(N_BOUNDS, dtype=wp.int64, device=self.device)
             # contact candidates (one-element arrays, never read, without a list)
             self.lists = CandidateList(self.device, model.rotation and model.slots > 0,
-                                       halves=model.listed and model.newton, rotation=model.rotation)
+                                       halves=model.listed and self.newton, rotation=model.rotation,
+                                       double=self.split_end_steps)
             self.monitor = wp.zeros(MONITOR_SIZE, dtype=wp.float32, device=self.device)
             self.census = wp.zeros(CENSUS_SIZE, dtype=wp.uint64, device=self.device)
             if self.stream is not None:  # page-locked mirrors: the read-back is async copies and one sync
@@ -149,7 +159,7 @@ class Device:
         self.order = wp.zeros(2 * cap, dtype=wp.int32, device=self.device)
         self.by_id = wp.zeros(cap, dtype=wp.int32, device=self.device)
 
-    def _replay(self, key: str, make):
+    def _replay(self, key, make):
         """Launch make() -> (kernel, dim, inputs, outputs). With contact candidates the launch is
         recorded after each grid build and replayed until the next: between rebuilds the arrays
         are the same objects, and packing a force kernel's 40 arguments costs more host time
@@ -261,7 +271,7 @@ class Device:
                 break
             cl.ensure(self.state.capacity, cl.grow_to(needed))
             self.counts["list_grows"] += 1
-        if self.model.newton:
+        if self.newton:
             link_pairs(cl, self.state.id, self.bounds, self.n)
         self.counts["rebuilds"] += 1
         self._timed("list", t0)
@@ -272,31 +282,36 @@ class Device:
         if m.listed:
             law, friction, walls, slots, rolling, _, tables, periodic, _ = m.features
 
-            def launch(loads=False):
+            def launch(loads=False, passes="one"):
                 rows = self._load_outputs(loads)  # first: it sets the stride the inputs pass
-                kernel = (pair_kernel if m.newton else list_force_kernel)(law, friction, walls, slots, rolling,
-                                                                          tables, periodic)
-                halves = [cl.link, s.f, s.torque, cl.pair_f, cl.pair_t, cl.pair_xi, cl.springs] if m.newton else []
+                kernel = (pair_kernel if self.newton else list_force_kernel)(law, friction, walls, slots, rolling,
+                                                                          tables, periodic, passes)
+                halves = [cl.link, s.f, s.torque, cl.pair_f, cl.pair_t, cl.pair_xi, cl.springs] if self.newton else []
                 return (kernel, self.n,
                         [s.x, s.v, s.omega, s.radius, s.id, self.bounds, c.density, c.stiffness, c.damping_ratio,
                          c.log_restitution, m.dt, c.modulus_pair, c.modulus_wall, c.friction, c.friction_damping,
                          c.shear_pair, c.shear_wall, c.tangential_ratio, c.rolling_friction, *self.walls,
                          s.material, len(m.densities), self.densities, *self.tables, self.period[1],
-                         *self._wall_args(loads), cl.cand, cl.count, *cl.strides, *([] if m.newton else [m.slots]),
+                         *self._wall_args(loads), cl.cand, cl.count, *cl.strides, *([] if self.newton else [m.slots]),
                          cl.xi],
-                        [*(halves or [s.f, s.torque]), self.monitor, *rows])
+                        [*(halves or [s.f, s.torque]), self.monitor, *rows, cl.end_rows, cl.end_count, cl.xi_next])
 
             def gather():  # half_list.py's second launch: each row's lower ids from their slots
                 return (gather_kernel(friction, cl.history), self.n,
                         [self.bounds, cl.count, *cl.strides, m.slots, cl.link, cl.pair_f, cl.pair_t, cl.pair_xi,
-                         cl.springs], [cl.xi, s.f, s.torque, self.monitor])
-            if loads:  # a frame's step: launched apart, the recorded launch stays as it is
-                kernel, dim, inputs, outputs = launch(True)
-                wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs)
-            else:
-                self._replay("force", launch)
-            if m.newton:
-                self._replay("gather", gather)
+                         cl.springs], [cl.xi_next, s.f, s.torque, self.monitor])
+            passes = ("plain", "ends") if self.split_end_steps else ("one",)
+            if len(passes) > 1:
+                cl.end_count.zero_()
+            for p in passes:
+                if loads:  # a frame's step: launched apart, the recorded launches stay as they are
+                    kernel, dim, inputs, outputs = launch(True, p)
+                    wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs)
+                else:  # (with the springs double-buffered, each buffer's launches are recorded apart)
+                    self._replay(("force", p, cl.xi.ptr), lambda p=p: launch(passes=p))
+            if self.newton:
+                self._replay(("gather", cl.xi.ptr), gather)
+            cl.swap_springs()
         else:
             inputs, outputs = self._contact_args(loads)
             wp.launch(contact_kernel(*m.features), dim=self.n, inputs=inputs, outputs=outputs)

@@ -26,17 +26,17 @@ import functools
 
 from . import contact
 from ._warp import wp
-from .contact import (LawCoef, TableRow, coulomb_friction, history_friction, minimum_image_of, rolling_torque,
-                      tangential_spring, wall_geometry)
+from .contact import (LawCoef, TableRow, coulomb_friction, end_step_row, history_friction, minimum_image_of,
+                      queue_end_step_row, rolling_torque, tangential_spring, wall_geometry)
 
 
 @functools.cache
-def pair_response(law: str, friction: bool, history: bool, rolling: bool):
+def pair_response(law: str, friction: bool, history: bool, rolling: bool, ends: bool = True):
     """respond_pair(n, delta, vn, vc, w_rel, ra, rb, r_eff, coef, k, zeta, mu, mu_r, ct, zeta_t, xi_old, dt)
     -> (F_a, T_a, T_b, xi_a): one pair of contact_response's laws seen from partner a (n towards
     a, vc and w_rel a's relative to b, xi_old a's spring), with the torque that the same
     tangential force and rolling resistance put on b."""
-    normal_law = contact.hooke_normal if law == "hooke" else contact.hertz_normal  # looked up now: see use_scheme
+    normal_law = contact.normal_law(law, ends)  # ends = False: contact.end_step_scan's first pass
     viscous = friction and not history
 
     @wp.func
@@ -69,20 +69,24 @@ def pair_response(law: str, friction: bool, history: bool, rolling: bool):
 
 @functools.cache
 def pair_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False, tables: bool = False,
-                periodic: tuple = ()):
+                periodic: tuple = (), passes: str = "one"):
     """The first launch (module doc): f and torque of each owned row from its walls and its pairs
     with higher ids, and the slots (pair_f, pair_t, pair_xi: the lower id's force, the higher
     id's torque, the lower id's spring) that gather_kernel reads. Arguments as
     contact.list_force_kernel's without slots_cap (gather_kernel checks the springs kept), with the
-    links and slots added."""
+    links and slots added; passes as contact.list_force_kernel's."""
     history = friction and slots > 0
     rolling = friction and rolling
 
-    respond_pair = pair_response(law, friction, history, rolling)
+    ends = passes != "plain"
+    pass_code = contact.PASSES.index(passes)
+    respond_pair = pair_response(law, friction, history, rolling, ends)
     own_constants, pair_constants, _ = contact.law_constants(law, tables)
     wall_overlap, _, wall_too_fast_any = wall_geometry()
-    wall_respond = contact.wall_response(law, friction, history, rolling, tables)
+    wall_respond = contact.wall_response(law, friction, history, rolling, tables, ends)
     image = minimum_image_of(periodic)
+    ends_due = contact.ends_due_of(law)
+    wall_due = contact.wall_ends_due(law, tables)
 
     @wp.kernel(enable_backward=False, module="unique")
     def list_pairs(
@@ -134,8 +138,11 @@ def pair_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: 
         monitor: wp.array[wp.float32],
         load_force: wp.array[wp.vec3],
         load_torque: wp.array[wp.vec3],
+        end_rows: wp.array[wp.int32],
+        end_count: wp.array[wp.int32],
+        xi_out: wp.array[wp.vec3],
     ):
-        i = wp.tid()
+        i = end_step_row(wp.static(pass_code), wp.tid(), end_rows, end_count)
         if i < bounds[0] or i >= bounds[1]:
             return
         xi_pos = x[i]
@@ -145,6 +152,7 @@ def pair_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: 
         own_law, mat_i, mi, coef_same, ct_same = own_constants(
             i, ri, material, n_materials, densities, pair_table, density, stiffness, zeta, ln_e, modulus_pair, mu,
             shear_pair, mu_r, kt_ratio, dt)
+        due = bool(False)
         wi = wp.vec3()
         if wp.static(friction):
             wi = omega[i]
@@ -212,15 +220,18 @@ def pair_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: 
                                 wa = wi
                             vc = vrel - wp.cross(wa * ra + wb * rb, n)
                             w_rel = wa - wb
-                        f_a, t_a, t_b, xi_a = respond_pair(n, delta, wp.dot(vrel, n), vc, w_rel, ra, rb, r_eff, coef,
-                                                           k_c, zeta_c, mu_c, mu_r_c, ct_c, zeta_t, xi_old, dt)
+                        vn = wp.dot(vrel, n)
+                        f_a, t_a, t_b, xi_a = respond_pair(n, delta, vn, vc, w_rel, ra, rb, r_eff, coef, k_c, zeta_c,
+                                                           mu_c, mu_r_c, ct_c, zeta_t, xi_old, dt)
+                        if wp.static(passes == "plain"):
+                            due = due or ends_due(delta, vn, coef, zeta_c)
                         max_overlap = wp.max(max_overlap, delta / wp.min(ri, rj))
                     if first:
                         fi = fi + f_a
                         if wp.static(friction):
                             ti = ti + t_a
                         if wp.static(history):
-                            cand_xi[e] = xi_a
+                            xi_out[e] = xi_a
                             if xi_a[0] != 0.0 or xi_a[1] != 0.0 or xi_a[2] != 0.0:
                                 kept += 1
                     else:
@@ -245,14 +256,20 @@ def pair_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: 
                         fi, ti, xi_pos, nw, delta, vw, wi, ri, mat_i, mi, w, wall_point.shape[0], wall_table,
                         stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, zeta_t, xi_old, dt,
                         load_point[w], loads)
+                    if wp.static(passes == "plain"):
+                        due = due or wall_due(vw, nw, delta, mat_i, mi, ri, w, wall_point.shape[0], wall_table,
+                                              stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, dt)
                     if loads != 0:
                         load_force[w * load_stride + i] = f_wall
                         load_torque[w * load_stride + i] = t_wall
                     max_overlap = wp.max(max_overlap, delta / ri)
                 if wp.static(history):
-                    cand_xi[e] = xi_new
+                    xi_out[e] = xi_new
                     if xi_new[0] != 0.0 or xi_new[1] != 0.0 or xi_new[2] != 0.0:
                         kept += 1
+        if wp.static(passes == "plain"):
+            if due:  # the "ends" pass does this row again, from the same springs
+                queue_end_step_row(i, end_rows, end_count)
         f[i] = fi
         if wp.static(friction):
             torque[i] = ti

@@ -105,7 +105,7 @@ class Model:
     ring: bool = False  # periodic x over several slabs: the slabs form a ring (domain.py)
     radius_max: float = 0.0  # the largest radius, initial or inserted (the voxel is its diameter, + skin)
     skin: float = 0.0  # neighbor.list = "skin": the candidate list's skin (m; the voxel is d_max + skin); 0: none
-    newton: bool = True  # with the list: each pair evaluated once (half_list.py)
+    newton: bool | None = None  # with the list: each pair evaluated once (half_list.py); None: per device (Device.newton)
     meshes: object = None  # mesh.MeshSet of the domain's triangle-mesh walls (None: no mesh code at all)
 
     @property
@@ -209,7 +209,7 @@ class Model:
             ring="x" in scene.domain.periodic and n_slabs > 1,
             radius_max=float(scene.radius_max),
             skin=float(scene.skin * 2.0 * scene.radius_max),
-            newton=bool(scene.neighbor.newton),
+            newton=None if scene.neighbor.newton == "auto" else bool(scene.neighbor.newton),
             meshes=scene.mesh_set,
         )
 

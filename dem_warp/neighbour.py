@@ -40,13 +40,14 @@ GROW_MARGIN = 1.25
 class CandidateList:
     """The candidate rows of one device: index of each candidate, its spring (history), the
     candidate count and the build position of each entry; with `halves` (half_list.py) also
-    each entry's link and the pairs' slots."""
+    each entry's link and the pairs' slots; with `double` a second spring buffer."""
 
     def __init__(self, device, history: bool, rows: int = 1, width: int = 1, halves: bool = False,
-                 rotation: bool = False):
+                 rotation: bool = False, double: bool = False):
         self.device = device
         self.history = history
         self.halves = halves
+        self.double = double  # springs double-buffered: xi read, xi_next written (contact.PASSES' split)
         self.rotation = rotation
         self.width = width
         self.rows = 0
@@ -57,6 +58,7 @@ class CandidateList:
         self.cand = wp.zeros(rows * self.width, dtype=wp.int32, device=self.device)
         self.count = wp.zeros(rows, dtype=wp.int32, device=self.device)
         self.xi = wp.zeros(rows * self.width if self.history else 1, dtype=wp.vec3, device=self.device)
+        self.xi_next = wp.zeros_like(self.xi) if self.double and self.history else self.xi
         self.x_build = wp.zeros(rows, dtype=wp.vec3, device=self.device)
         entries = rows * self.width if self.halves else 1  # half_list.py's links, and its slots (at most one per entry)
         per_row = rows if self.halves else 1
@@ -67,6 +69,8 @@ class CandidateList:
         self.pair_f = wp.zeros(entries, dtype=wp.vec3, device=self.device)
         self.pair_t = wp.zeros(entries if self.rotation else 1, dtype=wp.vec3, device=self.device)
         self.pair_xi = wp.zeros(entries if self.history else 1, dtype=wp.vec3, device=self.device)
+        self.end_rows = wp.zeros(rows, dtype=wp.int32, device=self.device)  # contact.PASSES' queue
+        self.end_count = wp.zeros(1, dtype=wp.int32, device=self.device)
 
     def ensure(self, rows: int, width: int | None = None):
         """Room for `rows` particles of `width` entries; contents are dropped (a build follows)."""
@@ -74,6 +78,10 @@ class CandidateList:
         if rows != self.rows or width != self.width:
             self.width = width
             self._allocate(rows)
+
+    def swap_springs(self):
+        """After a step's force launches: the springs they wrote become the ones the next reads."""
+        self.xi, self.xi_next = self.xi_next, self.xi
 
     def grow_to(self, needed: int) -> int:
         """A width for rows that needed `needed` entries."""

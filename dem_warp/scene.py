@@ -238,7 +238,7 @@ class DeviceSpec:
 class NeighborSpec:
     list: str = "skin"  # contact candidates rebuilt when needed (dem_warp/neighbour.py); "every_step": the baseline
     skin: float = 0.1  # fraction of the largest diameter
-    newton: bool = True  # each listed pair evaluated once (dem_warp/half_list.py); false: by both rows
+    newton: bool | str = "auto"  # each listed pair evaluated once (dem_warp/half_list.py); false: by both rows
 
 
 @dataclass(frozen=True)
@@ -602,9 +602,11 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("skin", "number", "The skin as a fraction of the largest diameter (skin list only): larger means "
             "fewer rebuilds but more candidates per particle and wider voxels.", "skin = 0.2", 0.1, "",
             {"gt": 0, "le": 1}),
-        Key("newton", "boolean", "With the skin list, evaluate each pair once, in the row of its lower id, and "
+        Key("newton", "other", "With the skin list, evaluate each pair once, in the row of its lower id, and "
             "give the partner minus its force (Newton's third law; dem_warp/half_list.py), instead of once from "
-            "each side: the same trajectory to float32 round-off.", "newton = false", True),
+            "each side: the same trajectory to float32 round-off. \"auto\": once on CPU devices, from each side on "
+            "GPUs, the faster way on each (bench/README.md, half_list and throughput).", "newton = false", "auto",
+            allowed='true, false or "auto"'),
     ),
     "output": (
         Key("dir", "string", "Run folder (relative to the working directory); --out wins.",
@@ -1513,7 +1515,11 @@ def _devices(src, data) -> DeviceSpec:
 
 def _neighbor(src, data) -> NeighborSpec:
     t = _Table(src, "neighbor", data, "neighbor")
-    return NeighborSpec(**{name: t.read(name) for name in _keys_of("neighbor")})
+    newton = data.get("newton", "auto")
+    if newton != "auto" and not isinstance(newton, (bool, np.bool_)):
+        raise SceneError(src, "neighbor.newton", newton, 'must be true, false or "auto"')
+    return NeighborSpec(**{name: t.read(name) for name in _keys_of("neighbor") if name != "newton"},
+                        newton=newton if newton == "auto" else bool(newton))
 
 
 def _output(src, data) -> OutputSpec:

@@ -34,6 +34,9 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
     # rounding (positions within 1e-3 d after the quick window on the settled bed; measured 6e-6 d)
     ("half_list", lambda d: {r["list"] for r in d["rows"]} == {"half (newton)", "full"}
      and all(r["speedup"] > 0 and r["max_dx_d"] < 1e-3 for r in d["rows"])),
+    # the end steps inline, split into their own launch and absent timed in one run; the split queued rows
+    ("end_steps", lambda d: all(r["one ms"] > 0 and r["split ms"] > 0 and r["no end steps ms"] > 0 for r in d["rows"])
+     and sum(r["queued_rows"] for r in d["rows"]) > 0),
     # the phases of 1 and 2 devices account for every owned particle
     ("cpu_work", lambda d: {r["K"] for r in d["rows"]} == {1, 2} and all(sum(r["owned"]) == d["n"] for r in d["rows"])),
     # each case: the grid columns and the prefix baseline every step, and the grid with contact candidates

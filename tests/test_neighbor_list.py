@@ -119,6 +119,33 @@ def test_each_pair_once_equals_both_rows():
     assert np.abs(a["contact_displacement"] - g["contact_displacement"]).max() < 1e-3 * springs
 
 
+@pytest.mark.parametrize("newton", [True, False])
+def test_end_steps_in_their_own_launch_give_one_pass_bitwise(monkeypatch, newton):
+    """contact.PASSES' split (a GPU device's way: the plain law on every row, the rows where a
+    contact is due an end step queued and done again with it, from double-buffered springs),
+    forced on 2 CPU devices, against the one pass on 1 device: bitwise, over 600 steps with list
+    rebuilds (pack_springs reads the buffer the last step wrote), migration and hooke end steps
+    (rows queued: counted)."""
+    import dem_warp.device
+
+    def run(devices, split):
+        monkeypatch.setattr(dem_warp.device, "splits_end_steps", lambda device: split)
+        sim = dw.Simulation(history_break(devices).with_overrides([f"neighbor.newton={str(newton).lower()}"]))
+        queued = 0
+        for _ in range(600):
+            sim.step(1)
+            queued += sum(int(d.lists.end_count.numpy()[0]) for d in sim.devices) if split else 0
+        return sim.gather(), queued, sim.devices[0].counts["rebuilds"]
+
+    want, _, _ = run(1, False)
+    got, queued, rebuilds = run(2, True)
+    for key in FIELDS:
+        assert np.array_equal(got[key], want[key]), key
+    assert queued > 50  # contacts began and ended: the second pass ran
+    assert rebuilds > 5
+    assert (want["contact_partner"] >= 0).sum() > 300  # history is in use
+
+
 @pytest.fixture(scope="module")
 def reference():
     sim = dw.Simulation(history_break())
@@ -250,6 +277,7 @@ def test_mpi_ranks_equal_one_device_in_list_mode(tmp_path):
     ("neighbor.list='verlet'", r"neighbor\.list = \"verlet\".*must be one of 'every_step', 'skin'"),
     ("neighbor.skin=0", r"neighbor\.skin = 0 .*must be a number in \(0, 1\]"),
     ("neighbor.skin=1.5", r"neighbor\.skin = 1\.5 .*must be a number in \(0, 1\]"),
+    ("neighbor.newton='sometimes'", r"neighbor\.newton = \"sometimes\".*must be true, false or \"auto\""),
 ])
 def test_bad_neighbor_keys_are_one_line(override, match):
     with pytest.raises(dw.SceneError, match=match) as e:
