@@ -1,6 +1,6 @@
 """Forces from the contact candidates with each pair evaluated once (Newton's third law).
 
-neighbor.newton = true (the default) splits contact.list_force_kernel's work over the same rows
+neighbor.newton = true (the default "auto" on CPU devices) splits contact.list_force_kernel's work over the same rows
 (neighbour.py) in two launches, with links made once per list build (link_pairs):
 - pair_kernel: a pair is evaluated by the row of its lower id (the owned partner's row when the
   other is a ghost: a ghost has no row), always in the orientation of the lower id: the same
@@ -16,7 +16,8 @@ and a pair's force on the higher id is exactly minus that on the lower id.
 It halves the pair evaluations of a dense bed for a gather of 36 bytes per pair. The slots are
 dense (one per pair, in row order), not one per entry: on the 2-core CPU machine each per-entry
 store into a rows x width array cost about 1.2 ms a step at 10k particles (bench/README.md).
-The full list (neighbor.newton = false) stays selectable.
+The full list (neighbor.newton = false) stays selectable, and is "auto"'s choice on a GPU, where it
+is faster (bench/README.md, GPU results).
 """
 
 
