@@ -1157,7 +1157,8 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
     was built, nor on the array order), each a pair or a wall with the laws of contact_kernel;
     with history the spring lives in the candidate's own entry, read and written in place (only
     thread i touches row i; a candidate out of contact gets zero, as a slot that is dropped).
-    wall_velocity, loads: as in contact_kernel. passes: PASSES (end_rows, end_count: its queue)."""
+    wall_velocity, loads: as in contact_kernel. passes: PASSES (end_rows, end_count: its queue);
+    the springs are read from cand_xi and written to xi_out (the same array in one pass)."""
     history = friction and slots > 0
     rolling = friction and rolling
     from .integrate import SLOTS_NEEDED

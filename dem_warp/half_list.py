@@ -37,7 +37,7 @@ def pair_response(law: str, friction: bool, history: bool, rolling: bool, ends: 
     -> (F_a, T_a, T_b, xi_a): one pair of contact_response's laws seen from partner a (n towards
     a, vc and w_rel a's relative to b, xi_old a's spring), with the torque that the same
     tangential force and rolling resistance put on b."""
-    normal_law = contact.normal_law(law, ends)  # ends = False: contact.end_step_scan's first pass
+    normal_law = contact.normal_law(law, ends)  # ends = False: contact.PASSES' "plain" pass
     viscous = friction and not history
 
     @wp.func
