@@ -194,15 +194,12 @@ def test_hertz_strong_damping_at_few_steps_stays_bounded(e, steps):
 def test_end_steps_in_their_own_launch(monkeypatch):
     """contact.PASSES' split (what a GPU device runs: a pass with the plain law that queues the
     rows where a contact is due an end step, then those rows again with the end steps, from the
-    same double-buffered springs), forced on the CPU: the same bounds as the one-pass tests above,
-    hooke at e = 0.5 (the whole row of pairs and wall spheres; uncorrected it scattered 6.6 % in
-    the mean at 10.5 steps) and hertz at e = 0.5 and 10.3 steps (the plain centred law: 3.5 %)."""
+    same double-buffered springs), forced on the CPU: hertz at e = 0.5 and 10.3 steps per contact
+    within the one-pass test's bounds (the plain centred law: 3.5 %). Hooke's end steps under the
+    split are test_neighbor_list's (bitwise the one pass)."""
     import dem_warp.device
 
     monkeypatch.setattr(dem_warp.device, "splits_end_steps", lambda device: True)
-    rest, times, t_c = run(0.5, STEPS_PER_CONTACT)
-    assert np.all(np.abs(rest / 0.5 - 1) < 1e-3), rest / 0.5
-    assert np.all(np.abs(times / t_c - 1) < 0.01), times / t_c
     e_ref, t_c = hertz_reference(0.5)
     rest, times = hertz_pairs(0.5, t_c / 10.3, t_c)
     assert np.all(np.abs(rest / e_ref - 1) < 0.01), rest / e_ref
