@@ -66,6 +66,12 @@ Normal laws, with n pointing from j to i, overlap delta > 0 and v_n = (v_i - v_j
   contact near that step count), and without a dashpot (e = 1), where the centred law alone keeps
   the rebound within 0.18 % from 8.3 steps per contact (0.78 % at 6.1) and the end steps would
   not improve it.
+End steps on a GPU: only 0.1-0.3 % of a dense bed's contacts take one, but compiled into the
+force kernel their registers slow every warp 2-2.4x (bench/end_steps.py, H100). So on GPU devices
+the list kernels run as two launches (PASSES): the centred law on every row with a cheap test of
+each contact (*_ends_due), queueing the rows where one is due, then those rows again with the end
+steps from the same springs (double-buffered), which overwrites the first launch's results for
+them: the same forces as one pass. The CPU keeps one pass (device.splits_end_steps).
 Tangential (only compiled when mu > 0), on the relative velocity v_t at the contact point
 (spin included), with the matching torque -r_i n x F_t:
 - "viscous" (default): history-free regularised Coulomb friction,
