@@ -143,16 +143,17 @@ def main():
                 ["neighbor.list='skin'", f"neighbor.newton={str(newton).lower()}"])
             slots = sc.material.contact_slots if tangential == "history" else 0
             split = D.splits_end_steps
-            D.splits_end_steps = lambda device: False  # record the one-pass launch; the split ones are built below
+            D.splits_end_steps = lambda device: True  # the split's buffers (queue, second springs) on any device
             sim = dw.Simulation(sc, devices=[args.device], initial=B.state(pos, mu > 0, slots))
             D.splits_end_steps = split
             d = sim.devices[0]
             C.warm_up(sim, 20)
             census = end_step_census(sim)
-            kernel, dim, inputs, outputs = next(v for k, v in made.items() if k[:2] == ("force", "one"))
+            # the arguments of the first recorded "plain" launch (the same for all three passes)
+            _, dim, inputs, outputs = next(v for k, v in made.items() if k[:2] == ("force", "plain"))
             name, fa, fk = built[-1]
             factory = HL.pair_kernel if name == "pair_kernel" else CT.list_force_kernel
-            kernels = {"one": kernel, "plain": factory(*fa[:7], "plain"), "ends": factory(*fa[:7], "ends")}
+            kernels = {p: factory(*fa[:7], p) for p in CT.PASSES}
             EP.use_scheme("old")
             kernels["no end steps"] = factory(*fa[:7], "one")
             EP.use_scheme("new")

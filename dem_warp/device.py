@@ -42,8 +42,8 @@ def _capacity_for(n: int) -> int:
 
 
 def splits_end_steps(device) -> bool:
-    """contact.PASSES: the end steps of contacts in a launch of their own on a GPU, where they cost
-    every warp 1.5-2.4x (bench/end_steps.py); on a CPU one pass is faster."""
+    """contact.PASSES: the end steps of contacts in a launch of their own on a GPU, where inline they
+    made the force launch 2-2.4x slower (bench/end_steps.py); on a CPU the split is no faster."""
     return device.is_cuda
 
 
@@ -83,7 +83,7 @@ class Device:
             # contact candidates (one-element arrays, never read, without a list)
             self.lists = CandidateList(self.device, model.rotation and model.slots > 0,
                                        halves=model.listed and self.newton, rotation=model.rotation,
-                                       double=self.split_end_steps)
+                                       split=self.split_end_steps)
             self.monitor = wp.zeros(MONITOR_SIZE, dtype=wp.float32, device=self.device)
             self.census = wp.zeros(CENSUS_SIZE, dtype=wp.uint64, device=self.device)
             if self.stream is not None:  # page-locked mirrors: the read-back is async copies and one sync

@@ -40,14 +40,15 @@ GROW_MARGIN = 1.25
 class CandidateList:
     """The candidate rows of one device: index of each candidate, its spring (history), the
     candidate count and the build position of each entry; with `halves` (half_list.py) also
-    each entry's link and the pairs' slots; with `double` a second spring buffer."""
+    each entry's link and the pairs' slots; with `split` (contact.PASSES' two launches) a second
+    spring buffer and the queue of rows for the second launch."""
 
     def __init__(self, device, history: bool, rows: int = 1, width: int = 1, halves: bool = False,
-                 rotation: bool = False, double: bool = False):
+                 rotation: bool = False, split: bool = False):
         self.device = device
         self.history = history
         self.halves = halves
-        self.double = double  # springs double-buffered: xi read, xi_next written (contact.PASSES' split)
+        self.split = split  # springs double-buffered (xi read, xi_next written) and end_rows
         self.rotation = rotation
         self.width = width
         self.rows = 0
@@ -58,7 +59,7 @@ class CandidateList:
         self.cand = wp.zeros(rows * self.width, dtype=wp.int32, device=self.device)
         self.count = wp.zeros(rows, dtype=wp.int32, device=self.device)
         self.xi = wp.zeros(rows * self.width if self.history else 1, dtype=wp.vec3, device=self.device)
-        self.xi_next = wp.zeros_like(self.xi) if self.double and self.history else self.xi
+        self.xi_next = wp.zeros_like(self.xi) if self.split and self.history else self.xi
         self.x_build = wp.zeros(rows, dtype=wp.vec3, device=self.device)
         entries = rows * self.width if self.halves else 1  # half_list.py's links, and its slots (at most one per entry)
         per_row = rows if self.halves else 1
@@ -69,7 +70,7 @@ class CandidateList:
         self.pair_f = wp.zeros(entries, dtype=wp.vec3, device=self.device)
         self.pair_t = wp.zeros(entries if self.rotation else 1, dtype=wp.vec3, device=self.device)
         self.pair_xi = wp.zeros(entries if self.history else 1, dtype=wp.vec3, device=self.device)
-        self.end_rows = wp.zeros(rows, dtype=wp.int32, device=self.device)  # contact.PASSES' queue
+        self.end_rows = wp.zeros(rows if self.split else 1, dtype=wp.int32, device=self.device)  # the queue
         self.end_count = wp.zeros(1, dtype=wp.int32, device=self.device)
 
     def ensure(self, rows: int, width: int | None = None):
