@@ -123,6 +123,7 @@ def main():
         return replay(self, key, make)
 
     factories = {"pair_kernel": D.pair_kernel, "list_force_kernel": D.list_force_kernel}
+    splits = D.splits_end_steps
 
     def recorder(name):
         def build(*a, **k):
@@ -132,6 +133,7 @@ def main():
 
     D.Device._replay = spy
     D.pair_kernel, D.list_force_kernel = recorder("pair_kernel"), recorder("list_force_kernel")
+    D.splits_end_steps = lambda device: True  # the split's buffers (queue, second springs) on any device
     rows = []
     try:
         for label, mu, tangential, newton in CASES:
@@ -142,10 +144,7 @@ def main():
             sc = B.scene(upper, len(pos), 1, friction=mu, tangential=tangential).with_overrides(
                 ["neighbor.list='skin'", f"neighbor.newton={str(newton).lower()}"])
             slots = sc.material.contact_slots if tangential == "history" else 0
-            split = D.splits_end_steps
-            D.splits_end_steps = lambda device: True  # the split's buffers (queue, second springs) on any device
             sim = dw.Simulation(sc, devices=[args.device], initial=B.state(pos, mu > 0, slots))
-            D.splits_end_steps = split
             d = sim.devices[0]
             C.warm_up(sim, 20)
             census = end_step_census(sim)
@@ -199,6 +198,7 @@ def main():
     finally:
         D.Device._replay = replay
         D.pair_kernel, D.list_force_kernel = factories["pair_kernel"], factories["list_force_kernel"]
+        D.splits_end_steps = splits
     cols = ["case", "N", "one ms", "split ms", "no end steps ms", "one/split", "split/no end steps", "queued_rows",
             "end_share", "warps_with_one"]
     if cuda:

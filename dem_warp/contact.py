@@ -256,16 +256,24 @@ def hooke_plain(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
 
 
 @wp.func
-def hooke_ends_due(delta: float, vn: float, coef: LawCoef, zeta: float):
-    """Whether hooke_normal would take an end step here (its conditions, nothing computed)."""
+def hooke_ends_at(delta: float, vn: float, fn: float, coef: LawCoef):
+    """Whether this step of a hooke contact whose plain force is fn is its first (approaching,
+    the first overlap within ENTRY_LAG + 1 steps' travel) or its last (separating, and the plain
+    step would leave) corrected step."""
     due = False
     if coef[7] > 0.0:
         dt = coef[3]
         if vn < 0.0:
             due = delta <= -vn * dt * (1.0 + ENTRY_LAG)
         elif vn > 0.0:
-            due = delta <= (vn + (coef[0] * delta - coef[1] * vn) * dt / coef[4]) * dt
+            due = delta <= (vn + fn * dt / coef[4]) * dt
     return due
+
+
+@wp.func
+def hooke_ends_due(delta: float, vn: float, coef: LawCoef, zeta: float):
+    """hooke_ends_at with the plain force (PASSES' "plain" pass)."""
+    return hooke_ends_at(delta, vn, coef[0] * delta - coef[1] * vn, coef)
 
 
 @wp.func
@@ -273,13 +281,12 @@ def hooke_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
     """(F_n, k_eff, sqrt(k_eff m*)) of the linear spring-dashpot from its coefficients, the
     first and last step of a contact corrected for where within the step it begins and ends."""
     fn = coef[0] * delta - coef[1] * vn
-    if coef[7] > 0.0:
-        dt = coef[3]
-        if vn < 0.0 and delta <= -vn * dt * (1.0 + ENTRY_LAG):
+    if hooke_ends_at(delta, vn, fn, coef):
+        if vn < 0.0:
             fn = float(0.0)
-            if delta > -vn * dt * ENTRY_LAG:
+            if delta > -vn * coef[3] * ENTRY_LAG:
                 fn = hooke_entry(delta, -vn, coef)
-        elif vn > 0.0 and delta <= (vn + fn * dt / coef[4]) * dt:
+        else:
             fn = hooke_exit(delta, vn, coef)
     return wp.vec3(fn, k, coef[2])
 
@@ -436,18 +443,26 @@ def hertz_plain(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
 
 
 @wp.func
-def hertz_ends_due(delta: float, vn: float, coef: LawCoef, zeta: float):
-    """Whether hertz_normal may take an end step here: its conditions before the resolution check
-    (a superset: the second pass decides)."""
+def hertz_ends_at(delta: float, vn: float, fn: float, coef: LawCoef):
+    """Whether this step of a hertz contact whose centred force is fn may be its first or last
+    corrected step: hooke's conditions, with a dashpot (e < 1) and e >= HERTZ_RESTITUTION_MIN;
+    hertz_normal then checks that the contact is resolved."""
     due = False
-    if coef[5] < 1.0 and coef[5] >= HERTZ_RESTITUTION_MIN:
+    if coef[5] < 1.0 and coef[5] >= HERTZ_RESTITUTION_MIN:  # e: no end steps without a dashpot
         dt = coef[3]
         if vn < 0.0:
             due = delta <= -vn * dt * (1.0 + ENTRY_LAG)
         elif vn > 0.0:
-            fn, s_n, damp, v_c, dashpot = hertz_centred(delta, vn, coef, zeta)
             due = delta <= (vn + fn * dt / coef[4]) * dt
     return due
+
+
+@wp.func
+def hertz_ends_due(delta: float, vn: float, coef: LawCoef, zeta: float):
+    """hertz_ends_at with the centred force (PASSES' "plain" pass; a superset of hertz_normal's
+    end steps: the second pass decides)."""
+    fn, s_n, damp, v_c, dashpot = hertz_centred(delta, vn, coef, zeta)
+    return hertz_ends_at(delta, vn, fn, coef)
 
 
 @wp.func
@@ -455,18 +470,17 @@ def hertz_normal(delta: float, vn: float, coef: LawCoef, k: float, zeta: float):
     """(F_n, S_n, sqrt(S_n m*)) of hertz_centred, except that the first and the last step of a
     contact follow the continuous law (module doc; not for e = 1 or e < HERTZ_RESTITUTION_MIN)."""
     fn, s_n, damp, v_c, dashpot = hertz_centred(delta, vn, coef, zeta)
-    dt = coef[3]
-    m_eff = coef[4]
-    k_hz = 0.6666666666666666 * coef[0]
-    g_hz = 1.8257418583505538 * zeta * coef[1]
-    ends = coef[5] < 1.0 and coef[5] >= HERTZ_RESTITUTION_MIN  # e: no end steps without a dashpot
-    if ends and vn < 0.0 and delta <= -vn * dt * (1.0 + ENTRY_LAG):
-        if hertz_resolved(-vn, dt, k_hz, m_eff):
-            fn = float(0.0)
-            if delta > -vn * dt * ENTRY_LAG:
-                fn = hertz_entry(delta, -vn, coef[5], dt, k_hz, g_hz, m_eff)
-    elif ends and vn > 0.0 and delta <= (vn + fn * dt / m_eff) * dt:
-        if hertz_resolved(vn / coef[5], dt, k_hz, m_eff):
+    if hertz_ends_at(delta, vn, fn, coef):
+        dt = coef[3]
+        m_eff = coef[4]
+        k_hz = 0.6666666666666666 * coef[0]
+        g_hz = 1.8257418583505538 * zeta * coef[1]
+        if vn < 0.0:
+            if hertz_resolved(-vn, dt, k_hz, m_eff):
+                fn = float(0.0)
+                if delta > -vn * dt * ENTRY_LAG:
+                    fn = hertz_entry(delta, -vn, coef[5], dt, k_hz, g_hz, m_eff)
+        elif hertz_resolved(vn / coef[5], dt, k_hz, m_eff):
             fn = hertz_exit(delta, vn, v_c, fn, dt * (1.0 + dashpot * coef[2]), dt, k_hz, g_hz, m_eff)
     return wp.vec3(fn, s_n, damp)
 
