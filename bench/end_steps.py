@@ -2,16 +2,16 @@
 
 The first and last step of a hertz contact follow the continuous law (contact.hertz_entry /
 hertz_exit: RK4 integrations a few hundred flops long). Only a contact that takes one computes
-it, but on a GPU the code's registers lower every warp's occupancy. This times each list force
-kernel (the half list's first launch, the full list's one launch) on the settled bed tiled to --n
-particles with the arguments a Simulation launches it with: with the end steps inline ("one"),
+it, but on a GPU the code's registers lower every warp's occupancy. This times each force kernel
+(the half list's first launch, the full list's one launch, the every-step grid's) on the settled
+bed tiled to --n particles with the arguments a Simulation launches it with: with the end steps inline ("one"),
 split into a pass over the rows none of whose contacts is due one and a pass over the queued rest
 ("split", contact.PASSES: what a GPU device runs), and with the centred law at every step ("no
 end steps": bench/entry_phase.py's old scheme, the floor), alternated `--repeats` times with the
 springs restored before each batch. On CUDA it also reads each kernel's registers and local bytes
 per thread (cuFuncGetAttribute). Also counted on the bed as the kernels see it: the pair contacts
 in an end step by contact.hertz_normal's conditions (share of contacts, and of groups of 32
-consecutive rows, a warp, that hold one), and the rows the split queued.
+consecutive rows, a warp, that hold one; from the list's rows), and the rows the split queued.
 
     python bench/end_steps.py [--n 4000000] [--launches 20] [--repeats 3] [--quick]
 """
@@ -33,8 +33,12 @@ from dem_warp import contact as CT
 dw = C.dw
 wp = C.wp
 
-CASES = (("frictionless, half list", 0.0, "viscous", True), ("history, half list", 0.5, "history", True),
-         ("history, full list", 0.5, "history", False))
+#: (label, mu, tangential, neighbor settings): the half list, the full list and the every-step grid
+CASES = (("frictionless, half list", 0.0, "viscous", ("skin", True)),
+         ("history, half list", 0.5, "history", ("skin", True)),
+         ("history, full list", 0.5, "history", ("skin", False)),
+         ("frictionless, every-step grid", 0.0, "viscous", ("every_step", True)),
+         ("history, every-step grid", 0.5, "history", ("every_step", True)))
 
 
 def cuda_attributes(launch) -> dict:
@@ -136,32 +140,42 @@ def main():
     D.splits_end_steps = lambda device: True  # the split's buffers (queue, second springs) on any device
     rows = []
     try:
-        for label, mu, tangential, newton in CASES:
-            if args.quick and not newton:
+        for label, mu, tangential, (listing, newton) in CASES:
+            if args.quick and not (newton and listing == "skin"):
                 continue
             made.clear()
             built.clear()
             sc = B.scene(upper, len(pos), 1, friction=mu, tangential=tangential).with_overrides(
-                ["neighbor.list='skin'", f"neighbor.newton={str(newton).lower()}"])
+                [f"neighbor.list='{listing}'", f"neighbor.newton={str(newton).lower()}"])
             slots = sc.material.contact_slots if tangential == "history" else 0
             sim = dw.Simulation(sc, devices=[args.device], initial=B.state(pos, mu > 0, slots))
             d = sim.devices[0]
             C.warm_up(sim, 20)
-            census = end_step_census(sim)
-            # the arguments of the first recorded "plain" launch (the same for all three passes)
-            _, dim, inputs, outputs = next(v for k, v in made.items() if k[:2] == ("force", "plain"))
-            name, fa, fk = built[-1]
-            factory = HL.pair_kernel if name == "pair_kernel" else CT.list_force_kernel
-            kernels = {p: factory(*fa[:7], p) for p in CT.PASSES}
+            if listing == "skin":
+                census = end_step_census(sim)
+                # the arguments of the first recorded "plain" launch (the same for all three passes)
+                _, dim, inputs, outputs = next(v for k, v in made.items() if k[:2] == ("force", "plain"))
+                name, fa, fk = built[-1]
+                factory = HL.pair_kernel if name == "pair_kernel" else CT.list_force_kernel
+                xi = d.lists.xi
+
+                def kernel(p):
+                    return factory(*fa[:7], p)
+            else:  # the grid's kernel reads the slots (hist_xi) and writes the next ones: nothing to restore
+                census = {}
+                dim, (inputs, outputs), xi = d.n, d._contact_args(), d.state.hist_xi
+
+                def kernel(p):
+                    return CT.contact_kernel(*sim.model.features, passes=p)
+            kernels = {p: kernel(p) for p in CT.PASSES}
             EP.use_scheme("old")
-            kernels["no end steps"] = factory(*fa[:7], "one")
+            kernels["no end steps"] = kernel("one")
             EP.use_scheme("new")
             cmds = {k: wp.launch(kern, dim=dim, inputs=inputs, outputs=outputs, record_cmd=True)
                     for k, kern in kernels.items()}
-            count = d.lists.end_count
+            count = d.end_count
             batches = {"one": [cmds["one"]], "split": [count.zero_, cmds["plain"], cmds["ends"]],
                        "no end steps": [cmds["no end steps"]]}
-            xi = d.lists.xi
             saved = wp.clone(xi)
             for batch in batches.values():  # load and run once each
                 wp.copy(xi, saved)
@@ -203,7 +217,7 @@ def main():
             "end_share", "warps_with_one"]
     if cuda:
         cols += [c for c in rows[0] if c.endswith("registers") or c.endswith("local_bytes")]
-    res.doc["table"] = C.table(rows, cols, f"list force launches: end steps inline (one), in their own launch "
+    res.doc["table"] = C.table(rows, cols, f"force launches: end steps inline (one), in their own launch "
                                            f"(split: contact.PASSES), none (the centred law) on {args.device}")
     res.save()
     print(f"wrote {res.path}")

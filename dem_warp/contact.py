@@ -68,10 +68,10 @@ Normal laws, with n pointing from j to i, overlap delta > 0 and v_n = (v_i - v_j
   not improve it.
 End steps on a GPU: only 0.1-0.3 % of a dense bed's contacts take one, but compiled into the
 force kernel their registers slow every warp 2-2.4x (bench/end_steps.py, H100). So on GPU devices
-the list kernels run as two launches (PASSES): the centred law on every row with a cheap test of
-each contact (*_ends_due), queueing the rows where one is due, then those rows again with the end
-steps from the same springs (double-buffered), which overwrites the first launch's results for
-them: the same forces as one pass. The CPU keeps one pass (device.splits_end_steps).
+the force kernels (the list's and the every-step grid's) run as two launches (PASSES): the
+centred law on every row with a cheap test of each contact (*_ends_due), queueing the rows where
+one is due, then those rows again with the end steps from the same springs (double-buffered),
+which overwrites the first launch's results for them: the same forces as one pass. The CPU keeps one pass (device.splits_end_steps).
 Tangential (only compiled when mu > 0), on the relative velocity v_t at the contact point
 (spin included), with the matching torque -r_i n x F_t:
 - "viscous" (default): history-free regularised Coulomb friction,
@@ -834,9 +834,60 @@ def insert_candidate(cand: wp.array[wp.int32], pid: wp.array[wp.int32], base: in
     return count + 1
 
 
+#: How a force kernel meets the end steps of contacts: "one" pass with them inline; or
+#: "plain", every row with the law without them, queueing (end_rows) the rows where a contact is
+#: due one (the law's *_ends_due), then "ends", the queued rows again as "one" does them, reading
+#: the same springs (double-buffered: neighbour.CandidateList, State.hist_*_next) and overwriting what "plain" wrote
+#: for them. On a GPU the end steps' registers slowed every warp's contacts 2-2.4x
+#: (bench/end_steps.py); in their own launch they cost only the rows that take them.
+PASSES = ("one", "plain", "ends")
+
+
+def ends_due_of(law: str):
+    """due(delta, vn, coef, zeta) -> whether the law may take an end step (the "plain" pass)."""
+    return hooke_ends_due if law == "hooke" else hertz_ends_due
+
+
+@functools.cache
+def wall_ends_due(law: str, tables: bool):
+    """due(vw, nw, delta, ...) -> whether a wall contact may take an end step (PASSES' "plain"
+    pass): the law's *_ends_due with the wall's constants."""
+    _, _, wall_constants = law_constants(law, tables)
+    ends_due = ends_due_of(law)
+
+    @wp.func
+    def due(vw: wp.vec3, nw: wp.vec3, delta: float, mat_i: int, mi: float, ri: float, w: int, n_walls: int,
+            wall_table: wp.array[TableRow], stiffness: float, zeta: float, ln_e: float, modulus_wall: float,
+            mu: float, shear_wall: float, mu_r: float, kt_ratio: float, dt: float):
+        coef, k_w, zeta_w, mu_w, mu_r_w, ct_w = wall_constants(mat_i, mi, ri, w, n_walls, wall_table, stiffness, zeta,
+                                                               ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, dt)
+        return ends_due(delta, wp.dot(vw, nw), coef, zeta_w)
+
+    return due
+
+
+@wp.func
+def end_step_row(passes: int, tid: int, end_rows: wp.array[wp.int32], end_count: wp.array[wp.int32]):
+    """The row thread tid works on: tid itself, or in the "ends" pass (passes 2) the tid-th queued
+    row (-1: none)."""
+    i = tid
+    if passes == 2:
+        i = -1
+        if tid < end_count[0]:
+            i = end_rows[tid]
+    return i
+
+
+@wp.func
+def queue_end_step_row(i: int, end_rows: wp.array[wp.int32], end_count: wp.array[wp.int32]):
+    """The "plain" pass leaves row i to the "ends" pass."""
+    end_rows[wp.atomic_add(end_count, 0, 1)] = i
+
+
 @functools.cache
 def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False, dense: bool = False,
-                   tables: bool = False, periodic: tuple = (), ring: bool = False, build: bool = False):
+                   tables: bool = False, periodic: tuple = (), ring: bool = False, build: bool = False,
+                   passes: str = "one"):
     """The contact_forces kernel for one feature set (cached: one module per variant).
 
     dense: the grid also has a cell-start table over the device's window (a count per cell and
@@ -861,6 +912,8 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     loads (a launch argument): not 0 on steps whose loads are wanted: also write each owned
     particle's force on each wall it touches, and its torque about the wall's load point, to
     load_force / load_torque[w * load_stride + i] (rows zeroed before), for walls.sum_loads.
+    passes: PASSES (end_rows, end_count: its queue), as list_force_kernel's; the "ends" pass reads
+    the same slots (hist_id, hist_xi) and overwrites the row's f, torque and next slots.
     """
     wrap_x = "x" in periodic and not ring
     wrap_y = "y" in periodic
@@ -871,11 +924,15 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
 
     history = friction and slots > 0
     rolling = friction and rolling
-    respond = contact_response(law, friction, history, rolling)
+    ends = passes != "plain"
+    pass_code = PASSES.index(passes)
+    respond = contact_response(law, friction, history, rolling, ends)
     own_constants, pair_constants, _ = law_constants(law, tables)
     wall_overlap, wall_too_fast, _ = wall_geometry()
-    wall_respond = wall_response(law, friction, history, rolling, tables)
+    wall_respond = wall_response(law, friction, history, rolling, tables, ends)
     image = minimum_image_of(periodic)
+    ends_due = ends_due_of(law)
+    wall_due = wall_ends_due(law, tables)
     SlotIds = wp.types.vector(length=max(slots, 1), dtype=wp.int32)
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -938,11 +995,14 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
         monitor: wp.array[wp.float32],
         load_force: wp.array[wp.vec3],
         load_torque: wp.array[wp.vec3],
+        end_rows: wp.array[wp.int32],
+        end_count: wp.array[wp.int32],
     ):
-        i = wp.tid()
+        i = end_step_row(wp.static(pass_code), wp.tid(), end_rows, end_count)
         if i < bounds[0] or i >= bounds[1]:
             return
         live = bounds[2]
+        due = bool(False)
         xi_pos = x[i]
         vi = v[i]
         ri = radius[i]
@@ -1040,8 +1100,11 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                         for k in range(slots):  # a constant bound: unrolled, own in registers
                                             if own[k] == partner:
                                                 xi_old = hist_xi[base + k]
-                                    fi, ti, xi_new = respond(fi, ti, n, delta, wp.dot(vrel, n), vc, w_rel, ri, r_eff,
-                                                             coef, k_c, zeta_c, mu_c, mu_r_c, ct_c, zeta_t, xi_old, dt)
+                                    vn = wp.dot(vrel, n)
+                                    fi, ti, xi_new = respond(fi, ti, n, delta, vn, vc, w_rel, ri, r_eff, coef, k_c,
+                                                             zeta_c, mu_c, mu_r_c, ct_c, zeta_t, xi_old, dt)
+                                    if wp.static(passes == "plain"):
+                                        due = due or ends_due(delta, vn, coef, zeta_c)
                                     if wp.static(history):
                                         if used < slots:
                                             hist_id_next[base + used] = partner
@@ -1075,6 +1138,10 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                             fi, ti, xi_pos, nw, delta, vw, wi, ri, mat_i, mi, w, wall_point.shape[0], wall_table,
                             stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, zeta_t, xi_old, dt,
                             load_point[w], loads)
+                        if wp.static(passes == "plain"):
+                            due = due or wall_due(vw, nw, delta, mat_i, mi, ri, w, wall_point.shape[0], wall_table,
+                                                  stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio,
+                                                  dt)
                         if loads != 0:
                             load_force[w * load_stride + i] = f_wall
                             load_torque[w * load_stride + i] = t_wall
@@ -1103,6 +1170,9 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                             xi_old = hist_xi[base + s]
                     cand_xi[row + k * col_stride] = xi_old
             return
+        if wp.static(passes == "plain"):
+            if due:  # the "ends" pass does this row again, from the same slots
+                queue_end_step_row(i, end_rows, end_count)
         f[i] = fi
         if wp.static(friction):
             torque[i] = ti
@@ -1117,56 +1187,6 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
             wp.atomic_max(monitor, 1, max_overlap)
 
     return contact_forces
-
-
-#: How a list force kernel meets the end steps of contacts: "one" pass with them inline; or
-#: "plain", every row with the law without them, queueing (end_rows) the rows where a contact is
-#: due one (the law's *_ends_due), then "ends", the queued rows again as "one" does them, reading
-#: the same springs (double-buffered: neighbour.CandidateList) and overwriting what "plain" wrote
-#: for them. On a GPU the end steps' registers slowed every warp's contacts 2-2.4x
-#: (bench/end_steps.py); in their own launch they cost only the rows that take them.
-PASSES = ("one", "plain", "ends")
-
-
-def ends_due_of(law: str):
-    """due(delta, vn, coef, zeta) -> whether the law may take an end step (the "plain" pass)."""
-    return hooke_ends_due if law == "hooke" else hertz_ends_due
-
-
-@functools.cache
-def wall_ends_due(law: str, tables: bool):
-    """due(vw, nw, delta, ...) -> whether a wall contact may take an end step (PASSES' "plain"
-    pass): the law's *_ends_due with the wall's constants."""
-    _, _, wall_constants = law_constants(law, tables)
-    ends_due = ends_due_of(law)
-
-    @wp.func
-    def due(vw: wp.vec3, nw: wp.vec3, delta: float, mat_i: int, mi: float, ri: float, w: int, n_walls: int,
-            wall_table: wp.array[TableRow], stiffness: float, zeta: float, ln_e: float, modulus_wall: float,
-            mu: float, shear_wall: float, mu_r: float, kt_ratio: float, dt: float):
-        coef, k_w, zeta_w, mu_w, mu_r_w, ct_w = wall_constants(mat_i, mi, ri, w, n_walls, wall_table, stiffness, zeta,
-                                                               ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, dt)
-        return ends_due(delta, wp.dot(vw, nw), coef, zeta_w)
-
-    return due
-
-
-@wp.func
-def end_step_row(passes: int, tid: int, end_rows: wp.array[wp.int32], end_count: wp.array[wp.int32]):
-    """The row thread tid works on: tid itself, or in the "ends" pass (passes 2) the tid-th queued
-    row (-1: none)."""
-    i = tid
-    if passes == 2:
-        i = -1
-        if tid < end_count[0]:
-            i = end_rows[tid]
-    return i
-
-
-@wp.func
-def queue_end_step_row(i: int, end_rows: wp.array[wp.int32], end_count: wp.array[wp.int32]):
-    """The "plain" pass leaves row i to the "ends" pass."""
-    end_rows[wp.atomic_add(end_count, 0, 1)] = i
 
 
 @functools.cache

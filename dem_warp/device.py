@@ -158,6 +158,9 @@ class Device:
         self.keys = wp.zeros(2 * cap, dtype=wp.int64, device=self.device)
         self.order = wp.zeros(2 * cap, dtype=wp.int32, device=self.device)
         self.by_id = wp.zeros(cap, dtype=wp.int32, device=self.device)
+        # contact.PASSES' queue of rows for the end steps' launch (one element, never read, without the split)
+        self.end_rows = wp.zeros(cap if self.split_end_steps else 1, dtype=wp.int32, device=self.device)
+        self.end_count = wp.zeros(1, dtype=wp.int32, device=self.device)
 
     def _replay(self, key, make):
         """Launch make() -> (kernel, dim, inputs, outputs). With contact candidates the launch is
@@ -224,7 +227,7 @@ class Device:
                   s.material, len(m.densities), self.densities, *self.tables, self.period[1], *self._wall_args(loads),
                   s.hist_id, s.hist_xi, m.skin, *cl.strides, cl.width]
         outputs = [s.f, s.torque, s.hist_id_next, s.hist_xi_next, cl.cand, cl.count, cl.xi, cl.x_build, self.monitor,
-                   *rows]
+                   *rows, self.end_rows, self.end_count]
         return inputs, outputs
 
     def _wall_args(self, loads: bool) -> list:
@@ -294,15 +297,13 @@ class Device:
                          s.material, len(m.densities), self.densities, *self.tables, self.period[1],
                          *self._wall_args(loads), cl.cand, cl.count, *cl.strides, *([] if self.newton else [m.slots]),
                          cl.xi],
-                        [*(halves or [s.f, s.torque]), self.monitor, *rows, cl.end_rows, cl.end_count, cl.xi_next])
+                        [*(halves or [s.f, s.torque]), self.monitor, *rows, self.end_rows, self.end_count, cl.xi_next])
 
             def gather():  # half_list.py's second launch: each row's lower ids from their slots
                 return (gather_kernel(friction, cl.history), self.n,
                         [self.bounds, cl.count, *cl.strides, m.slots, cl.link, cl.pair_f, cl.pair_t, cl.pair_xi,
                          cl.springs], [cl.xi_next, s.f, s.torque, self.monitor])
-            passes = ("plain", "ends") if self.split_end_steps else ("one",)
-            if len(passes) > 1:
-                cl.end_count.zero_()
+            passes = self._passes()
             for p in passes:
                 if loads:  # a frame's step: launched apart, the recorded launches stay as they are
                     kernel, dim, inputs, outputs = launch(True, p)
@@ -314,7 +315,8 @@ class Device:
             cl.swap_springs()
         else:
             inputs, outputs = self._contact_args(loads)
-            wp.launch(contact_kernel(*m.features), dim=self.n, inputs=inputs, outputs=outputs)
+            for p in self._passes():
+                wp.launch(contact_kernel(*m.features, passes=p), dim=self.n, inputs=inputs, outputs=outputs)
             if m.slots:
                 s.swap_history()
         self._timed("force", t0)
@@ -322,6 +324,13 @@ class Device:
             t0 = time.perf_counter()
             self.meshes.apply(s, self.bounds, self.n, self.monitor)
             self._timed("mesh", t0)
+
+    def _passes(self) -> tuple:
+        """This step's force launches (contact.PASSES), the queue emptied for a split."""
+        if not self.split_end_steps:
+            return ("one",)
+        self.end_count.zero_()
+        return ("plain", "ends")
 
     def pack_springs(self):
         """Before a rebuild (and a gather): the candidates' springs into the slots that the sort,

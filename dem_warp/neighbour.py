@@ -41,14 +41,14 @@ class CandidateList:
     """The candidate rows of one device: index of each candidate, its spring (history), the
     candidate count and the build position of each entry; with `halves` (half_list.py) also
     each entry's link and the pairs' slots; with `split` (contact.PASSES' two launches) a second
-    spring buffer and the queue of rows for the second launch."""
+    spring buffer."""
 
     def __init__(self, device, history: bool, rows: int = 1, width: int = 1, halves: bool = False,
                  rotation: bool = False, split: bool = False):
         self.device = device
         self.history = history
         self.halves = halves
-        self.split = split  # springs double-buffered (xi read, xi_next written) and end_rows
+        self.split = split  # springs double-buffered (xi read, xi_next written)
         self.rotation = rotation
         self.width = width
         self.rows = 0
@@ -70,8 +70,6 @@ class CandidateList:
         self.pair_f = wp.zeros(entries, dtype=wp.vec3, device=self.device)
         self.pair_t = wp.zeros(entries if self.rotation else 1, dtype=wp.vec3, device=self.device)
         self.pair_xi = wp.zeros(entries if self.history else 1, dtype=wp.vec3, device=self.device)
-        self.end_rows = wp.zeros(rows if self.split else 1, dtype=wp.int32, device=self.device)  # the queue
-        self.end_count = wp.zeros(1, dtype=wp.int32, device=self.device)
 
     def ensure(self, rows: int, width: int | None = None):
         """Room for `rows` particles of `width` entries; contents are dropped (a build follows)."""
