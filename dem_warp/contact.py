@@ -842,6 +842,12 @@ def insert_candidate(cand: wp.array[wp.int32], pid: wp.array[wp.int32], base: in
 #: (bench/end_steps.py); in their own launch they cost only the rows that take them.
 PASSES = ("one", "plain", "ends")
 
+#: Thread blocks per SM of an "ends" launch (device.Device.force_blocks): its threads loop over
+#: the rows (Warp's grid-stride launch) instead of one thread per row, so that the few queued rows
+#: cost no launch of n threads, whose exits alone took 0.4-0.6 ms at 4M at the full law's
+#: registers (bench/step_profile.py, H200).
+END_STEP_BLOCKS_PER_SM = 4
+
 
 def ends_due_of(law: str):
     """due(delta, vn, coef, zeta) -> whether the law may take an end step (the "plain" pass)."""
@@ -1101,10 +1107,10 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                                             if own[k] == partner:
                                                 xi_old = hist_xi[base + k]
                                     vn = wp.dot(vrel, n)
+                                    if wp.static(passes == "plain"):  # first: nothing of it lives through the law
+                                        due = due or ends_due(delta, vn, coef, zeta_c)
                                     fi, ti, xi_new = respond(fi, ti, n, delta, vn, vc, w_rel, ri, r_eff, coef, k_c,
                                                              zeta_c, mu_c, mu_r_c, ct_c, zeta_t, xi_old, dt)
-                                    if wp.static(passes == "plain"):
-                                        due = due or ends_due(delta, vn, coef, zeta_c)
                                     if wp.static(history):
                                         if used < slots:
                                             hist_id_next[base + used] = partner
@@ -1134,14 +1140,14 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
                             for k in range(slots):
                                 if own[k] == -2 - w:
                                     xi_old = hist_xi[base + k]
-                        fi, ti, xi_new, f_wall, t_wall = wall_respond(
-                            fi, ti, xi_pos, nw, delta, vw, wi, ri, mat_i, mi, w, wall_point.shape[0], wall_table,
-                            stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, zeta_t, xi_old, dt,
-                            load_point[w], loads)
                         if wp.static(passes == "plain"):
                             due = due or wall_due(vw, nw, delta, mat_i, mi, ri, w, wall_point.shape[0], wall_table,
                                                   stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio,
                                                   dt)
+                        fi, ti, xi_new, f_wall, t_wall = wall_respond(
+                            fi, ti, xi_pos, nw, delta, vw, wi, ri, mat_i, mi, w, wall_point.shape[0], wall_table,
+                            stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, zeta_t, xi_old, dt,
+                            load_point[w], loads)
                         if loads != 0:
                             load_force[w * load_stride + i] = f_wall
                             load_torque[w * load_stride + i] = t_wall
@@ -1311,10 +1317,10 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
                         vc = vrel - wp.cross(wi * ri + wj * rj, n)
                         w_rel = wi - wj
                     vn = wp.dot(vrel, n)
+                    if wp.static(passes == "plain"):  # tested first: nothing of it lives through the law
+                        due = due or ends_due(delta, vn, coef, zeta_c)
                     fi, ti, xi_new = respond(fi, ti, n, delta, vn, vc, w_rel, ri, r_eff, coef, k_c, zeta_c, mu_c,
                                              mu_r_c, ct_c, zeta_t, xi_old, dt)
-                    if wp.static(passes == "plain"):
-                        due = due or ends_due(delta, vn, coef, zeta_c)
                     used += 1
                     max_overlap = wp.max(max_overlap, delta / wp.min(ri, rj))
             elif wp.static(walls):
@@ -1325,13 +1331,13 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
                 if delta > 0.0:
                     if wp.static(history):
                         xi_old = cand_xi[e]
+                    if wp.static(passes == "plain"):
+                        due = due or wall_due(vw, nw, delta, mat_i, mi, ri, w, wall_point.shape[0], wall_table,
+                                              stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, dt)
                     fi, ti, xi_new, f_wall, t_wall = wall_respond(
                         fi, ti, xi_pos, nw, delta, vw, wi, ri, mat_i, mi, w, wall_point.shape[0], wall_table,
                         stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, zeta_t, xi_old, dt,
                         load_point[w], loads)
-                    if wp.static(passes == "plain"):
-                        due = due or wall_due(vw, nw, delta, mat_i, mi, ri, w, wall_point.shape[0], wall_table,
-                                              stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, dt)
                     if loads != 0:
                         load_force[w * load_stride + i] = f_wall
                         load_torque[w * load_stride + i] = t_wall

@@ -222,10 +222,10 @@ def pair_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: 
                             vc = vrel - wp.cross(wa * ra + wb * rb, n)
                             w_rel = wa - wb
                         vn = wp.dot(vrel, n)
+                        if wp.static(passes == "plain"):  # tested first: nothing of it lives through the law
+                            due = due or ends_due(delta, vn, coef, zeta_c)
                         f_a, t_a, t_b, xi_a = respond_pair(n, delta, vn, vc, w_rel, ra, rb, r_eff, coef, k_c, zeta_c,
                                                            mu_c, mu_r_c, ct_c, zeta_t, xi_old, dt)
-                        if wp.static(passes == "plain"):
-                            due = due or ends_due(delta, vn, coef, zeta_c)
                         max_overlap = wp.max(max_overlap, delta / wp.min(ri, rj))
                     if first:
                         fi = fi + f_a
@@ -253,13 +253,13 @@ def pair_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: 
                     xi_old = wp.vec3()
                     if wp.static(history):
                         xi_old = cand_xi[e]
+                    if wp.static(passes == "plain"):
+                        due = due or wall_due(vw, nw, delta, mat_i, mi, ri, w, wall_point.shape[0], wall_table,
+                                              stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, dt)
                     fi, ti, xi_new, f_wall, t_wall = wall_respond(
                         fi, ti, xi_pos, nw, delta, vw, wi, ri, mat_i, mi, w, wall_point.shape[0], wall_table,
                         stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, zeta_t, xi_old, dt,
                         load_point[w], loads)
-                    if wp.static(passes == "plain"):
-                        due = due or wall_due(vw, nw, delta, mat_i, mi, ri, w, wall_point.shape[0], wall_table,
-                                              stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, dt)
                     if loads != 0:
                         load_force[w * load_stride + i] = f_wall
                         load_torque[w * load_stride + i] = t_wall
