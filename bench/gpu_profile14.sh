@@ -2,9 +2,10 @@
 # GPU calls for the every-step grid's split end steps and the step's time (run from the project
 # root after `source .gpu/env`; two parts, each one call). PART=1: the force launches with the end
 # steps inline, split and absent for the lists and the every-step grid (end_steps.py at 4M), and
-# where a step's time goes (step_profile.py: device work against wall time). PART=2: the bed's
-# every-step grid rows against Warp's example in the same process (throughput.py) and the GPU
-# checks (gpu_checks.py: K partitions bitwise one, the split passes included). JSON to $OUT, log
+# where a step's time goes (step_profile.py: device work against wall time). PART=2: the GPU
+# checks (gpu_checks.py: K partitions bitwise one, the split passes included), what bounds the
+# "ends" launch (ends_latency.py) and the bed's every-step grid rows against Warp's example in the
+# same process (throughput.py). JSON to $OUT, log
 # to $OUT/gpu_profile14_<part>.log.
 set -u
 OUT="${OUT:-bench/results}"
@@ -26,13 +27,16 @@ T0=$SECONDS
       --cases "${CASES:-frictionless_full,history_full,frictionless_every_step,history_every_step}" --tag "$TAG") \
       2>&1 | grep -v '^Module ' | tail -64
   else
-    echo "== throughput bed, ${NEIGHBOR:-every_step} (tag $TAG)"
-    (cd bench && timeout -k 5 "${LIMIT_BED:-250}" python3 throughput.py --scenes bed --sizes "${SIZES:-1000000,4000000}" \
-      --device cuda:0 --neighbor "${NEIGHBOR:-every_step}" --out "$OUT_ABS" --budget 220 --tag "${TAG}_every_step") \
-      2>&1 | grep -v '^Module ' | tail -16
-    echo "== gpu checks at $((SECONDS - T0))s"
+    echo "== gpu checks (tag $TAG)"
     (cd bench && timeout -k 5 "${LIMIT_CHECKS:-200}" python3 gpu_checks.py --device cuda:0 --out "$OUT_ABS" --tag "$TAG") \
       2>&1 | grep -v '^Module ' | grep -v '^\[{' | tail -40
+    echo "== ends latency at $((SECONDS - T0))s"
+    (cd bench && timeout -k 5 "${LIMIT_ENDS:-90}" python3 ends_latency.py --device cuda:0 --out "$OUT_ABS" \
+      --cases frictionless_full,history_full,frictionless_every_step --tag "$TAG") 2>&1 | grep -v '^Module ' | tail -6
+    echo "== throughput bed, ${NEIGHBOR:-every_step} at $((SECONDS - T0))s"
+    (cd bench && timeout -k 5 "${LIMIT_BED:-200}" python3 throughput.py --scenes bed --sizes "${SIZES:-1000000,4000000}" \
+      --device cuda:0 --neighbor "${NEIGHBOR:-every_step}" --out "$OUT_ABS" --budget 170 --tag "${TAG}_every_step") \
+      2>&1 | grep -v '^Module ' | tail -16
   fi
   echo "== done in $((SECONDS - T0))s"
 } > "$LOG" 2>&1
