@@ -38,6 +38,7 @@ wp = C.wp
 #: (label, mu, tangential, neighbor settings): the half list, the full list and the every-step grid
 CASES = (("frictionless, half list", 0.0, "viscous", ("skin", True)),
          ("history, half list", 0.5, "history", ("skin", True)),
+         ("frictionless, full list", 0.0, "viscous", ("skin", False)),
          ("history, full list", 0.5, "history", ("skin", False)),
          ("frictionless, every-step grid", 0.0, "viscous", ("every_step", True)),
          ("history, every-step grid", 0.5, "history", ("every_step", True)))

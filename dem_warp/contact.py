@@ -612,13 +612,28 @@ def contact_response(law: str, friction: bool, history: bool, rolling: bool, end
     mu_r, ct): the contact's constants (pair_constants / wall_constants); xi_old: its spring.
     ends = False: the normal law without its end steps (PASSES' "plain" pass)."""
     normal = normal_law(law, ends)
-    viscous = friction and not history
+    respond_given = response_given(friction, history, rolling)
 
     @wp.func
     def respond(fi: wp.vec3, ti: wp.vec3, n: wp.vec3, delta: float, vn: float, vc: wp.vec3, w_rel: wp.vec3,
                 ri: float, r_eff: float, coef: LawCoef, k: float, zeta: float, mu: float, mu_r: float, ct: wp.vec2,
                 zeta_t: float, xi_old: wp.vec3, dt: float):
         fk = normal(delta, vn, coef, k, zeta)
+        return respond_given(fi, ti, n, fk, vc, w_rel, ri, r_eff, mu, mu_r, ct, zeta_t, xi_old, dt)
+
+    return respond
+
+
+@functools.cache
+def response_given(friction: bool, history: bool, rolling: bool):
+    """contact_response after its normal law: respond_given(fi, ti, n, fk, vc, w_rel, ri, r_eff, mu,
+    mu_r, ct, zeta_t, xi_old, dt) -> (fi, ti, xi), fk = (F_n, k_eff, sqrt(k_eff m*)) the normal
+    law's (list_force_kernel's "ends" pass gives the end steps' fk computed apart)."""
+    viscous = friction and not history
+
+    @wp.func
+    def respond_given(fi: wp.vec3, ti: wp.vec3, n: wp.vec3, fk: wp.vec3, vc: wp.vec3, w_rel: wp.vec3, ri: float,
+                      r_eff: float, mu: float, mu_r: float, ct: wp.vec2, zeta_t: float, xi_old: wp.vec3, dt: float):
         fi = fi + n * fk[0]
         xi = wp.vec3()
         if wp.static(friction):
@@ -634,7 +649,7 @@ def contact_response(law: str, friction: bool, history: bool, rolling: bool, end
                 ti = ti + rolling_torque(w_rel, fk[0], r_eff, mu_r)
         return fi, ti, xi
 
-    return respond
+    return respond_given
 
 
 @functools.cache
@@ -1195,6 +1210,13 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     return contact_forces
 
 
+#: Due contacts per row whose end steps the "ends" pass of the list kernels computes ahead of the row's
+#: sum (list_force_kernel); a row with more does the rest inline.
+ENDS_AHEAD = 4
+EndsAt = wp.types.vector(length=ENDS_AHEAD, dtype=wp.int32)
+EndsForce = wp.types.vector(length=ENDS_AHEAD, dtype=wp.float32)
+
+
 @functools.cache
 def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False,
                       tables: bool = False, periodic: tuple = (), passes: str = "one"):
@@ -1204,20 +1226,73 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
     with history the spring lives in the candidate's own entry, read and written in place (only
     thread i touches row i; a candidate out of contact gets zero, as a slot that is dropped).
     wall_velocity, loads: as in contact_kernel. passes: PASSES (end_rows, end_count: its queue);
-    the springs are read from cand_xi and written to xi_out (the same array in one pass)."""
+    the springs are read from cand_xi and written to xi_out (the same array in one pass).
+
+    The "ends" pass first finds the row's pair contacts that are due an end step (the first
+    ENDS_AHEAD) and computes their normal law, the m-th of every row of a warp at once; then it
+    sums the row with those forces and the plain law for the rest. Inline, each row's end steps
+    ran where its due contact sat in the row: a warp ran one RK4 chain per distinct position, and
+    that launch took 0.3-0.4 ms of a 1.6-2.0 ms step at 4M (bench/ends_latency.py, H200)."""
     history = friction and slots > 0
     rolling = friction and rolling
     from .integrate import SLOTS_NEEDED
 
     ends = passes != "plain"
     pass_code = PASSES.index(passes)
-    respond = contact_response(law, friction, history, rolling, ends)
+    ahead = passes == "ends"  # end steps computed ahead of the sum; the sum's pairs take the plain law
+    respond = contact_response(law, friction, history, rolling, ends and not ahead)
+    respond_given = response_given(friction, history, rolling)
+    normal = normal_law(law, True)
+    plain_normal = normal_law(law, False)
     own_constants, pair_constants, _ = law_constants(law, tables)
     wall_overlap, _, wall_too_fast_any = wall_geometry()
     wall_respond = wall_response(law, friction, history, rolling, tables, ends)
     image = minimum_image_of(periodic)
     ends_due = ends_due_of(law)
     wall_due = wall_ends_due(law, tables)
+
+    @wp.func
+    def pair_at(c: int, xi_pos: wp.vec3, vi: wp.vec3, wi: wp.vec3, ri: float, x: wp.array[wp.vec3],
+                v: wp.array[wp.vec3], omega: wp.array[wp.vec3], radius: wp.array[wp.float32], period: wp.vec3,
+                own_law: TableRow, mat_i: int, mi: float, coef_same: LawCoef, ct_same: wp.vec2,
+                material: wp.array[wp.int32], n_materials: int, densities: wp.array[wp.float32],
+                pair_table: wp.array[TableRow], density: float, stiffness: float, zeta: float, ln_e: float,
+                modulus_pair: float, kt_ratio: float, dt: float):
+        """Candidate c seen from row i: whether they touch, then rj, n, delta, vn, vc, w_rel and
+        the pair's constants (pair_constants; zeros apart)."""
+        d = image(xi_pos - x[c], period)
+        rj = radius[c]
+        rsum = ri + rj
+        dist2 = wp.dot(d, d)
+        touch = dist2 < rsum * rsum and dist2 > 0.0
+        n = wp.vec3()
+        delta = float(0.0)
+        vn = float(0.0)
+        vc = wp.vec3()
+        w_rel = wi
+        m_eff = float(0.0)
+        r_eff = float(0.0)
+        coef = coef_same
+        k_c = float(0.0)
+        zeta_c = float(0.0)
+        mu_c = float(0.0)
+        mu_r_c = float(0.0)
+        ct_c = ct_same
+        if touch:
+            dist = wp.sqrt(dist2)
+            n = d / dist
+            delta = rsum - dist
+            m_eff, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_constants(
+                own_law, mat_i, mi, ri, coef_same, ct_same, c, rj, rsum, material, n_materials, densities,
+                pair_table, density, stiffness, zeta, ln_e, modulus_pair, kt_ratio, dt)
+            vrel = vi - v[c]
+            vc = vrel
+            if wp.static(friction):
+                wj = omega[c]
+                vc = vrel - wp.cross(wi * ri + wj * rj, n)
+                w_rel = wi - wj
+            vn = wp.dot(vrel, n)
+        return touch, rj, n, delta, vn, vc, w_rel, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c
 
     @wp.kernel(enable_backward=False, module="unique")
     def list_forces(
@@ -1290,37 +1365,63 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
         if wp.static(walls):
             wall_too_fast_any(xi_pos, vi, ri, dt, pid[i], wall_point, wall_normal, wall_lo, wall_hi, wall_velocity,
                               monitor)
+        ends_at = EndsAt()  # "ends": the row's first due pair contacts (their k) and their normal law
+        ends_fn = EndsForce()
+        ends_kn = EndsForce()
+        ends_damp = EndsForce()
+        found = int(0)
+        if wp.static(ahead):
+            for k in range(cand_count[i]):
+                c = cand[row + k * col_stride]
+                if c >= 0:
+                    touch, rj, n, delta, vn, vc, w_rel, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_at(
+                        c, xi_pos, vi, wi, ri, x, v, omega, radius, period, own_law, mat_i, mi, coef_same, ct_same,
+                        material, n_materials, densities, pair_table, density, stiffness, zeta, ln_e, modulus_pair,
+                        kt_ratio, dt)
+                    if touch:
+                        if ends_due(delta, vn, coef, zeta_c):
+                            if found < wp.static(ENDS_AHEAD):
+                                ends_at[found] = k
+                            found += 1
+            for m in range(wp.min(found, wp.static(ENDS_AHEAD))):  # the m-th of every row at once
+                c = cand[row + ends_at[m] * col_stride]
+                touch, rj, n, delta, vn, vc, w_rel, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_at(
+                    c, xi_pos, vi, wi, ri, x, v, omega, radius, period, own_law, mat_i, mi, coef_same, ct_same,
+                    material, n_materials, densities, pair_table, density, stiffness, zeta, ln_e, modulus_pair,
+                    kt_ratio, dt)
+                fk = normal(delta, vn, coef, k_c, zeta_c)
+                ends_fn[m] = fk[0]
+                ends_kn[m] = fk[1]
+                ends_damp[m] = fk[2]
+        next_end = int(0)
         for k in range(cand_count[i]):
             e = row + k * col_stride
             c = cand[e]
             xi_old = wp.vec3()
             xi_new = wp.vec3()
             if c >= 0:
-                d = image(xi_pos - x[c], period)
-                rj = radius[c]
-                rsum = ri + rj
-                dist2 = wp.dot(d, d)
-                if dist2 < rsum * rsum and dist2 > 0.0:
+                touch, rj, n, delta, vn, vc, w_rel, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_at(
+                    c, xi_pos, vi, wi, ri, x, v, omega, radius, period, own_law, mat_i, mi, coef_same, ct_same,
+                    material, n_materials, densities, pair_table, density, stiffness, zeta, ln_e, modulus_pair,
+                    kt_ratio, dt)
+                if touch:
                     if wp.static(history):  # read only in contact: a candidate apart just gets zero
                         xi_old = cand_xi[e]
-                    dist = wp.sqrt(dist2)
-                    n = d / dist
-                    delta = rsum - dist
-                    m_eff, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_constants(
-                        own_law, mat_i, mi, ri, coef_same, ct_same, c, rj, rsum, material, n_materials, densities,
-                        pair_table, density, stiffness, zeta, ln_e, modulus_pair, kt_ratio, dt)
-                    vrel = vi - v[c]
-                    vc = vrel
-                    w_rel = wi
-                    if wp.static(friction):
-                        wj = omega[c]
-                        vc = vrel - wp.cross(wi * ri + wj * rj, n)
-                        w_rel = wi - wj
-                    vn = wp.dot(vrel, n)
                     if wp.static(passes == "plain"):  # tested first: nothing of it lives through the law
                         due = due or ends_due(delta, vn, coef, zeta_c)
-                    fi, ti, xi_new = respond(fi, ti, n, delta, vn, vc, w_rel, ri, r_eff, coef, k_c, zeta_c, mu_c,
-                                             mu_r_c, ct_c, zeta_t, xi_old, dt)
+                    if wp.static(ahead):
+                        fk = plain_normal(delta, vn, coef, k_c, zeta_c)
+                        if next_end < wp.min(found, wp.static(ENDS_AHEAD)) and ends_at[next_end] == k:
+                            fk = wp.vec3(ends_fn[next_end], ends_kn[next_end], ends_damp[next_end])
+                            next_end += 1
+                        elif found > wp.static(ENDS_AHEAD):  # beyond the first ENDS_AHEAD: inline
+                            if ends_due(delta, vn, coef, zeta_c):
+                                fk = normal(delta, vn, coef, k_c, zeta_c)
+                        fi, ti, xi_new = respond_given(fi, ti, n, fk, vc, w_rel, ri, r_eff, mu_c, mu_r_c, ct_c,
+                                                       zeta_t, xi_old, dt)
+                    else:
+                        fi, ti, xi_new = respond(fi, ti, n, delta, vn, vc, w_rel, ri, r_eff, coef, k_c, zeta_c, mu_c,
+                                                 mu_r_c, ct_c, zeta_t, xi_old, dt)
                     used += 1
                     max_overlap = wp.max(max_overlap, delta / wp.min(ri, rj))
             elif wp.static(walls):
