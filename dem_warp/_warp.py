@@ -19,15 +19,9 @@ wp.config.log_level = wp.LOG_WARNING  # no per-module compile/load lines
 wp.config.enable_backward = False
 # CPU kernels at -O3 with fused multiply-adds (CUDA's defaults: -O3, fmad on): on the settled 10k bed
 # with history the force kernel ran 3.65 -> 2.62 ms a step (bench/cpu_flags.py). Every slab of a
-# run uses the same kernels, so K devices stay bitwise one device. OPT_LEVEL_VARIABLE sets another
-# level (0-3): the test suite compiles at 1 (tests/conftest.py), where compiling is most of a
-# fresh run's time and the kernels run only briefly.
-OPT_LEVEL_VARIABLE = "DEM_WARP_OPT_LEVEL"
+# run uses the same kernels, so K devices stay bitwise one device.
 if wp.config.optimization_level is None:
-    _level = os.environ.get(OPT_LEVEL_VARIABLE, "3")
-    if _level not in ("0", "1", "2", "3"):
-        raise SystemExit(f"{OPT_LEVEL_VARIABLE}={_level!r}: the kernels' optimization level must be 0, 1, 2 or 3")
-    wp.config.optimization_level = int(_level)
+    wp.config.optimization_level = 3
 _flags = wp.config.cpu_compiler_flags if wp.config.cpu_compiler_flags is not None else "-march=native"
 if "-ffp-contract" not in _flags:
     wp.config.cpu_compiler_flags = f"{_flags} -ffp-contract=fast"

@@ -1,18 +1,10 @@
 """Shared scene builders. Tests reuse a few feature sets (law, friction, walls) so that Warp
 compiles few kernel variants."""
 
-import os
-
 import numpy as np
 import pytest
 
-# Kernels at -O1 (dem_warp/_warp.py), here and in the scripts the tests start: compiling is most of
-# a fresh run's time (-O3, the default, compiled test_neighbor_list.py and test_history.py's kernels
-# ~20 % slower) and each kernel runs only briefly. Results are compared within a run, never with
-# another level's.
-os.environ.setdefault("DEM_WARP_OPT_LEVEL", "1")
-
-import dem_warp as dw  # noqa: E402
+import dem_warp as dw
 
 
 def scene(particles, material, lower=(-1, -1, -1), upper=(1, 1, 1), walls=(), gravity=(0, 0, 0), **sim):
