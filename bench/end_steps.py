@@ -7,8 +7,7 @@ it, but on a GPU the code's registers lower every warp's occupancy. This times e
 bed tiled to --n particles with the arguments a Simulation launches it with: with the end steps inline ("one"),
 split into a pass over the rows none of whose contacts is due one and a pass over the queued rest
 ("split", contact.PASSES: what a GPU device runs; "plain" its first launch alone, "ends ms" the
-difference; "split, ends a thread per row": its second launch over n threads instead of the
-capped blocks of Device.force_blocks), and with the centred law at every step ("no end steps":
+difference), and with the centred law at every step ("no end steps":
 bench/entry_phase.py's old scheme, the floor), alternated `--repeats` times with the springs
 restored before each batch. On CUDA it also reads each kernel's registers and local bytes
 per thread (cuFuncGetAttribute). Also counted on the bed as the kernels see it: the pair contacts
@@ -124,10 +123,10 @@ def main():
     made, built = {}, []
     replay = D.Device._replay
 
-    def spy(self, key, make, max_blocks=0):
+    def spy(self, key, make):
         if key not in self._recorded:
             made[key] = make()
-        return replay(self, key, make, max_blocks)
+        return replay(self, key, make)
 
     factories = {"pair_kernel": D.pair_kernel, "list_force_kernel": D.list_force_kernel}
     splits = D.splits_end_steps
@@ -174,14 +173,11 @@ def main():
             EP.use_scheme("old")
             kernels["no end steps"] = kernel("one")
             EP.use_scheme("new")
-            cmds = {k: wp.launch(kern, dim=dim, inputs=inputs, outputs=outputs, record_cmd=True,
-                                 max_blocks=d.force_blocks(k)) for k, kern in kernels.items()}
-            cmds["ends, a thread per row"] = wp.launch(kernels["ends"], dim=dim, inputs=inputs, outputs=outputs,
-                                                       record_cmd=True)
+            cmds = {k: wp.launch(kern, dim=dim, inputs=inputs, outputs=outputs, record_cmd=True)
+                    for k, kern in kernels.items()}
             count = d.end_count
             batches = {"one": [cmds["one"]], "split": [count.zero_, cmds["plain"], cmds["ends"]],
-                       "no end steps": [cmds["no end steps"]], "plain": [cmds["plain"]],
-                       "split, ends a thread per row": [count.zero_, cmds["plain"], cmds["ends, a thread per row"]]}
+                       "no end steps": [cmds["no end steps"]], "plain": [cmds["plain"]]}
             saved = wp.clone(xi)
             for batch in batches.values():  # load and run once each
                 wp.copy(xi, saved)
@@ -221,7 +217,7 @@ def main():
         D.pair_kernel, D.list_force_kernel = factories["pair_kernel"], factories["list_force_kernel"]
         D.splits_end_steps = splits
     cols = ["case", "N", "one ms", "split ms", "no end steps ms", "one/split", "split/no end steps", "plain ms",
-            "ends ms", "split, ends a thread per row ms", "queued_rows", "end_share", "warps_with_one"]
+            "ends ms", "queued_rows", "end_share", "warps_with_one"]
     if cuda:
         cols += [c for c in rows[0] if c.endswith("registers") or c.endswith("local_bytes")]
     res.doc["table"] = C.table(rows, cols, f"force launches: end steps inline (one), in their own launch "

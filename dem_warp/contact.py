@@ -857,12 +857,6 @@ def insert_candidate(cand: wp.array[wp.int32], pid: wp.array[wp.int32], base: in
 #: (bench/end_steps.py); in their own launch they cost only the rows that take them.
 PASSES = ("one", "plain", "ends")
 
-#: Thread blocks per SM of an "ends" launch (device.Device.force_blocks): its threads loop over
-#: the rows (Warp's grid-stride launch) instead of one thread per row, so that the few queued rows
-#: cost no launch of n threads, whose exits alone took 0.4-0.6 ms at 4M at the full law's
-#: registers (bench/step_profile.py, H200).
-END_STEP_BLOCKS_PER_SM = 4
-
 
 def ends_due_of(law: str):
     """due(delta, vn, coef, zeta) -> whether the law may take an end step (the "plain" pass)."""
@@ -1365,12 +1359,12 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
         if wp.static(walls):
             wall_too_fast_any(xi_pos, vi, ri, dt, pid[i], wall_point, wall_normal, wall_lo, wall_hi, wall_velocity,
                               monitor)
-        ends_at = EndsAt()  # "ends": the row's first due pair contacts (their k) and their normal law
-        ends_fn = EndsForce()
-        ends_kn = EndsForce()
-        ends_damp = EndsForce()
-        found = int(0)
-        if wp.static(ahead):
+        if wp.static(ahead):  # the row's first due pair contacts (their k) and their normal law
+            ends_at = EndsAt()
+            ends_fn = EndsForce()
+            ends_kn = EndsForce()
+            ends_damp = EndsForce()
+            found = int(0)
             for k in range(cand_count[i]):
                 c = cand[row + k * col_stride]
                 if c >= 0:
@@ -1393,20 +1387,36 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
                 ends_fn[m] = fk[0]
                 ends_kn[m] = fk[1]
                 ends_damp[m] = fk[2]
-        next_end = int(0)
+            next_end = int(0)
         for k in range(cand_count[i]):
             e = row + k * col_stride
             c = cand[e]
             xi_old = wp.vec3()
             xi_new = wp.vec3()
             if c >= 0:
-                touch, rj, n, delta, vn, vc, w_rel, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_at(
-                    c, xi_pos, vi, wi, ri, x, v, omega, radius, period, own_law, mat_i, mi, coef_same, ct_same,
-                    material, n_materials, densities, pair_table, density, stiffness, zeta, ln_e, modulus_pair,
-                    kt_ratio, dt)
-                if touch:
+                # pair_at's arithmetic, inline: through a function the plain pass ran 0.71 -> 1.02 ms
+                # (frictionless full list at 4M, H200, bench/end_steps.py)
+                d = image(xi_pos - x[c], period)
+                rj = radius[c]
+                rsum = ri + rj
+                dist2 = wp.dot(d, d)
+                if dist2 < rsum * rsum and dist2 > 0.0:
                     if wp.static(history):  # read only in contact: a candidate apart just gets zero
                         xi_old = cand_xi[e]
+                    dist = wp.sqrt(dist2)
+                    n = d / dist
+                    delta = rsum - dist
+                    m_eff, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_constants(
+                        own_law, mat_i, mi, ri, coef_same, ct_same, c, rj, rsum, material, n_materials, densities,
+                        pair_table, density, stiffness, zeta, ln_e, modulus_pair, kt_ratio, dt)
+                    vrel = vi - v[c]
+                    vc = vrel
+                    w_rel = wi
+                    if wp.static(friction):
+                        wj = omega[c]
+                        vc = vrel - wp.cross(wi * ri + wj * rj, n)
+                        w_rel = wi - wj
+                    vn = wp.dot(vrel, n)
                     if wp.static(passes == "plain"):  # tested first: nothing of it lives through the law
                         due = due or ends_due(delta, vn, coef, zeta_c)
                     if wp.static(ahead):

@@ -23,7 +23,7 @@ import warp as wp
 
 from . import grid as grid_mod
 from .census import CENSUS_SIZE, owned_census
-from .contact import END_STEP_BLOCKS_PER_SM, TableRow, contact_kernel, list_force_kernel, pack_springs
+from .contact import TableRow, contact_kernel, list_force_kernel, pack_springs
 from .half_list import gather_kernel, link_pairs, pair_kernel
 from .exchange import PrefixSelector
 from .integrate import DISPLACEMENT, LIST_NEEDED, MONITOR_SIZE, REMOVED, integrate_kernel
@@ -162,14 +162,7 @@ class Device:
         self.end_rows = wp.zeros(cap if self.split_end_steps else 1, dtype=wp.int32, device=self.device)
         self.end_count = wp.zeros(1, dtype=wp.int32, device=self.device)
 
-    def force_blocks(self, passes: str) -> int:
-        """max_blocks of a force launch (contact.END_STEP_BLOCKS_PER_SM): capped for the "ends"
-        pass on a GPU, else 0 (one thread per row)."""
-        if passes != "ends" or not self.device.is_cuda:
-            return 0
-        return END_STEP_BLOCKS_PER_SM * self.device.sm_count
-
-    def _replay(self, key, make, max_blocks: int = 0):
+    def _replay(self, key, make):
         """Launch make() -> (kernel, dim, inputs, outputs). With contact candidates the launch is
         recorded after each grid build and replayed until the next: between rebuilds the arrays
         are the same objects, and packing a force kernel's 40 arguments costs more host time
@@ -177,12 +170,11 @@ class Device:
         device threads once Warp's module loads are serialised (_warp.py)."""
         if not self.model.listed:
             kernel, dim, inputs, outputs = make()
-            wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, max_blocks=max_blocks)
+            wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs)
             return
         if key not in self._recorded:
             kernel, dim, inputs, outputs = make()  # (a launch of no threads records nothing: None)
-            self._recorded[key] = wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, record_cmd=True,
-                                            max_blocks=max_blocks)
+            self._recorded[key] = wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, record_cmd=True)
         if self._recorded[key] is not None:
             self._recorded[key].launch()
 
@@ -315,17 +307,16 @@ class Device:
             for p in passes:
                 if loads:  # a frame's step: launched apart, the recorded launches stay as they are
                     kernel, dim, inputs, outputs = launch(True, p)
-                    wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, max_blocks=self.force_blocks(p))
+                    wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs)
                 else:  # (with the springs double-buffered, each buffer's launches are recorded apart)
-                    self._replay(("force", p, cl.xi.ptr), lambda p=p: launch(passes=p), self.force_blocks(p))
+                    self._replay(("force", p, cl.xi.ptr), lambda p=p: launch(passes=p))
             if self.newton:
                 self._replay(("gather", cl.xi.ptr), gather)
             cl.swap_springs()
         else:
             inputs, outputs = self._contact_args(loads)
             for p in self._passes():
-                wp.launch(contact_kernel(*m.features, passes=p), dim=self.n, inputs=inputs, outputs=outputs,
-                          max_blocks=self.force_blocks(p))
+                wp.launch(contact_kernel(*m.features, passes=p), dim=self.n, inputs=inputs, outputs=outputs)
             if m.slots:
                 s.swap_history()
         self._timed("force", t0)
