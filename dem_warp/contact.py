@@ -1204,8 +1204,8 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     return contact_forces
 
 
-#: Due contacts per row whose end steps the "ends" pass of the list kernels computes ahead of the row's
-#: sum (list_force_kernel); a row with more does the rest inline.
+#: Due contacts per row whose end steps list_force_kernel's "ends" pass computes ahead of the row's
+#: sum; a row with more does the rest inline (as the half list's and the every-step grid's do all).
 ENDS_AHEAD = 4
 EndsAt = wp.types.vector(length=ENDS_AHEAD, dtype=wp.int32)
 EndsForce = wp.types.vector(length=ENDS_AHEAD, dtype=wp.float32)
@@ -1226,7 +1226,8 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
     ENDS_AHEAD) and computes their normal law, the m-th of every row of a warp at once; then it
     sums the row with those forces and the plain law for the rest. Inline, each row's end steps
     ran where its due contact sat in the row: a warp ran one RK4 chain per distinct position, and
-    that launch took 0.3-0.4 ms of a 1.6-2.0 ms step at 4M (bench/ends_latency.py, H200)."""
+    that launch took 0.30-0.41 ms of a 1.6-2.0 ms step at 4M; ahead, 0.12-0.17 ms
+    (bench/ends_latency.py, bench/end_steps.py, H200)."""
     history = friction and slots > 0
     rolling = friction and rolling
     from .integrate import SLOTS_NEEDED
