@@ -899,6 +899,15 @@ def queue_end_step_row(i: int, end_rows: wp.array[wp.int32], end_count: wp.array
     end_rows[wp.atomic_add(end_count, 0, 1)] = i
 
 
+def build_features(friction: bool, walls: bool, slots: int, dense: bool, periodic: tuple, ring: bool) -> tuple:
+    """contact_kernel's features for the list build (build=True) of a model: the build reads the
+    springs (history: friction and slots) and the geometry, but no law, constant or spin, so every
+    law, material table and rolling setting shares one module (CI compiled 50 build variants for 19
+    force variants before)."""
+    history = friction and slots > 0
+    return ("hooke", history, walls, slots if history else 0, False, dense, False, periodic, ring)
+
+
 @functools.cache
 def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False, dense: bool = False,
                    tables: bool = False, periodic: tuple = (), ring: bool = False, build: bool = False,
@@ -930,6 +939,10 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     passes: PASSES (end_rows, end_count: its queue), as list_force_kernel's; the "ends" pass reads
     the same slots (hist_id, hist_xi) and overwrites the row's f, torque and next slots.
     """
+    if build:  # one module per distinct build, whatever the law
+        features = build_features(friction, walls, slots, dense, periodic, ring)
+        if (law, friction, walls, slots, rolling, dense, tables, periodic, ring) != features:
+            return contact_kernel(*features, build=True)
     wrap_x = "x" in periodic and not ring
     wrap_y = "y" in periodic
     wrap_z = "z" in periodic
