@@ -177,7 +177,7 @@ def main():
                     for k, kern in kernels.items()}
             count = d.end_count
             batches = {"one": [cmds["one"]], "split": [count.zero_, cmds["plain"], cmds["ends"]],
-                       "no end steps": [cmds["no end steps"]], "plain": [cmds["plain"]]}
+                       "no end steps": [cmds["no end steps"]], "plain": [count.zero_, cmds["plain"]]}
             saved = wp.clone(xi)
             for batch in batches.values():  # load and run once each
                 wp.copy(xi, saved)
