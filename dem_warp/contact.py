@@ -71,7 +71,8 @@ force kernel their registers slow every warp 2-2.4x (bench/end_steps.py, H100). 
 the force kernels (the list's and the every-step grid's) run as two launches (PASSES): the
 centred law on every row with a cheap test of each contact (*_ends_due), queueing the rows where
 one is due, then those rows again with the end steps from the same springs (double-buffered),
-which overwrites the first launch's results for them: the same forces as one pass. The CPU keeps one pass (device.splits_end_steps).
+which overwrites the first launch's results for them: the same forces as one pass. The CPU
+keeps one pass (device.splits_end_steps).
 Tangential (only compiled when mu > 0), on the relative velocity v_t at the contact point
 (spin included), with the matching torque -r_i n x F_t:
 - "viscous" (default): history-free regularised Coulomb friction,
@@ -1260,47 +1261,31 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
     wall_due = wall_ends_due(law, tables)
 
     @wp.func
-    def pair_at(c: int, xi_pos: wp.vec3, vi: wp.vec3, wi: wp.vec3, ri: float, x: wp.array[wp.vec3],
-                v: wp.array[wp.vec3], omega: wp.array[wp.vec3], radius: wp.array[wp.float32], period: wp.vec3,
-                own_law: TableRow, mat_i: int, mi: float, coef_same: LawCoef, ct_same: wp.vec2,
-                material: wp.array[wp.int32], n_materials: int, densities: wp.array[wp.float32],
-                pair_table: wp.array[TableRow], density: float, stiffness: float, zeta: float, ln_e: float,
-                modulus_pair: float, kt_ratio: float, dt: float):
-        """Candidate c seen from row i: whether they touch, then rj, n, delta, vn, vc, w_rel and
-        the pair's constants (pair_constants; zeros apart)."""
+    def pair_law_at(c: int, xi_pos: wp.vec3, vi: wp.vec3, ri: float, x: wp.array[wp.vec3], v: wp.array[wp.vec3],
+                    radius: wp.array[wp.float32], period: wp.vec3, own_law: TableRow, mat_i: int, mi: float,
+                    coef_same: LawCoef, ct_same: wp.vec2, material: wp.array[wp.int32], n_materials: int,
+                    densities: wp.array[wp.float32], pair_table: wp.array[TableRow], density: float,
+                    stiffness: float, zeta: float, ln_e: float, modulus_pair: float, kt_ratio: float, dt: float):
+        """What the normal law of row i and candidate c reads (the "ends" pass's look-ahead):
+        whether they touch, then delta, vn and the pair's (coef, k, zeta); zeros apart."""
         d = image(xi_pos - x[c], period)
         rj = radius[c]
         rsum = ri + rj
         dist2 = wp.dot(d, d)
         touch = dist2 < rsum * rsum and dist2 > 0.0
-        n = wp.vec3()
         delta = float(0.0)
         vn = float(0.0)
-        vc = wp.vec3()
-        w_rel = wi
-        m_eff = float(0.0)
-        r_eff = float(0.0)
         coef = coef_same
         k_c = float(0.0)
         zeta_c = float(0.0)
-        mu_c = float(0.0)
-        mu_r_c = float(0.0)
-        ct_c = ct_same
         if touch:
             dist = wp.sqrt(dist2)
-            n = d / dist
             delta = rsum - dist
             m_eff, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_constants(
                 own_law, mat_i, mi, ri, coef_same, ct_same, c, rj, rsum, material, n_materials, densities,
                 pair_table, density, stiffness, zeta, ln_e, modulus_pair, kt_ratio, dt)
-            vrel = vi - v[c]
-            vc = vrel
-            if wp.static(friction):
-                wj = omega[c]
-                vc = vrel - wp.cross(wi * ri + wj * rj, n)
-                w_rel = wi - wj
-            vn = wp.dot(vrel, n)
-        return touch, rj, n, delta, vn, vc, w_rel, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c
+            vn = wp.dot(vi - v[c], d / dist)
+        return touch, delta, vn, coef, k_c, zeta_c
 
     @wp.kernel(enable_backward=False, module="unique")
     def list_forces(
@@ -1382,10 +1367,9 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
             for k in range(cand_count[i]):
                 c = cand[row + k * col_stride]
                 if c >= 0:
-                    touch, rj, n, delta, vn, vc, w_rel, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_at(
-                        c, xi_pos, vi, wi, ri, x, v, omega, radius, period, own_law, mat_i, mi, coef_same, ct_same,
-                        material, n_materials, densities, pair_table, density, stiffness, zeta, ln_e, modulus_pair,
-                        kt_ratio, dt)
+                    touch, delta, vn, coef, k_c, zeta_c = pair_law_at(
+                        c, xi_pos, vi, ri, x, v, radius, period, own_law, mat_i, mi, coef_same, ct_same, material,
+                        n_materials, densities, pair_table, density, stiffness, zeta, ln_e, modulus_pair, kt_ratio, dt)
                     if touch:
                         if ends_due(delta, vn, coef, zeta_c):
                             if found < wp.static(ENDS_AHEAD):
@@ -1393,10 +1377,9 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
                             found += 1
             for m in range(wp.min(found, wp.static(ENDS_AHEAD))):  # the m-th of every row at once
                 c = cand[row + ends_at[m] * col_stride]
-                touch, rj, n, delta, vn, vc, w_rel, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_at(
-                    c, xi_pos, vi, wi, ri, x, v, omega, radius, period, own_law, mat_i, mi, coef_same, ct_same,
-                    material, n_materials, densities, pair_table, density, stiffness, zeta, ln_e, modulus_pair,
-                    kt_ratio, dt)
+                touch, delta, vn, coef, k_c, zeta_c = pair_law_at(
+                    c, xi_pos, vi, ri, x, v, radius, period, own_law, mat_i, mi, coef_same, ct_same, material,
+                    n_materials, densities, pair_table, density, stiffness, zeta, ln_e, modulus_pair, kt_ratio, dt)
                 fk = normal(delta, vn, coef, k_c, zeta_c)
                 ends_fn[m] = fk[0]
                 ends_kn[m] = fk[1]
@@ -1408,8 +1391,8 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
             xi_old = wp.vec3()
             xi_new = wp.vec3()
             if c >= 0:
-                # pair_at's arithmetic, inline: through a function the plain pass ran 0.71 -> 1.02 ms
-                # (frictionless full list at 4M, H200, bench/end_steps.py)
+                # inline, not through pair_law_at: with the pair's arithmetic in a function the plain pass
+                # ran 0.71 -> 1.02 ms (frictionless full list at 4M, H200, bench/end_steps.py)
                 d = image(xi_pos - x[c], period)
                 rj = radius[c]
                 rsum = ri + rj
