@@ -21,16 +21,11 @@ import numpy as np
 import beds as B
 import common as C
 from dem_warp import device as D
+from step_profile import CASES
 
 dw = C.dw
 wp = C.wp
 
-#: name -> (mu, tangential, neighbor overrides)
-CASES = {
-    "frictionless_full": (0.0, "viscous", ["neighbor.list='skin'", "neighbor.newton=false"]),
-    "history_full": (0.5, "history", ["neighbor.list='skin'", "neighbor.newton=false"]),
-    "frictionless_every_step": (0.0, "viscous", ["neighbor.list='every_step'"]),
-}
 
 
 def main():
@@ -43,8 +38,11 @@ def main():
     cuda = args.device.startswith("cuda")
     n = args.n or (4_000_000 if cuda else 10_000)
     cases = args.cases.split(",")
-    if args.quick:
-        n, args.launches, args.repeats, cases = 10_000, 2, 1, cases[:1]
+    unknown = [c for c in cases if c not in CASES]
+    if unknown:
+        ap.error(f"--cases: {', '.join(unknown)} not one of {', '.join(CASES)}")
+    if args.quick:  # the half list: the bench smoke test's end_steps.py compiles its passes already
+        n, args.launches, args.repeats, cases = 10_000, 2, 1, ["history_half"]
     tx, ty = B.tiles_for(n)
     pos, upper = B.tiled(tx, ty)
     res = C.Results(args, "ends_latency", n=len(pos), launches=args.launches,

@@ -1,7 +1,7 @@
 """Forces from the contact candidates with each pair evaluated once (Newton's third law).
 
-neighbor.newton = true (the default "auto" on CPU devices) splits contact.list_force_kernel's work over the same rows
-(neighbour.py) in two launches, with links made once per list build (link_pairs):
+neighbor.newton = true (the default "auto" on CPU devices) splits contact.list_force_kernel's work
+over the same rows (neighbour.py) in two launches, with links made once per list build (link_pairs):
 - pair_kernel: a pair is evaluated by the row of its lower id (the owned partner's row when the
   other is a ghost: a ghost has no row), always in the orientation of the lower id: the same
   inputs give the same bits on every device, so a pair across a split plane, evaluated on both

@@ -37,6 +37,9 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
     # the end steps inline, split into their own launch and absent timed in one run; the split queued rows
     ("end_steps", lambda d: all(r["one ms"] > 0 and r["split ms"] > 0 and r["no end steps ms"] > 0 for r in d["rows"])
      and sum(r["queued_rows"] for r in d["rows"]) > 0),
+    # the ends pass timed with its queue whole, cut and sorted; a queue there was
+    ("ends_latency", lambda d: all(r["all ms"] > 0 and r["1 row ms"] > 0 for r in d["rows"])
+     and sum(r["queued"] for r in d["rows"]) > 0),
     # the step's wall time (and on CUDA its device work) per case
     ("step_profile", lambda d: all(r["wall ms"] > 0 and r["Mps/s"] > 0 for r in d["rows"])),
     # the phases of 1 and 2 devices account for every owned particle

@@ -196,7 +196,7 @@ def test_end_steps_in_their_own_launch(monkeypatch):
     rows where a contact is due an end step, then those rows again with the end steps, from the
     same double-buffered springs), forced on the CPU: hertz at e = 0.5 and 10.3 steps per contact
     within the one-pass test's bounds (the plain centred law: 3.5 %). Hooke's end steps under the
-    split are test_neighbor_list's (bitwise the one pass)."""
+    split are test_neighbor_list's (K devices bitwise one, the one pass to round-off)."""
     import dem_warp.device
 
     monkeypatch.setattr(dem_warp.device, "splits_end_steps", lambda device: True)

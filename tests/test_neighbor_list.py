@@ -119,7 +119,7 @@ def test_each_pair_once_equals_both_rows():
     assert np.abs(a["contact_displacement"] - g["contact_displacement"]).max() < 1e-3 * springs
 
 
-def split_run(monkeypatch, devices, split, neighbor, steps=600):
+def split_run(monkeypatch, devices, split, neighbor, steps=400):
     """history_break on `devices` CPU devices with contact.PASSES' split forced on or off: the
     gathered state, the rows its second launches did again, and the list rebuilds."""
     import dem_warp.device
@@ -146,9 +146,9 @@ def test_end_steps_in_their_own_launch(monkeypatch, neighbor):
     those of test_each_pair_once_equals_both_rows (1e-4 of the 4 mm radius and of the ~0.5 m/s
     speeds; measured <= 1.4e-9 m and 5.3e-7 m/s); the split without its second launch (no end
     steps) is 1.6e-5 m and 1.3e-2 m/s off, so the bounds see a queue that does not work."""
-    want, _, _ = split_run(monkeypatch, 1, False, neighbor, 400)
-    one, _, _ = split_run(monkeypatch, 1, True, neighbor, 400)
-    got, queued, rebuilds = split_run(monkeypatch, 2, True, neighbor, 400)
+    want, _, _ = split_run(monkeypatch, 1, False, neighbor)
+    one, _, _ = split_run(monkeypatch, 1, True, neighbor)
+    got, queued, rebuilds = split_run(monkeypatch, 2, True, neighbor)
     for key in FIELDS:
         assert np.array_equal(got[key], one[key]), key
     assert queued > 50  # contacts began and ended: the second pass ran
