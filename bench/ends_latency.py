@@ -21,9 +21,8 @@ import numpy as np
 import beds as B
 import common as C
 from dem_warp import device as D
-from step_profile import CASES
+from step_profile import CASES, case_simulation, chosen_cases
 
-dw = C.dw
 wp = C.wp
 
 
@@ -37,10 +36,7 @@ def main():
     args = ap.parse_args()
     cuda = args.device.startswith("cuda")
     n = args.n or (4_000_000 if cuda else 10_000)
-    cases = args.cases.split(",")
-    unknown = [c for c in cases if c not in CASES]
-    if unknown:
-        ap.error(f"--cases: {', '.join(unknown)} not one of {', '.join(CASES)}")
+    cases = chosen_cases(ap, args.cases)
     if args.quick:  # the half list: the bench smoke test's end_steps.py compiles its passes already
         n, args.launches, args.repeats, cases = 10_000, 2, 1, ["history_half"]
     tx, ty = B.tiles_for(n)
@@ -60,12 +56,8 @@ def main():
     rows = []
     try:
         for name in cases:
-            mu, tangential, overrides = CASES[name]
-            sc = B.scene(upper, len(pos), 1, friction=mu, tangential=tangential).with_overrides(overrides)
-            slots = sc.material.contact_slots if tangential == "history" else 0
-            sim = dw.Simulation(sc, devices=[args.device], initial=B.state(pos, mu > 0, slots))
+            sim = case_simulation(name, pos, upper, args.device)
             d = sim.devices[0]
-            C.warm_up(sim, 20)
             if sim.model.listed:
                 sim.step(1)
                 key = next(k for k in d._recorded if k[:2] == ("force", "plain"))

@@ -34,6 +34,25 @@ CASES = {
 }
 
 
+def chosen_cases(ap, text: str) -> list:
+    """The --cases names, each checked against CASES (an unknown one ends the run with its name)."""
+    cases = text.split(",")
+    unknown = [c for c in cases if c not in CASES]
+    if unknown:
+        ap.error(f"--cases: {', '.join(unknown)} not one of {', '.join(CASES)}")
+    return cases
+
+
+def case_simulation(name: str, pos, upper, device: str):
+    """CASES[name] on the tiled settled bed (pos, upper) on one device, warmed up through a rebuild."""
+    mu, tangential, overrides = CASES[name]
+    sc = B.scene(upper, len(pos), 1, friction=mu, tangential=tangential).with_overrides(overrides)
+    slots = sc.material.contact_slots if tangential == "history" else 0
+    sim = dw.Simulation(sc, devices=[device], initial=B.state(pos, mu > 0, slots))
+    C.warm_up(sim, 20)
+    return sim
+
+
 def wall_per_step(sim, steps: int, device: str) -> float:
     C.sync(device)
     t0 = time.perf_counter()
@@ -65,10 +84,7 @@ def main():
     args = ap.parse_args()
     cuda = args.device.startswith("cuda")
     n = args.n or (4_000_000 if cuda else 10_000)
-    cases = args.cases.split(",")
-    unknown = [c for c in cases if c not in CASES]
-    if unknown:
-        ap.error(f"--cases: {', '.join(unknown)} not one of {', '.join(CASES)}")
+    cases = chosen_cases(ap, args.cases)
     if args.quick:
         n, args.steps, cases = 10_000, 5, cases[:1]
     tx, ty = B.tiles_for(n)
@@ -80,11 +96,7 @@ def main():
     for name in cases:
         if res.over_budget():
             break
-        mu, tangential, overrides = CASES[name]
-        sc = B.scene(upper, len(pos), 1, friction=mu, tangential=tangential).with_overrides(overrides)
-        slots = sc.material.contact_slots if tangential == "history" else 0
-        sim = dw.Simulation(sc, devices=[args.device], initial=B.state(pos, mu > 0, slots))
-        C.warm_up(sim, 20)
+        sim = case_simulation(name, pos, upper, args.device)
         wall = wall_per_step(sim, args.steps, args.device)
         acts = activities(sim, args.steps, args.device) if cuda else {}
         wall = min(wall, wall_per_step(sim, args.steps, args.device))
