@@ -27,6 +27,7 @@ wp = C.wp
 #: name -> (mu, tangential, neighbor overrides)
 CASES = {
     "frictionless_full": (0.0, "viscous", ["neighbor.list='skin'", "neighbor.newton=false"]),
+    "friction_full": (0.5, "viscous", ["neighbor.list='skin'", "neighbor.newton=false"]),
     "history_full": (0.5, "history", ["neighbor.list='skin'", "neighbor.newton=false"]),
     "history_half": (0.5, "history", ["neighbor.list='skin'", "neighbor.newton=true"]),
     "frictionless_every_step": (0.0, "viscous", ["neighbor.list='every_step'"]),

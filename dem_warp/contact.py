@@ -912,7 +912,7 @@ def build_features(friction: bool, walls: bool, slots: int, dense: bool, periodi
 @functools.cache
 def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False, dense: bool = False,
                    tables: bool = False, periodic: tuple = (), ring: bool = False, build: bool = False,
-                   passes: str = "one"):
+                   passes: str = "one", max_registers: int = -1):
     """The contact_forces kernel for one feature set (cached: one module per variant).
 
     dense: the grid also has a cell-start table over the device's window (a count per cell and
@@ -939,6 +939,7 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     load_force / load_torque[w * load_stride + i] (rows zeroed before), for walls.sum_loads.
     passes: PASSES (end_rows, end_count: its queue), as list_force_kernel's; the "ends" pass reads
     the same slots (hist_id, hist_xi) and overwrites the row's f, torque and next slots.
+    max_registers: as list_force_kernel's.
     """
     if build:  # one module per distinct build, whatever the law
         features = build_features(friction, walls, slots, dense, periodic, ring)
@@ -964,7 +965,9 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     wall_due = wall_ends_due(law, tables)
     SlotIds = wp.types.vector(length=max(slots, 1), dtype=wp.int32)
 
-    @wp.kernel(enable_backward=False, module="unique")
+    cap = plain_register_cap("grid", law, friction, history, rolling, tables, periodic, passes, max_registers)
+
+    @wp.kernel(enable_backward=False, module="unique", cuda_max_registers=cap)
     def contact_forces(
         x: wp.array[wp.vec3],
         v: wp.array[wp.vec3],
@@ -1218,6 +1221,24 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
     return contact_forces
 
 
+#: CUDA register caps per thread of the "plain" force launch, by (kernel, law, friction, history), for
+#: the variants bench/registers.py measured on the 4M bed (H100, results/registers_h100.json): with
+#: more warps resident the partners' gathers hide better than the spills cost. Others keep the
+#: compiler's choice.
+PLAIN_REGISTERS = {("list", "hertz", False, False): 64, ("list", "hertz", True, False): 64}
+
+
+def plain_register_cap(kernel: str, law: str, friction: bool, history: bool, rolling: bool, tables: bool,
+                       periodic: tuple, passes: str, max_registers: int = -1):
+    """The register cap of one force kernel variant (None: no cap): max_registers when >= 0 (0 for
+    none), else PLAIN_REGISTERS's for a plain pass without rolling, tables or periodic axes."""
+    if max_registers >= 0:
+        return max_registers or None
+    if passes != "plain" or rolling or tables or periodic:
+        return None
+    return PLAIN_REGISTERS.get((kernel, law, friction, history))
+
+
 #: Due contacts per row whose end steps list_force_kernel's "ends" pass computes ahead of the row's
 #: sum; a row with more does the rest inline (as the half list's and the every-step grid's do all).
 ENDS_AHEAD = 4
@@ -1227,7 +1248,7 @@ EndsForce = wp.types.vector(length=ENDS_AHEAD, dtype=wp.float32)
 
 @functools.cache
 def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False,
-                      tables: bool = False, periodic: tuple = (), passes: str = "one"):
+                      tables: bool = False, periodic: tuple = (), passes: str = "one", max_registers: int = -1):
     """Forces from the contact candidates (neighbour.py) instead of the grid: for each owned i,
     its row of candidates in partner-id order (so the force sum does not depend on when the list
     was built, nor on the array order), each a pair or a wall with the laws of contact_kernel;
@@ -1235,6 +1256,7 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
     thread i touches row i; a candidate out of contact gets zero, as a slot that is dropped).
     wall_velocity, loads: as in contact_kernel. passes: PASSES (end_rows, end_count: its queue);
     the springs are read from cand_xi and written to xi_out (the same array in one pass).
+    max_registers: a CUDA register cap per thread (0: the compiler's choice; -1: plain_register_cap's).
 
     The "ends" pass first finds the row's pair contacts that are due an end step (the first
     ENDS_AHEAD) and computes their normal law, the m-th of every row of a warp at once; then it
@@ -1287,7 +1309,9 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
             vn = wp.dot(vi - v[c], d / dist)
         return touch, delta, vn, coef, k_c, zeta_c
 
-    @wp.kernel(enable_backward=False, module="unique")
+    cap = plain_register_cap("list", law, friction, history, rolling, tables, periodic, passes, max_registers)
+
+    @wp.kernel(enable_backward=False, module="unique", cuda_max_registers=cap)
     def list_forces(
         x: wp.array[wp.vec3],
         v: wp.array[wp.vec3],
