@@ -12,13 +12,19 @@ partitions on one GPU; wall time of the thread pool on CPU), particles and bytes
 many more the grid's two-column send moves than the exact (prefix) set, and the exchange share
 of the step.
 
-    python bench/exchange.py [--device cuda:0] [--quick]
+--scene bed: the scene users run instead, the settled dense bed with friction history (beds.py,
+tiled to n per slab, K = 2 and 4 slabs along x) with contact candidates (the exchange at a rebuild,
+every 68-203 steps there, a ghost refresh between), both selections, over 200 steps; and the same
+bed on one device in the same run (`step_ratio_vs_one`: what partitioning costs).
+
+    python bench/exchange.py [--device cuda:0] [--quick] [--scene gas|bed]
 """
 
 from __future__ import annotations
 
 import warp as wp
 
+import beds as B
 import common as C
 
 dw = C.dw
@@ -54,11 +60,60 @@ def run_case(scene, initial, k, device, selection, warm, steps, listed=False):
     return out
 
 
+def bed_rows(args, res, cuda: bool) -> list:
+    """--scene bed: the settled bed with history, n per slab, K slabs, both selections with the list,
+    against the same bed on one device."""
+    ks, n, steps = ([2] if args.quick else [2, 4]), (1_000_000 if cuda else 5_000), (20 if args.quick else 200)
+    if args.quick:
+        n = 5_000
+    rows = []
+    for k in ks:
+        if res.over_budget():
+            print("budget reached: skipping the rest")
+            break
+        pos, upper = B.tiled(*B.tiles_for(k * n))
+        scene = B.scene(upper, len(pos), k)
+        initial = B.state(pos, True, scene.material.contact_slots)
+        one = run_case(B.scene(upper, len(pos), 1), initial, 1, args.device, "grid", 20, steps, listed=True)
+        for sel in ("grid", "prefix"):
+            row = run_case(scene, initial, k, args.device, sel, 20, steps, listed=True)
+            row["step_ratio_vs_one"] = one["step_s"] / row["step_s"]
+            row["one_device_step_s"] = one["step_s"]
+            res.add(row)
+            rows.append(row)
+            print(f"bed K={k} n={n} {sel}+list: step {row['step_s'] * 1e3:.3f} ms (one device "
+                  f"{one['step_s'] * 1e3:.3f}), share {row['exchange_share']:.3f}, rebuild every "
+                  f"{row['rebuild_interval']:.0f}", flush=True)
+        g, p = rows[-2], rows[-1]
+        for row in (g, p):
+            row["step_ratio_prefix_over_grid"] = p["step_s"] / g["step_s"]
+            row["exchange_ratio_prefix_over_grid"] = p["exchange_s"] / g["exchange_s"] if g["exchange_s"] else float("inf")
+    return rows
+
+
 def main():
     ap = C.parser(__doc__.splitlines()[0])
+    ap.add_argument("--scene", default="gas", choices=("gas", "bed"),
+                    help="gas: the walled lattice gas (default); bed: the settled dense bed with history")
     args = ap.parse_args()
     wp.init()
     cuda = wp.get_device(args.device).is_cuda
+    if args.scene == "bed":
+        res = C.Results(args, "exchange_bed", scene="bed")
+        rows = bed_rows(args, res, cuda)
+        for r in rows:
+            r.update({"step ms": r["step_s"] * 1e3, "one device ms": r["one_device_step_s"] * 1e3,
+                      "select us": r["select_s"] * 1e6, "transfer us": r["transfer_s"] * 1e6,
+                      "share %": 100 * r["exchange_share"], "rebuild every": r["rebuild_interval"]})
+        res.doc["table"] = C.table(rows, ["K", "n_per_device", "selection", "step ms", "one device ms",
+                                          "step_ratio_vs_one", "select us", "transfer us", "share %",
+                                          "step_ratio_prefix_over_grid", "rebuild every", "fallbacks"],
+                                   f"exchange on the settled bed with history, {args.device} "
+                                   f"({res.doc['machine']['device_name']})")
+        res.save()
+        print(res.doc["table"])
+        print(f"wrote {res.path}")
+        return
     if args.quick:
         ks, ns, steps = [2, 4], [2000], 3
     elif cuda:

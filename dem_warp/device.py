@@ -53,6 +53,8 @@ class Device:
         self.index = index
         self.device = wp.get_device(warp_device)
         self.stream = wp.Stream(self.device) if self.device.is_cuda else None
+        # recorded after this slab's ghost refresh copies: the owners' next writes wait on it (CUDA)
+        self.ghosts_read = wp.Event(self.device) if self.device.is_cuda else None
         n = len(particles["id"])
         self.n = n
         self.host_bounds = np.array([0, n, n, 0, 0, 0, 0])
@@ -477,10 +479,13 @@ class Device:
         return {"left": (self.state, int(b[OWNED_START]), int(b[FIRST_COLUMN_END] - b[OWNED_START])),
                 "right": (self.state, int(b[LAST_COLUMN_START]), int(b[OWNED_END] - b[LAST_COLUMN_START]))}
 
-    def refresh_ghosts(self, left, right, copy_run, strict: bool = True) -> str | None:
+    def refresh_ghosts(self, left, right, copy_run, strict: bool = True, host_sync: bool = True) -> str | None:
         """Copy the neighbours' runs (x, v, omega) over this slab's left and right ghosts. A run
         that does not match the ghosts it stands for is an error; with strict=False (a refresh
-        before the rebuild decision) the side is skipped and the message returned instead."""
+        before the rebuild decision) the side is skipped and the message returned instead.
+        On CUDA the owners integrate in place next step, on their own streams, so the copies must
+        have read first: host_sync waits for them here; without it the copies end in the event
+        ghosts_read, which the owners' streams wait on (Simulation._refresh_ghosts: no host sync)."""
         t0 = time.perf_counter()
         b = self.host_bounds
         broken = None
@@ -496,8 +501,11 @@ class Device:
                     continue
                 self.counts["bytes_received"] += copy_run(*run, self.state, offset, stream=self.stream,
                                                           fields=self.state.dynamic)
-            if self.stream is not None:  # the owners integrate in place next step, on their own streams:
-                wp.synchronize_stream(self.stream)  # the copies must have read this step's values first
+            if self.stream is not None:
+                if host_sync:
+                    wp.synchronize_stream(self.stream)
+                else:
+                    self.stream.record_event(self.ghosts_read)
         self._timed("transfer", t0)
         return broken
 

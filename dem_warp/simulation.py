@@ -538,8 +538,17 @@ class Simulation:
         fields = self.devices[0].state.dynamic
         incoming = self.transport.exchange(outgoing, self._arriving(), self._by_index, fields=fields)
         dec = self.decomposition
+        # the runs are the owners' own arrays (staged copies over MPI): the owners' streams wait for the
+        # copies on the device, not a host sync per slab and step
+        local = isinstance(self.transport, LocalTransport)
         self._map(lambda d: d.refresh_ghosts(incoming.get((dec.left_of(d.index), d.index, RIGHT)),
-                                             incoming.get((dec.right_of(d.index), d.index, LEFT)), copy_run))
+                                             incoming.get((dec.right_of(d.index), d.index, LEFT)), copy_run,
+                                             host_sync=not local))
+        if local:
+            for d in self.devices:
+                if d.stream is not None:
+                    for _, j in self._neighbours(d.index):
+                        d.stream.wait_event(self._by_index[j].ghosts_read)
 
     def _refresh_in_thread(self, d: Device):
         """The ghost refresh inside CPU device d's thread, once every device has integrated: its

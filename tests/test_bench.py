@@ -49,6 +49,9 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
     ("cpu_work", lambda d: {r["K"] for r in d["rows"]} == {1, 2} and all(sum(r["owned"]) == d["n"] for r in d["rows"])),
     # each case: the grid columns and the prefix baseline every step, and the grid with contact candidates
     ("exchange", lambda d: {r["selection"] for r in d["rows"]} == {"grid", "prefix", "grid+list"}),
+    # the settled bed with history on 2 slabs: both selections with the list, each against one device
+    ("exchange --scene bed", lambda d: {(r["K"], r["selection"]) for r in d["rows"]} == {(2, "grid+list"), (2, "prefix+list")}
+     and all(r["step_ratio_vs_one"] > 0 and sum(r["owned"]) == r["N"] for r in d["rows"])),
     # every particle owned exactly once, and slabs beyond the first hold ghosts
     ("scaling", lambda d: all(sum(r["owned"]) == r["N"] and (r["K"] == 1) == (r["ghosts"] == 0) for r in d["rows"])),
     ("accuracy", lambda d: min(r["restitution_error_mean"] for r in d["rows"]) < 0.01 and d["oblique"]),
@@ -68,8 +71,9 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
      and d["rows"][1]["candidates_per_particle"] > d["rows"][0]["candidates_per_particle"]),
 ])
 def test_benchmark_runs_quick(tmp_path, script, check):
+    script, *extra = script.split()  # "script --option value": a variant of one script
     # the smoke test does not depend on what else the machine has installed (LIGGGHTS, its MPI)
-    extra = ["--no-liggghts"] if script == "dense_bed" else []
+    extra += ["--no-liggghts"] if script == "dense_bed" else []
     done = subprocess.run([sys.executable, str(BENCH / f"{script}.py"), "--quick", "--device", "cpu", "--out", str(tmp_path),
                            *extra],
                           capture_output=True, text=True, timeout=300, cwd=tmp_path)
