@@ -43,13 +43,14 @@ CASES = (("frictionless, half list", 0.0, "viscous", ("skin", True)),
          ("history, every-step grid", 0.5, "history", ("every_step", True)))
 
 
-def cuda_attributes(launch) -> dict:
-    """Registers and local bytes per thread of a recorded CUDA launch's kernel."""
+def cuda_attributes(hooks) -> dict:
+    """Registers and local bytes per thread of a CUDA kernel (its hooks: a recorded launch's, or
+    Module.get_kernel_hooks')."""
     try:
         cuda = ctypes.CDLL("libcuda.so.1")
     except OSError:
         return {}
-    handle = launch.hooks.forward
+    handle = hooks.forward
     handle = ctypes.c_void_p(getattr(handle, "value", handle))
     out = {}
     for name, attr in (("registers", 4), ("local_bytes", 3)):
@@ -204,7 +205,7 @@ def main():
                    "queued_rows": queued, "times_s": times, **census}
             if cuda:
                 for key in kernels:
-                    for a, value in cuda_attributes(cmds[key]).items():
+                    for a, value in cuda_attributes(cmds[key].hooks).items():
                         row[f"{key} {a}"] = value
             rows.append(row)
             res.add(row)

@@ -14,7 +14,7 @@ of the step.
 
 --scene bed: the scene users run instead, the settled dense bed with friction history (beds.py,
 tiled to n per slab, K = 2 and 4 slabs along x) with contact candidates (the exchange at a rebuild,
-every 68-203 steps there, a ghost refresh between), both selections, over 200 steps; and the same
+every 66-200 steps in bench/README's runs, a ghost refresh between), both selections, over 200 steps; and the same
 bed on one device in the same run (`step_ratio_vs_one`: what partitioning costs).
 
     python bench/exchange.py [--device cuda:0] [--quick] [--scene gas|bed]
@@ -63,9 +63,8 @@ def run_case(scene, initial, k, device, selection, warm, steps, listed=False):
 def bed_rows(args, res, cuda: bool) -> list:
     """--scene bed: the settled bed with history, n per slab, K slabs, both selections with the list,
     against the same bed on one device."""
-    ks, n, steps = ([2] if args.quick else [2, 4]), (1_000_000 if cuda else 5_000), (20 if args.quick else 200)
-    if args.quick:
-        n = 5_000
+    ks, steps = ([2], 20) if args.quick else ([2, 4], 200)
+    n = 1_000_000 if cuda and not args.quick else 5_000
     rows = []
     for k in ks:
         if res.over_budget():

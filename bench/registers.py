@@ -52,13 +52,7 @@ def plain_registers(sim, cap: int, device: str) -> dict:
         kernel = CT.list_force_kernel(law, friction, walls, slots, rolling, tables, periodic, "plain", cap)
     else:
         kernel = CT.contact_kernel(*m.features, passes="plain", max_registers=cap)
-    hooks = kernel.module.get_kernel_hooks(kernel, wp.get_device(device))
-
-    class Launch:  # what end_steps.cuda_attributes reads
-        pass
-    launch = Launch()
-    launch.hooks = hooks
-    return ES.cuda_attributes(launch)
+    return ES.cuda_attributes(kernel.module.get_kernel_hooks(kernel, wp.get_device(device)))
 
 
 def main():
