@@ -163,7 +163,7 @@ def main():
                 xi = d.lists.xi
 
                 def kernel(p):
-                    return factory(*fa[:7], p)
+                    return factory(*fa[:7], p, **fk)
             else:  # the grid's kernel reads the slots (hist_xi) and writes the next ones: nothing to restore
                 census = {}
                 dim, (inputs, outputs), xi = d.n, d._contact_args(), d.state.hist_xi

@@ -1239,6 +1239,19 @@ def plain_register_cap(kernel: str, law: str, friction: bool, history: bool, rol
     return PLAIN_REGISTERS.get((kernel, law, friction, history))
 
 
+#: When list_force_kernel reads a candidate's partner (its docstring): on CUDA the first launch waits
+#: on these gathers (bench/README.md, Nsight Compute: latency-bound).
+GATHERS = ("lazy", "eager")
+
+
+def list_gathers(cuda: bool, history: bool) -> str:
+    """The full list's partner reads (GATHERS) for a device: "eager" on CUDA with history, where one
+    round trip per candidate instead of two made the 4M bed's step 1.076-1.079x faster (H100,
+    bench/registers.py --gathers, results/registers_h100_gathers_hist*.json); "lazy" elsewhere: at the
+    64-register cap frictionless and with friction eager gained nothing (0.99-1.00x), and on the CPU
+    it was 0.86-0.97x."""
+    return "eager" if cuda and history else "lazy"
+
 #: Due contacts per row whose end steps list_force_kernel's "ends" pass computes ahead of the row's
 #: sum; a row with more does the rest inline (as the half list's and the every-step grid's do all).
 ENDS_AHEAD = 4
@@ -1248,7 +1261,8 @@ EndsForce = wp.types.vector(length=ENDS_AHEAD, dtype=wp.float32)
 
 @functools.cache
 def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False,
-                      tables: bool = False, periodic: tuple = (), passes: str = "one", max_registers: int = -1):
+                      tables: bool = False, periodic: tuple = (), passes: str = "one", max_registers: int = -1,
+                      gathers: str = "lazy"):
     """Forces from the contact candidates (neighbour.py) instead of the grid: for each owned i,
     its row of candidates in partner-id order (so the force sum does not depend on when the list
     was built, nor on the array order), each a pair or a wall with the laws of contact_kernel;
@@ -1257,6 +1271,11 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
     wall_velocity, loads: as in contact_kernel. passes: PASSES (end_rows, end_count: its queue);
     the springs are read from cand_xi and written to xi_out (the same array in one pass).
     max_registers: a CUDA register cap per thread (0: the compiler's choice; -1: plain_register_cap's).
+    gathers: when a candidate's partner is read (GATHERS): "lazy" reads its velocity, spin and spring
+    only once the pair touches (two dependent round trips per candidate); "eager" reads them with
+    its position, touching or not (one). The arithmetic is the same: bitwise equal on the CPU; on
+    CUDA the compiler contracts it into fused multiply-adds differently (1 ulp of a position after
+    21 steps on the 4M bed).
 
     The "ends" pass first finds the row's pair contacts that are due an end step (the first
     ENDS_AHEAD) and computes their normal law, the m-th of every row of a warp at once; then it
@@ -1268,6 +1287,9 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
     rolling = friction and rolling
     from .integrate import SLOTS_NEEDED
 
+    if gathers not in GATHERS:
+        raise ValueError(f"gathers {gathers!r}: one of {', '.join(GATHERS)}")
+    eager = gathers != "lazy"
     ends = passes != "plain"
     pass_code = PASSES.index(passes)
     ahead = passes == "ends"  # end steps computed ahead of the sum; the sum's pairs take the plain law
@@ -1412,29 +1434,50 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
         for k in range(cand_count[i]):
             e = row + k * col_stride
             c = cand[e]
+            xc = wp.vec3()  # the partner's position, radius, velocity and spin, and the entry's spring
+            rj = float(0.0)
+            vj = wp.vec3()
+            wj = wp.vec3()
+            xi_e = wp.vec3()
+            if wp.static(eager):  # all at once, touching or not (a wall entry, c < 0, reads particle 0: unused)
+                p = wp.max(c, 0)
+                xc = x[p]
+                rj = radius[p]
+                vj = v[p]
+                if wp.static(friction):
+                    wj = omega[p]
+                if wp.static(history):
+                    xi_e = cand_xi[e]
             xi_old = wp.vec3()
             xi_new = wp.vec3()
             if c >= 0:
                 # inline, not through pair_law_at: with the pair's arithmetic in a function the plain pass
                 # ran 0.71 -> 1.02 ms (frictionless full list at 4M, H200, bench/end_steps.py)
-                d = image(xi_pos - x[c], period)
-                rj = radius[c]
+                if wp.static(not eager):
+                    xc = x[c]
+                    rj = radius[c]
+                d = image(xi_pos - xc, period)
                 rsum = ri + rj
                 dist2 = wp.dot(d, d)
                 if dist2 < rsum * rsum and dist2 > 0.0:
-                    if wp.static(history):  # read only in contact: a candidate apart just gets zero
-                        xi_old = cand_xi[e]
+                    if wp.static(not eager):  # read only in contact: a candidate apart just gets zero
+                        vj = v[c]
+                        if wp.static(friction):
+                            wj = omega[c]
+                        if wp.static(history):
+                            xi_e = cand_xi[e]
+                    if wp.static(history):
+                        xi_old = xi_e
                     dist = wp.sqrt(dist2)
                     n = d / dist
                     delta = rsum - dist
                     m_eff, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_constants(
                         own_law, mat_i, mi, ri, coef_same, ct_same, c, rj, rsum, material, n_materials, densities,
                         pair_table, density, stiffness, zeta, ln_e, modulus_pair, kt_ratio, dt)
-                    vrel = vi - v[c]
+                    vrel = vi - vj
                     vc = vrel
                     w_rel = wi
                     if wp.static(friction):
-                        wj = omega[c]
                         vc = vrel - wp.cross(wi * ri + wj * rj, n)
                         w_rel = wi - wj
                     vn = wp.dot(vrel, n)
@@ -1462,7 +1505,9 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
                                          monitor)
                 if delta > 0.0:
                     if wp.static(history):
-                        xi_old = cand_xi[e]
+                        if wp.static(not eager):
+                            xi_e = cand_xi[e]
+                        xi_old = xi_e
                     if wp.static(passes == "plain"):
                         due = due or wall_due(vw, nw, delta, mat_i, mi, ri, w, wall_point.shape[0], wall_table,
                                               stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, dt)

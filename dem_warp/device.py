@@ -23,7 +23,7 @@ import warp as wp
 
 from . import grid as grid_mod
 from .census import CENSUS_SIZE, owned_census
-from .contact import TableRow, contact_kernel, list_force_kernel, pack_springs
+from .contact import TableRow, contact_kernel, list_force_kernel, list_gathers, pack_springs
 from .half_list import gather_kernel, link_pairs, pair_kernel
 from .exchange import PrefixSelector
 from .integrate import DISPLACEMENT, LIST_NEEDED, MONITOR_SIZE, REMOVED, integrate_kernel
@@ -289,8 +289,11 @@ class Device:
 
             def launch(loads=False, passes="one"):
                 rows = self._load_outputs(loads)  # first: it sets the stride the inputs pass
-                kernel = (pair_kernel if self.newton else list_force_kernel)(law, friction, walls, slots, rolling,
-                                                                          tables, periodic, passes)
+                if self.newton:
+                    kernel = pair_kernel(law, friction, walls, slots, rolling, tables, periodic, passes)
+                else:
+                    kernel = list_force_kernel(law, friction, walls, slots, rolling, tables, periodic, passes,
+                                               gathers=list_gathers(self.device.is_cuda, friction and slots > 0))
                 halves = [cl.link, s.f, s.torque, cl.pair_f, cl.pair_t, cl.pair_xi, cl.springs] if self.newton else []
                 return (kernel, self.n,
                         [s.x, s.v, s.omega, s.radius, s.id, self.bounds, c.density, c.stiffness, c.damping_ratio,

@@ -159,6 +159,27 @@ def test_end_steps_in_their_own_launch(monkeypatch, neighbor):
     assert (want["contact_partner"] >= 0).sum() > 300  # history is in use
 
 
+def test_eager_partner_reads_are_the_same_arithmetic(monkeypatch):
+    """contact.list_gathers' "eager" reads (a CUDA device's choice with history: each candidate's
+    partner and spring read with its position, touching or not), forced on CPU devices with the
+    split (the GPU's way), against the lazy reads (only a touching pair's): the same arithmetic, so
+    over 400 steps with rebuilds, migration and end steps the same state bit for bit and the same
+    rows queued; and K = 2 devices give 1 bitwise with them. (On CUDA the compiler contracts the two
+    differently: bench/registers.py measures that apart.)"""
+    import dem_warp.device
+
+    neighbor = "neighbor.newton=false"
+    want, queued_lazy, _ = split_run(monkeypatch, 1, True, neighbor)
+    monkeypatch.setattr(dem_warp.device, "list_gathers", lambda cuda, history: "eager")
+    one, queued, _ = split_run(monkeypatch, 1, True, neighbor)
+    two, _, _ = split_run(monkeypatch, 2, True, neighbor)
+    for key in FIELDS:
+        assert np.array_equal(one[key], want[key]), key
+        assert np.array_equal(two[key], one[key]), key
+    assert queued == queued_lazy > 50
+    assert (one["contact_partner"] >= 0).sum() > 300  # history is in use
+
+
 @pytest.fixture(scope="module")
 def reference():
     sim = dw.Simulation(history_break())
