@@ -30,7 +30,8 @@ from .integrate import DISPLACEMENT, LIST_NEEDED, MONITOR_SIZE, REMOVED, integra
 from .neighbour import FIRST_WIDTH, CandidateList
 from .mesh_contact import MeshWalls
 from .outlets import UNBOUNDED, empty_tallies, remove_in_outlets
-from .state import State, move
+from .state import State, copy_dynamic_launch, move
+from .transport import run_bytes
 from .walls import WallMotion, sum_loads
 
 OWNED_START, OWNED_END, LIVE, LEFT_SEND_END, RIGHT_SEND_START, FIRST_COLUMN_END, LAST_COLUMN_START = range(7)
@@ -482,28 +483,41 @@ class Device:
         return {"left": (self.state, int(b[OWNED_START]), int(b[FIRST_COLUMN_END] - b[OWNED_START])),
                 "right": (self.state, int(b[LAST_COLUMN_START]), int(b[OWNED_END] - b[LAST_COLUMN_START]))}
 
-    def refresh_ghosts(self, left, right, copy_run, strict: bool = True, host_sync: bool = True) -> str | None:
+    def refresh_ghosts(self, left, right, copy_run, strict: bool = True, host_sync: bool = True,
+                       replay: bool = False) -> str | None:
         """Copy the neighbours' runs (x, v, omega) over this slab's left and right ghosts. A run
         that does not match the ghosts it stands for is an error; with strict=False (a refresh
         before the rebuild decision) the side is skipped and the message returned instead.
+        replay: the runs are the owners' own arrays (LocalTransport), the same objects until the
+        next rebuild: when they are on this device, both sides are one launch, recorded at the
+        first refresh after a build and replayed until the next (no arguments packed per step).
         On CUDA the owners integrate in place next step, on their own streams, so the copies must
         have read first: host_sync waits for them here; without it the copies end in the event
         ghosts_read, which the owners' streams wait on (Simulation._refresh_ghosts: no host sync)."""
         t0 = time.perf_counter()
         b = self.host_bounds
         broken = None
+        sides = []
+        for run, offset, count in ((left, 0, int(b[OWNED_START])), (right, int(b[OWNED_END]), int(b[LIVE] - b[OWNED_END]))):
+            if run is None:
+                continue
+            if run[2] != count:
+                broken = (f"device {self.index}: a neighbour's column holds {run[2]} particles, this slab has "
+                          f"{count} ghosts of it (the list rebuild's ghost layout broke)")
+                if strict:
+                    raise RuntimeError(broken)
+                continue
+            sides.append((*run, offset))
+        fields = self.state.dynamic
         with self.scoped():
-            for run, offset, count in ((left, 0, int(b[OWNED_START])), (right, int(b[OWNED_END]), int(b[LIVE] - b[OWNED_END]))):
-                if run is None:
-                    continue
-                if run[2] != count:
-                    broken = (f"device {self.index}: a neighbour's column holds {run[2]} particles, this slab has "
-                              f"{count} ghosts of it (the list rebuild's ghost layout broke)")
-                    if strict:
-                        raise RuntimeError(broken)
-                    continue
-                self.counts["bytes_received"] += copy_run(*run, self.state, offset, stream=self.stream,
-                                                          fields=self.state.dynamic)
+            if replay and all(src.device == self.state.device for src, *_ in sides):
+                key = ("refresh",) + tuple((src.x.ptr, begin, count, offset) for src, begin, count, offset in sides)
+                self._replay(key, lambda: copy_dynamic_launch(sides, self.state))
+                self.counts["bytes_received"] += sum(run_bytes(src, count, fields) for src, _, count, _ in sides)
+            else:
+                for src, begin, count, offset in sides:
+                    self.counts["bytes_received"] += copy_run(src, begin, count, self.state, offset,
+                                                              stream=self.stream, fields=fields)
             if self.stream is not None:
                 if host_sync:
                     wp.synchronize_stream(self.stream)

@@ -543,7 +543,7 @@ class Simulation:
         local = isinstance(self.transport, LocalTransport)
         self._map(lambda d: d.refresh_ghosts(incoming.get((dec.left_of(d.index), d.index, RIGHT)),
                                              incoming.get((dec.right_of(d.index), d.index, LEFT)), copy_run,
-                                             host_sync=not local))
+                                             host_sync=not local, replay=local))
         if local:
             for d in self.devices:
                 if d.stream is not None:
@@ -566,7 +566,8 @@ class Simulation:
         left, right = dec.left_of(d.index), dec.right_of(d.index)
         self._refresh_broken[d.index] = d.refresh_ghosts(
             None if left is None else self._by_index[left].ghost_runs()["right"],
-            None if right is None else self._by_index[right].ghost_runs()["left"], copy_run, strict=False)
+            None if right is None else self._by_index[right].ghost_runs()["left"], copy_run, strict=False,
+            replay=True)
 
     def _neighbours(self, i: int) -> list:
         """(side, slab) of slab i's neighbours: LEFT across its lower plane, RIGHT across its upper

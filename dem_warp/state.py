@@ -248,31 +248,57 @@ def move(src: State, dst: State, count: int, mode: str, index=None, flags=None, 
                   outputs=[getattr(dst, name)], device=dst.device)
 
 
+@wp.func
+def copy_dynamic_entry(x: wp.array[wp.vec3], v: wp.array[wp.vec3], omega: wp.array[wp.vec3], s: int, rotation: int,
+                       x_out: wp.array[wp.vec3], v_out: wp.array[wp.vec3], omega_out: wp.array[wp.vec3], d: int):
+    x_out[d] = x[s]
+    v_out[d] = v[s]
+    if rotation != 0:
+        omega_out[d] = omega[s]
+
+
 @wp.kernel(enable_backward=False)
 def copy_dynamic_kernel(
     begin: int,
+    count: int,
     offset: int,
+    begin_b: int,
+    offset_b: int,
     rotation: int,
     x: wp.array[wp.vec3],
     v: wp.array[wp.vec3],
     omega: wp.array[wp.vec3],
+    x_b: wp.array[wp.vec3],
+    v_b: wp.array[wp.vec3],
+    omega_b: wp.array[wp.vec3],
     x_out: wp.array[wp.vec3],
     v_out: wp.array[wp.vec3],
     omega_out: wp.array[wp.vec3],
 ):
-    """dst[offset + i] = src[begin + i] for x, v (and omega with rotation): a ghost refresh in one
-    launch instead of one copy per field (a launch argument for rotation: one kernel for all)."""
-    i = wp.tid()
-    x_out[offset + i] = x[begin + i]
-    v_out[offset + i] = v[begin + i]
-    if rotation != 0:
-        omega_out[offset + i] = omega[begin + i]
+    """dst[offset + i] = src[begin + i] for x, v (and omega with rotation), i < count; the threads
+    past count copy a second run (b) to offset_b: a slab's two ghost refreshes in one launch
+    instead of one copy per field and side (a launch argument for rotation: one kernel for all)."""
+    t = wp.tid()
+    if t < count:
+        copy_dynamic_entry(x, v, omega, begin + t, rotation, x_out, v_out, omega_out, offset + t)
+    else:
+        copy_dynamic_entry(x_b, v_b, omega_b, begin_b + t - count, rotation, x_out, v_out, omega_out,
+                           offset_b + t - count)
+
+
+def copy_dynamic_launch(runs: list, dst: State) -> tuple:
+    """(kernel, dim, inputs, outputs) copying the step's changing fields (State.dynamic) of one or
+    two runs ((src, begin, count, offset) each, src on dst's device) into dst, in one launch."""
+    (a, begin, count, offset), (b, begin_b, count_b, offset_b) = (list(runs) + [(dst, 0, 0, 0)])[:2]
+    return (copy_dynamic_kernel, count + count_b,
+            [begin, count, offset, begin_b, offset_b, int(dst.rotation), a.x, a.v, a.omega, b.x, b.v, b.omega],
+            [dst.x, dst.v, dst.omega])
 
 
 def copy_dynamic(src: State, begin: int, count: int, dst: State, offset: int):
     """The step's changing fields (State.dynamic) of `count` entries, src to dst on one device."""
-    wp.launch(copy_dynamic_kernel, dim=count, inputs=[begin, offset, int(src.rotation), src.x, src.v, src.omega],
-              outputs=[dst.x, dst.v, dst.omega], device=dst.device)
+    kernel, dim, inputs, outputs = copy_dynamic_launch([(src, begin, count, offset)], dst)
+    wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=dst.device)
 
 
 @functools.cache

@@ -23,6 +23,11 @@ import warp as wp
 from .state import State, copy_dynamic, move
 
 
+def run_bytes(src, count: int, names) -> int:
+    """Bytes of `count` entries of the fields `names` of a State."""
+    return sum(count * src.width(n) * wp.types.type_size_in_bytes(getattr(src, n).dtype) for n in names)
+
+
 def copy_run(src, begin: int, count: int, dst, offset: int, stream=None, fields: tuple | None = None) -> int:
     """Copy entries [begin, begin + count) of `src` to `dst` at `offset`; returns bytes moved.
 
@@ -32,7 +37,7 @@ def copy_run(src, begin: int, count: int, dst, offset: int, stream=None, fields:
     if count <= 0:
         return 0
     names = fields or dst.carried
-    moved = sum(count * src.width(n) * wp.types.type_size_in_bytes(getattr(src, n).dtype) for n in names)
+    moved = run_bytes(src, count, names)
     if src.device == dst.device and fields is None:
         move(src, dst, count, "copy", begin=begin, offset=offset)
         return moved
