@@ -510,7 +510,8 @@ class Device:
             sides.append((*run, offset))
         fields = self.state.dynamic
         with self.scoped():
-            if replay and all(src.device == self.state.device for src, *_ in sides):
+            # (no sides: no neighbour, or with strict=False none whose run matched)
+            if sides and replay and all(src.device == self.state.device for src, *_ in sides):
                 key = ("refresh",) + tuple((src.x.ptr, begin, count, offset) for src, begin, count, offset in sides)
                 self._replay(key, lambda: copy_dynamic_launch(sides, self.state))
                 self.counts["bytes_received"] += sum(run_bytes(src, count, fields) for src, _, count, _ in sides)

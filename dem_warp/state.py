@@ -287,9 +287,9 @@ def copy_dynamic_kernel(
 
 
 def copy_dynamic_launch(runs: list, dst: State) -> tuple:
-    """(kernel, dim, inputs, outputs) copying the step's changing fields (State.dynamic) of one or
+    """(kernel, dim, inputs, outputs) copying the step's changing fields (State.dynamic) of up to
     two runs ((src, begin, count, offset) each, src on dst's device) into dst, in one launch."""
-    (a, begin, count, offset), (b, begin_b, count_b, offset_b) = (list(runs) + [(dst, 0, 0, 0)])[:2]
+    (a, begin, count, offset), (b, begin_b, count_b, offset_b) = (list(runs) + [(dst, 0, 0, 0)] * 2)[:2]
     return (copy_dynamic_kernel, count + count_b,
             [begin, count, offset, begin_b, offset_b, int(dst.rotation), a.x, a.v, a.omega, b.x, b.v, b.omega],
             [dst.x, dst.v, dst.omega])
