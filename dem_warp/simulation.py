@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 
 import numpy as np
 import warp as wp
@@ -61,6 +61,10 @@ SIDES = {LEFT: "left", RIGHT: "right"}
 #: failing device aborts the wait at once; this bounds only a hung one).
 REFRESH_WAIT_S = 600.0
 CUDA_MONITOR_EVERY = 10  # a monitor read is a host sync; on one GPU check every few steps
+
+
+class DeviceAborted(RuntimeError):
+    """A CPU device thread that stopped its step because another device's step failed."""
 
 
 class ParticleLossError(monitor.StabilityError):
@@ -201,7 +205,8 @@ class Simulation:
         self._pool = self._integrated_all = None
         self._refresh_broken = {}  # device index -> a ghost layout mismatch seen by its thread's refresh
         if len(self.devices) > 1 and all(d.device.is_cpu for d in self.devices):
-            self._pool = ThreadPoolExecutor(len(self.devices), thread_name_prefix="dem-device")
+            # device 0 runs in the calling thread (_map), the others one pool thread each
+            self._pool = ThreadPoolExecutor(len(self.devices) - 1, thread_name_prefix="dem-device")
             if isinstance(self.transport, LocalTransport):  # the device threads refresh each other's ghosts
                 self._integrated_all = threading.Barrier(len(self.devices))
 
@@ -404,10 +409,24 @@ class Simulation:
 
     # ---- the step -------------------------------------------------------------------------
     def _map(self, fn, items=None):
+        """[fn(d) for d in items]; with CPU device threads the first item runs in this thread while
+        the pool runs the rest (one hand-off fewer per call, and no thread idles waiting on two
+        cores). Once every item has finished, a failure is raised: the first in item order that
+        is not a DeviceAborted (a device that stopped because another failed)."""
         items = self.devices if items is None else items
-        if self._pool is None:
+        if self._pool is None or len(items) < 2:
             return [fn(x) for x in items]
-        return list(self._pool.map(fn, items))
+        futures = [self._pool.submit(fn, x) for x in items[1:]]
+        first, failures = None, []
+        try:
+            first = fn(items[0])
+        except BaseException as exc:
+            failures.append(exc)
+        wait(futures)
+        failures += [f.exception() for f in futures if f.exception() is not None]
+        if failures:
+            raise next((e for e in failures if not isinstance(e, DeviceAborted)), failures[0])
+        return [first] + [f.result() for f in futures]
 
     def _census_due(self) -> bool:
         """Whether this step's monitor read includes the census (every read on the CPU; on GPUs
@@ -560,7 +579,7 @@ class Simulation:
         try:
             self._integrated_all.wait(timeout=REFRESH_WAIT_S)
         except threading.BrokenBarrierError:
-            raise RuntimeError(f"device {d.index}: another device failed this step; its ghosts were not refreshed") \
+            raise DeviceAborted(f"device {d.index}: another device failed this step; its ghosts were not refreshed") \
                 from None
         dec = self.decomposition
         left, right = dec.left_of(d.index), dec.right_of(d.index)

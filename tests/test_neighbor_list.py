@@ -11,6 +11,7 @@ import copy
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import h5py
@@ -178,6 +179,26 @@ def test_eager_partner_reads_are_the_same_arithmetic(monkeypatch):
         assert np.array_equal(two[key], one[key]), key
     assert queued == queued_lazy > 50
     assert (one["contact_partner"] >= 0).sum() > 300  # history is in use
+
+
+@pytest.mark.parametrize("failing", [0, 1])
+def test_a_device_that_fails_stops_the_step_with_its_error(failing):
+    """CPU devices step in threads (device 0 in the caller's, Simulation._map) and wait for each
+    other before refreshing ghosts: a device whose step raises (here its integration, at the 30th
+    step) stops the step with its own error, whichever thread it runs in, and the other device
+    does not wait for it past the refresh's barrier (no hang: the test ends in seconds)."""
+    sim = dw.Simulation(history_break(2))
+    sim.step(29)
+    d = sim.devices[failing]
+
+    def broken():
+        raise RuntimeError(f"device {failing} broke")
+    d.integrate = broken
+    t0 = time.perf_counter()
+    with pytest.raises(RuntimeError, match=f"device {failing} broke"):
+        sim.step(1)
+    assert time.perf_counter() - t0 < 10.0
+    sim.close()
 
 
 @pytest.fixture(scope="module")
