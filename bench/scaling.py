@@ -6,7 +6,11 @@ CUDA: K partitions of one GPU (cuda:0, one stream each): there the "speedup" is 
 Step times are uninstrumented (synchronised at the ends); the exchange share comes from a
 second, phase-timed run of the same simulation, and "without exchange" subtracts that share.
 
-    python bench/scaling.py [--device cuda:0] [--quick]
+--scene bed: the scene users run instead, the settled dense bed with friction history (beds.py,
+tiled to 10k and 50k spheres on the CPU, issue 14's sizes; 1M and 4M on CUDA) with contact
+candidates, on 1 and 2 devices.
+
+    python bench/scaling.py [--device cuda:0] [--quick] [--scene gas|bed]
 """
 
 from __future__ import annotations
@@ -15,34 +19,71 @@ import os
 
 import warp as wp
 
+import beds as B
 import common as C
 
 dw = C.dw
 
 
-def main():
-    ap = C.parser(__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=3, help="interleaved timing rounds (best is kept)")
-    args = ap.parse_args()
-    wp.init()
-    cuda = wp.get_device(args.device).is_cuda
+def gas_cases(args, cuda: bool) -> tuple:
+    """([(N, simulation for k devices, steps)], ks): the walled lattice gas on the every-step grid."""
     if args.quick:
         sizes, steps = [(24, 12, 12)], 3
     elif cuda:
         sizes, steps = [(160, 80, 80), (256, 128, 128)], 20
     else:
         sizes, steps = [(96, 32, 32)], 10
-    ks = [1, 2, 4]
-    res = C.Results(args, "scaling", K=ks, cores=os.cpu_count())
+
+    def case(dims):
+        scene, initial = C.gas_scene(dims, 1)
+
+        def make(k):
+            sim = dw.Simulation(scene, devices=C.devices_for(args.device, k), initial=initial)
+            sim.step(3)
+            return sim
+        return scene.n_particles, make, steps
+    return [case(dims) for dims in sizes], [1, 2, 4]
+
+
+def bed_cases(args, cuda: bool) -> tuple:
+    """The settled bed with history and contact candidates, tiled to each size; steps such that a
+    window is about a second of CPU (a rebuild cycle is 70-200 steps)."""
+    if args.quick:
+        sizes = [(10_000, 5)]
+    elif cuda:
+        sizes = [(1_000_000, 200), (4_000_000, 200)]
+    else:
+        sizes = [(10_000, 300), (50_000, 60)]
+
+    def case(n, steps):
+        pos, upper = B.tiled(*B.tiles_for(n))
+
+        def make(k):
+            sc = B.scene(upper, len(pos), k).with_overrides(["neighbor.list='skin'"])
+            sim = dw.Simulation(sc, devices=C.devices_for(args.device, k),
+                                initial=B.state(pos, True, sc.material.contact_slots))
+            C.warm_up(sim, 20)
+            return sim
+        return len(pos), make, steps
+    return [case(n, steps) for n, steps in sizes], [1, 2]
+
+
+def main():
+    ap = C.parser(__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved timing rounds (best is kept)")
+    ap.add_argument("--scene", default="gas", choices=("gas", "bed"),
+                    help="gas: the walled lattice gas (default); bed: the settled dense bed with history and the list")
+    args = ap.parse_args()
+    wp.init()
+    cuda = wp.get_device(args.device).is_cuda
+    cases, ks = (bed_cases if args.scene == "bed" else gas_cases)(args, cuda)
+    res = C.Results(args, "scaling" + ("_bed" if args.scene == "bed" else ""), K=ks, cores=os.cpu_count(),
+                    scene=args.scene)
     rows = []
-    for dims in sizes:
+    for n, make, steps in cases:
         if res.over_budget():
             break
-        scene, initial = C.gas_scene(dims, 1)
-        sims = {}
-        for k in ks:
-            sims[k] = dw.Simulation(scene, devices=C.devices_for(args.device, k), initial=initial)
-            sims[k].step(3)
+        sims = {k: make(k) for k in ks}
         # interleaved repeats, best of each: the CPU machine is shared, so take the least-disturbed
         best = {k: float("inf") for k in ks}
         for _ in range(args.repeats):
@@ -57,11 +98,11 @@ def main():
             ph = pt.per_step()
             share = (ph["select"] + ph["transfer"]) / ph["total"]
             t_noex = t * (1 - share)
-            row = {"N": scene.n_particles, "K": k, "steps": steps, "repeats": args.repeats, "step_s": t,
+            row = {"N": n, "K": k, "steps": steps, "repeats": args.repeats, "step_s": t,
                    "exchange_share": share, "step_without_exchange_s": t_noex, "speedup": base / t,
                    "speedup_without_exchange": base / t_noex,
                    "efficiency": base / t / k, "partition_cost": t / base - 1.0, "phases_s": ph,
-                   "particle_steps_per_s": scene.n_particles / t,
+                   "particle_steps_per_s": n / t,
                    "ghosts": sum(d["ghosts"] for d in sim.stats["devices"]),
                    "owned": [d["owned"] for d in sim.stats["devices"]],
                    "fallbacks": sim.counters["fallbacks"], "load_average": list(os.getloadavg())}

@@ -54,6 +54,9 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
      and all(r["step_ratio_vs_one"] > 0 and sum(r["owned"]) == r["N"] for r in d["rows"])),
     # every particle owned exactly once, and slabs beyond the first hold ghosts
     ("scaling", lambda d: all(sum(r["owned"]) == r["N"] and (r["K"] == 1) == (r["ghosts"] == 0) for r in d["rows"])),
+    # the settled bed with the list on 1 and 2 devices, likewise
+    ("scaling --scene bed", lambda d: {r["K"] for r in d["rows"]} == {1, 2}
+     and all(sum(r["owned"]) == r["N"] and (r["K"] == 1) == (r["ghosts"] == 0) for r in d["rows"])),
     ("accuracy", lambda d: min(r["restitution_error_mean"] for r in d["rows"]) < 0.01 and d["oblique"]),
     # old and new hooke scheme timed in one run; the new one's rebound holds at every entry phase
     ("entry_phase", lambda d: {r["scheme"] for r in d["rows"]} == {"old", "new", "hertz old", "hertz new"}
