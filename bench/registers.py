@@ -107,11 +107,12 @@ def main():
             first = sims[variants[0]].gather()
             x0, r0 = first["position"], float(np.min(first["radius"]))
             for (cap, g), sim in sims.items():
+                x = sim.gather()["position"]
                 best = min(times[cap, g])
                 row = {"case": case, "N": len(pos), "cap": cap, "gathers": g, "ms/step": best * 1e3,
                        "Mps/s": len(pos) / best / 1e6, "speedup": min(times[variants[0]]) / best,
-                       "bitwise": bool(np.array_equal(sim.gather()["position"], x0)),
-                       "max_dx/r": float(np.max(np.abs(sim.gather()["position"] - x0))) / r0, "times_s": times[cap, g]}
+                       "bitwise": bool(np.array_equal(x, x0)), "max_dx/r": float(np.max(np.abs(x - x0))) / r0,
+                       "times_s": times[cap, g]}
                 if cuda:
                     row.update(plain_registers(sim, cap, g, args.device))
                 rows.append(row)

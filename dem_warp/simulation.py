@@ -423,7 +423,7 @@ class Simulation:
         except BaseException as exc:
             failures.append(exc)
         wait(futures)
-        failures += [f.exception() for f in futures if f.exception() is not None]
+        failures += [e for e in (f.exception() for f in futures) if e is not None]
         if failures:
             raise next((e for e in failures if not isinstance(e, DeviceAborted)), failures[0])
         return [first] + [f.result() for f in futures]
