@@ -1262,7 +1262,7 @@ EndsForce = wp.types.vector(length=ENDS_AHEAD, dtype=wp.float32)
 @functools.cache
 def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rolling: bool = False,
                       tables: bool = False, periodic: tuple = (), passes: str = "one", max_registers: int = -1,
-                      gathers: str = "lazy"):
+                      gathers: str = "lazy", integrate: bool = False):
     """Forces from the contact candidates (neighbour.py) instead of the grid: for each owned i,
     its row of candidates in partner-id order (so the force sum does not depend on when the list
     was built, nor on the array order), each a pair or a wall with the laws of contact_kernel;
@@ -1276,6 +1276,10 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
     its position, touching or not (one). The arithmetic is the same: bitwise equal on the CPU; on
     CUDA the compiler contracts it into fused multiply-adds differently (1 ulp of a position after
     21 steps on the 4M bed).
+    integrate: each row also moves its particle (integrate.advance_func) from the sum in registers,
+    into x_out, v_out, omega_out (not x, v, omega: the other rows, and the "ends" pass, still read
+    the step's start there), instead of writing f and torque for a launch of its own; a row the
+    "plain" pass queues moves in the "ends" pass.
 
     The "ends" pass first finds the row's pair contacts that are due an end step (the first
     ENDS_AHEAD) and computes their normal law, the m-th of every row of a warp at once; then it
@@ -1285,7 +1289,7 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
     (bench/ends_latency.py, bench/end_steps.py, H200)."""
     history = friction and slots > 0
     rolling = friction and rolling
-    from .integrate import SLOTS_NEEDED
+    from .integrate import SLOTS_NEEDED, advance_func
 
     if gathers not in GATHERS:
         raise ValueError(f"gathers {gathers!r}: one of {', '.join(GATHERS)}")
@@ -1303,6 +1307,7 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
     image = minimum_image_of(periodic)
     ends_due = ends_due_of(law)
     wall_due = wall_ends_due(law, tables)
+    advance = advance_func(friction, periodic, True)
 
     @wp.func
     def pair_law_at(c: int, xi_pos: wp.vec3, vi: wp.vec3, ri: float, x: wp.array[wp.vec3], v: wp.array[wp.vec3],
@@ -1382,6 +1387,15 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
         end_rows: wp.array[wp.int32],
         end_count: wp.array[wp.int32],
         xi_out: wp.array[wp.vec3],
+        gravity: wp.vec3,
+        dt_over_voxel: float,
+        box_lo: wp.vec3,
+        box_hi: wp.vec3,
+        wrap_lo: wp.vec3,
+        x_build: wp.array[wp.vec3],
+        x_out: wp.array[wp.vec3],
+        v_out: wp.array[wp.vec3],
+        omega_out: wp.array[wp.vec3],
     ):
         i = end_step_row(wp.static(pass_code), wp.tid(), end_rows, end_count)
         if i < bounds[0] or i >= bounds[1]:
@@ -1525,9 +1539,17 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
         if wp.static(passes == "plain"):
             if due:  # the "ends" pass does this row again, from the same springs
                 queue_end_step_row(i, end_rows, end_count)
-        f[i] = fi
-        if wp.static(friction):
-            torque[i] = ti
+        if wp.static(integrate):
+            moves = bool(True)
+            if wp.static(passes == "plain"):
+                moves = not due
+            if moves:
+                advance(i, xi_pos, vi, wi, fi, ti, mi, ri, pid, gravity, dt, dt_over_voxel, box_lo, box_hi, wrap_lo,
+                        period, x_build, x_out, v_out, omega_out, monitor)
+        else:
+            f[i] = fi
+            if wp.static(friction):
+                torque[i] = ti
         if wp.static(history):
             if used > slots_cap:  # the slots a rebuild carries the springs in (pack_springs)
                 wp.atomic_max(monitor, SLOTS_NEEDED, float(used))

@@ -42,6 +42,19 @@ def _capacity_for(n: int) -> int:
     return max(64, int(n * 1.25) + 64)
 
 
+#: whether the force launches of contact candidates also integrate (fuses_integration); benchmarks
+#: and tests turn it off to compare against a launch of its own
+FUSE_INTEGRATION = True
+
+
+def fuses_integration(model) -> bool:
+    """Whether each force launch moves its rows' particles from the sum in registers (contact.
+    list_force_kernel's and half_list.gather_kernel's integrate) instead of writing f and torque for
+    integrate_kernel's launch, which read x, v, omega back to write them again: with contact
+    candidates and no mesh walls (those add to f after the force launch)."""
+    return FUSE_INTEGRATION and model.listed and model.meshes is None
+
+
 def splits_end_steps(device) -> bool:
     """contact.PASSES: the end steps of contacts in a launch of their own on a GPU, where inline they
     made the force launch 2-2.4x slower (bench/end_steps.py); on a CPU the split is no faster."""
@@ -68,6 +81,8 @@ class Device:
         self.split_end_steps = splits_end_steps(self.device)
         # neighbor.newton = "auto": the half list on a CPU, both rows on a GPU (the faster on each: bench/README.md)
         self.newton = model.newton if model.newton is not None else not self.device.is_cuda
+        self.fused = fuses_integration(model)
+        self.buffered = self.fused and not self.newton  # the full list integrates into x_next, v_next, omega_next
         self.host_tallies = empty_tallies(len(outlets) if outlets else 0)
         self.times = defaultdict(float)
         self.counts = defaultdict(int)
@@ -78,7 +93,8 @@ class Device:
             self.prefix = PrefixSelector(model.rotation, model.slots, self.device, model.tables is not None,
                                          model.extra_fields)
             cap = _capacity_for(n)
-            self.state = State(cap, model.rotation, self.device, model.slots, model.tables is not None, model.extra_fields)
+            self.state = State(cap, model.rotation, self.device, model.slots, model.tables is not None, model.extra_fields,
+                               self.buffered)
             self.meshes = MeshWalls(model, self.device) if model.meshes is not None else None
             self._allocate_scratch(cap)
             self.bounds = wp.array(np.array([0, n, n, 0, 0, 0, 0], np.int32), device=self.device)
@@ -157,7 +173,7 @@ class Device:
     def _allocate_scratch(self, cap: int):
         """The sort's double buffer, keys and permutations for `cap` entries (radix sort needs 2x)."""
         self.spare = State(cap, self.model.rotation, self.device, self.model.slots, self.model.tables is not None,
-                           self.model.extra_fields)
+                           self.model.extra_fields, self.buffered)
         self.keys = wp.zeros(2 * cap, dtype=wp.int64, device=self.device)
         self.order = wp.zeros(2 * cap, dtype=wp.int32, device=self.device)
         self.by_id = wp.zeros(cap, dtype=wp.int32, device=self.device)
@@ -294,7 +310,8 @@ class Device:
                     kernel = pair_kernel(law, friction, walls, slots, rolling, tables, periodic, passes)
                 else:
                     kernel = list_force_kernel(law, friction, walls, slots, rolling, tables, periodic, passes,
-                                               gathers=list_gathers(self.device.is_cuda, friction and slots > 0))
+                                               gathers=list_gathers(self.device.is_cuda, friction and slots > 0),
+                                               integrate=self.fused)
                 halves = [cl.link, s.f, s.torque, cl.pair_f, cl.pair_t, cl.pair_xi, cl.springs] if self.newton else []
                 return (kernel, self.n,
                         [s.x, s.v, s.omega, s.radius, s.id, self.bounds, c.density, c.stiffness, c.damping_ratio,
@@ -303,22 +320,26 @@ class Device:
                          s.material, len(m.densities), self.densities, *self.tables, self.period[1],
                          *self._wall_args(loads), cl.cand, cl.count, *cl.strides, *([] if self.newton else [m.slots]),
                          cl.xi],
-                        [*(halves or [s.f, s.torque]), self.monitor, *rows, self.end_rows, self.end_count, cl.xi_next])
+                        [*(halves or [s.f, s.torque]), self.monitor, *rows, self.end_rows, self.end_count, cl.xi_next,
+                         *([] if self.newton else self._moved_to())])
 
             def gather():  # half_list.py's second launch: each row's lower ids from their slots
-                return (gather_kernel(friction, cl.history), self.n,
+                return (gather_kernel(friction, cl.history, self.fused, tables, periodic), self.n,
                         [self.bounds, cl.count, *cl.strides, m.slots, cl.link, cl.pair_f, cl.pair_t, cl.pair_xi,
-                         cl.springs], [cl.xi_next, s.f, s.torque, self.monitor])
+                         cl.springs, s.x, s.v, s.omega, s.radius, s.id, c.density, s.material, self.densities,
+                         *self._motion_args()], [cl.xi_next, s.f, s.torque, self.monitor])
             passes = self._passes()
             for p in passes:
                 if loads:  # a frame's step: launched apart, the recorded launches stay as they are
                     kernel, dim, inputs, outputs = launch(True, p)
                     wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs)
                 else:  # (with the springs double-buffered, each buffer's launches are recorded apart)
-                    self._replay(("force", p, cl.xi.ptr), lambda p=p: launch(passes=p))
+                    self._replay(("force", p, cl.xi.ptr, s.x.ptr), lambda p=p: launch(passes=p))
             if self.newton:
                 self._replay(("gather", cl.xi.ptr), gather)
             cl.swap_springs()
+            if self.buffered:
+                s.swap_dynamic()
         else:
             inputs, outputs = self._contact_args(loads)
             for p in self._passes():
@@ -330,6 +351,20 @@ class Device:
             t0 = time.perf_counter()
             self.meshes.apply(s, self.bounds, self.n, self.monitor)
             self._timed("mesh", t0)
+
+    def _motion_args(self) -> list:
+        """What integrate.advance_func reads beyond the row: gravity, dt, dt / voxel, the exit box, the
+        wrap's (lower, length), the positions at the list build."""
+        m = self.model
+        return [wp.vec3(*m.gravity), m.dt, m.dt / m.grid.voxel, *self.box, *self.period, self.lists.x_build]
+
+    def _moved_to(self) -> list:
+        """list_force_kernel's integration arguments: _motion_args without dt and the period (the
+        kernel has them), then where the moved rows go (placeholders when it does not integrate)."""
+        gravity, _, dt_over_voxel, box_lo, box_hi, wrap_lo, _, x_build = self._motion_args()
+        s, unused = self.state, self.unused
+        out = [s.x_next, s.v_next, s.omega_next if self.model.rotation else unused] if self.buffered else [unused] * 3
+        return [gravity, dt_over_voxel, box_lo, box_hi, wrap_lo, x_build, *out]
 
     def _passes(self) -> tuple:
         """This step's force launches (contact.PASSES), the queue emptied for a split."""
@@ -393,7 +428,8 @@ class Device:
                 if self.model.listed:
                     self.build_list()
             self.compute_forces(loads)
-            self.integrate()
+            if not self.fused:
+                self.integrate()
             if self.outlets:
                 self.remove_outgoing()
             if census:
@@ -512,7 +548,8 @@ class Device:
         with self.scoped():
             # (no sides: no neighbour, or with strict=False none whose run matched)
             if sides and replay and all(src.device == self.state.device for src, *_ in sides):
-                key = ("refresh",) + tuple((src.x.ptr, begin, count, offset) for src, begin, count, offset in sides)
+                key = ("refresh", self.state.x.ptr) + tuple((src.x.ptr, begin, count, offset)
+                                                             for src, begin, count, offset in sides)
                 self._replay(key, lambda: copy_dynamic_launch(sides, self.state))
                 self.counts["bytes_received"] += sum(run_bytes(src, count, fields) for src, _, count, _ in sides)
             else:

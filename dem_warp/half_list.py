@@ -27,7 +27,7 @@ import functools
 
 from . import contact
 from ._warp import wp
-from .contact import (LawCoef, TableRow, coulomb_friction, end_step_row, history_friction, minimum_image_of,
+from .contact import (LawCoef, TableRow, coulomb_friction, end_step_row, history_friction, minimum_image_of, sphere_mass,
                       queue_end_step_row, rolling_torque, tangential_spring, wall_geometry)
 
 
@@ -366,11 +366,15 @@ def link_pairs(lists, pid, bounds, n: int):
 
 
 @functools.cache
-def gather_kernel(friction: bool, history: bool):
+def gather_kernel(friction: bool, history: bool, integrate: bool = False, tables: bool = False, periodic: tuple = ()):
     """The second launch (module doc): each row's lower ids from their slots, added to f and
     torque; with history their springs into the row's entries, and the springs the row keeps
-    (more than slots_cap: the monitor's SLOTS_NEEDED: pack_springs would drop one)."""
-    from .integrate import SLOTS_NEEDED
+    (more than slots_cap: the monitor's SLOTS_NEEDED: pack_springs would drop one).
+    integrate: the row's particle then moves (integrate.advance_func, in place: this launch reads
+    no partner's x, v or omega) instead of writing f and torque for a launch of its own; tables
+    and periodic as integrate_kernel's materials and periodic."""
+    from .integrate import SLOTS_NEEDED, advance_func
+    advance = advance_func(friction, periodic, True)
 
     @wp.kernel(enable_backward=False, module="unique")
     def list_gather(
@@ -384,6 +388,22 @@ def gather_kernel(friction: bool, history: bool):
         pair_t: wp.array[wp.vec3],
         pair_xi: wp.array[wp.vec3],
         springs: wp.array[wp.int32],
+        x: wp.array[wp.vec3],
+        v: wp.array[wp.vec3],
+        omega: wp.array[wp.vec3],
+        radius: wp.array[wp.float32],
+        pid: wp.array[wp.int32],
+        density: float,
+        material: wp.array[wp.int32],
+        densities: wp.array[wp.float32],
+        gravity: wp.vec3,
+        dt: float,
+        dt_over_voxel: float,
+        box_lo: wp.vec3,
+        box_hi: wp.vec3,
+        wrap_lo: wp.vec3,
+        period: wp.vec3,
+        x_build: wp.array[wp.vec3],
         cand_xi: wp.array[wp.vec3],
         f: wp.array[wp.vec3],
         torque: wp.array[wp.vec3],
@@ -409,9 +429,24 @@ def gather_kernel(friction: bool, history: bool):
                     cand_xi[e] = -xi
                     if xi[0] != 0.0 or xi[1] != 0.0 or xi[2] != 0.0:
                         kept += 1
-        f[i] = fi + f[i]
+        fi = fi + f[i]
         if wp.static(friction):
-            torque[i] = ti + torque[i]
+            ti = ti + torque[i]
+        if wp.static(integrate):
+            r = radius[i]
+            if wp.static(tables):
+                m = sphere_mass(r, densities[material[i]])
+            else:
+                m = sphere_mass(r, density)
+            wi = wp.vec3()
+            if wp.static(friction):
+                wi = omega[i]
+            advance(i, x[i], v[i], wi, fi, ti, m, r, pid, gravity, dt, dt_over_voxel, box_lo, box_hi, wrap_lo, period,
+                    x_build, x, v, omega, monitor)
+        else:
+            f[i] = fi
+            if wp.static(friction):
+                torque[i] = ti
         if wp.static(history):
             kept += springs[i]
             if kept > slots_cap:

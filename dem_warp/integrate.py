@@ -61,8 +61,11 @@ def wrap_coordinate(x: float, lower: float, length: float):
 
 
 @functools.cache
-def integrate_kernel(rotation: bool, materials: bool = False, periodic: tuple = (), listed: bool = False):
-    """materials: several materials, the mass from the density of each particle's material.
+def advance_func(rotation: bool, periodic: tuple = (), listed: bool = False):
+    """advance(i, x, v, omega, f, torque, m, r, ...): entry i moved one step from (x, v, omega) under
+    (f, torque), written to (x_out, v_out, omega_out) at i, and the monitor fed. One function for the
+    integrate kernel and for the force launches that integrate their own rows (contact.py,
+    half_list.py: the sum is in registers there, so the step reads and writes each row once).
     periodic: the axes ("x", "y", "z") whose coordinates are wrapped into the box after the move (the
     exit check's box is unbounded on them: device.py).
     listed: contact candidates (neighbour.py): the largest |x - x_build| (minimum image on the
@@ -71,6 +74,48 @@ def integrate_kernel(rotation: bool, materials: bool = False, periodic: tuple = 
     wrap_y = "y" in periodic
     wrap_z = "z" in periodic
     image = minimum_image_of(periodic)
+
+    @wp.func
+    def advance(i: int, x_old: wp.vec3, v_old: wp.vec3, w_old: wp.vec3, fi: wp.vec3, ti: wp.vec3, m: float, r: float,
+                pid: wp.array[wp.int32], gravity: wp.vec3, dt: float, dt_over_voxel: float, box_lo: wp.vec3,
+                box_hi: wp.vec3, wrap_lo: wp.vec3, period: wp.vec3, x_build: wp.array[wp.vec3],
+                x_out: wp.array[wp.vec3], v_out: wp.array[wp.vec3], omega_out: wp.array[wp.vec3],
+                monitor: wp.array[wp.float32]):
+        vi = v_old + (fi / m + gravity) * dt
+        xi = x_old + vi * dt
+        if wp.static(wrap_x):
+            xi = wp.vec3(wrap_coordinate(xi[0], wrap_lo[0], period[0]), xi[1], xi[2])
+        if wp.static(wrap_y):
+            xi = wp.vec3(xi[0], wrap_coordinate(xi[1], wrap_lo[1], period[1]), xi[2])
+        if wp.static(wrap_z):
+            xi = wp.vec3(xi[0], xi[1], wrap_coordinate(xi[2], wrap_lo[2], period[2]))
+        v_out[i] = vi
+        x_out[i] = xi
+        finite = wp.isfinite(xi) and wp.isfinite(vi)
+        if wp.static(rotation):
+            wi = w_old + ti * (dt / (0.4 * m * r * r))
+            omega_out[i] = wi
+            finite = finite and wp.isfinite(wi)
+        courant = wp.length(vi) * dt_over_voxel
+        if courant > monitor[COURANT]:  # read before the atomic: almost no particle needs one
+            wp.atomic_max(monitor, COURANT, courant)
+        if wp.static(listed):
+            moved = wp.length(image(xi - x_build[i], period))
+            if moved > monitor[DISPLACEMENT]:
+                wp.atomic_max(monitor, DISPLACEMENT, moved)
+        note_exit(xi, box_lo, box_hi, pid, i, monitor)
+        if not finite:
+            wp.atomic_add(monitor, NONFINITE, 1.0)
+
+    return advance
+
+
+@functools.cache
+def integrate_kernel(rotation: bool, materials: bool = False, periodic: tuple = (), listed: bool = False):
+    """The step's move as a launch of its own (advance_func), where the force launch does not
+    integrate (the every-step grid, mesh walls). materials: several materials, the mass from the
+    density of each particle's material."""
+    advance = advance_func(rotation, periodic, listed)
 
     @wp.kernel(enable_backward=False, module="unique")
     def integrate_symplectic(
@@ -103,30 +148,12 @@ def integrate_kernel(rotation: bool, materials: bool = False, periodic: tuple = 
             m = sphere_mass(r, densities[material[i]])
         else:
             m = sphere_mass(r, density)
-        vi = v[i] + (f[i] / m + gravity) * dt
-        xi = x[i] + vi * dt
-        if wp.static(wrap_x):
-            xi = wp.vec3(wrap_coordinate(xi[0], wrap_lo[0], period[0]), xi[1], xi[2])
-        if wp.static(wrap_y):
-            xi = wp.vec3(xi[0], wrap_coordinate(xi[1], wrap_lo[1], period[1]), xi[2])
-        if wp.static(wrap_z):
-            xi = wp.vec3(xi[0], xi[1], wrap_coordinate(xi[2], wrap_lo[2], period[2]))
-        v[i] = vi
-        x[i] = xi
-        finite = wp.isfinite(xi) and wp.isfinite(vi)
+        wi = wp.vec3()
+        ti = wp.vec3()
         if wp.static(rotation):
-            wi = omega[i] + torque[i] * (dt / (0.4 * m * r * r))
-            omega[i] = wi
-            finite = finite and wp.isfinite(wi)
-        courant = wp.length(vi) * dt_over_voxel
-        if courant > monitor[COURANT]:  # read before the atomic: almost no particle needs one
-            wp.atomic_max(monitor, COURANT, courant)
-        if wp.static(listed):
-            moved = wp.length(image(xi - x_build[i], period))
-            if moved > monitor[DISPLACEMENT]:
-                wp.atomic_max(monitor, DISPLACEMENT, moved)
-        note_exit(xi, box_lo, box_hi, pid, i, monitor)
-        if not finite:
-            wp.atomic_add(monitor, NONFINITE, 1.0)
+            wi = omega[i]
+            ti = torque[i]
+        advance(i, x[i], v[i], wi, f[i], ti, m, r, pid, gravity, dt, dt_over_voxel, box_lo, box_hi, wrap_lo, period,
+                x_build, x, v, omega, monitor)
 
     return integrate_symplectic

@@ -28,8 +28,10 @@ GATHERED = {"x": "position", "v": "velocity", "id": "id", "radius": "radius", "o
 class State:
     """Particle arrays of one device, with room for `capacity` entries."""
 
-    def __init__(self, capacity: int, rotation: bool, device, slots: int = 0, materials: bool = False, extra: tuple = ()):
+    def __init__(self, capacity: int, rotation: bool, device, slots: int = 0, materials: bool = False, extra: tuple = (),
+                 buffered: bool = False):
         self.rotation = rotation
+        self.buffered = buffered  # x, v, omega double-buffered: a force launch that integrates writes the next ones
         self.extra = {name: (dtype, width, fill) for name, dtype, width, fill in extra}
         self.slots = slots
         self.materials = materials
@@ -38,6 +40,7 @@ class State:
         self.carried = ("x", "v", "id", "radius") + (("omega",) if rotation else ()) + (
             ("material",) if materials else ()) + (("hist_id", "hist_xi") if slots else ()) + tuple(self.extra)
         self.omega = self.material = self.torque = self.hist_id = self.hist_xi = self.hist_id_next = self.hist_xi_next = None
+        self.x_next = self.v_next = self.omega_next = None
         self.grow(capacity, keep=0)
         # The fields a model does not use are one element, never read, rather than None: an array
         # passed as None turns off the fast (contiguous) indexing of every array of a Warp CPU
@@ -88,7 +91,18 @@ class State:
         if self.slots:
             self.hist_id_next = wp.zeros(capacity * self.slots, dtype=wp.int32, device=self.device)
             self.hist_xi_next = wp.zeros(capacity * self.slots, dtype=wp.vec3, device=self.device)
+        if self.buffered:
+            for name in self.dynamic:
+                setattr(self, name + "_next", wp.zeros(capacity, dtype=wp.vec3, device=self.device))
         self.capacity = capacity
+
+    def swap_dynamic(self):
+        """Make the x, v, omega a force launch that integrates just wrote the current ones (their
+        owned rows; the ghosts' come with the next refresh, the next grid build drops the rest)."""
+        for name in self.dynamic:
+            current, following = getattr(self, name), getattr(self, name + "_next")
+            setattr(self, name, following)
+            setattr(self, name + "_next", current)
 
     def swap_history(self):
         """Make the slots the contact kernel just wrote the current ones."""

@@ -181,19 +181,41 @@ def test_eager_partner_reads_are_the_same_arithmetic(monkeypatch):
     assert (one["contact_partner"] >= 0).sum() > 300  # history is in use
 
 
+@pytest.mark.parametrize("neighbor, split", [("neighbor.newton=true", False), ("neighbor.newton=false", False),
+                                             ("neighbor.newton=false", True)])
+def test_force_launches_that_integrate_move_as_the_integrate_launch(monkeypatch, neighbor, split):
+    """device.fuses_integration: the force launches move their rows (the half list's second launch
+    in place, the full list into double-buffered x, v, omega; with the split, the queued rows in
+    the "ends" pass) against the force launch that writes f and torque and integrate_kernel's launch
+    of its own: the same arithmetic, so over 400 steps with rebuilds, migration, end steps and wall
+    contacts the same state bit for bit, on 1 device and on 2."""
+    import dem_warp.device
+
+    monkeypatch.setattr(dem_warp.device, "FUSE_INTEGRATION", False)
+    want, _, _ = split_run(monkeypatch, 1, split, neighbor)
+    monkeypatch.setattr(dem_warp.device, "FUSE_INTEGRATION", True)
+    one, queued, rebuilds = split_run(monkeypatch, 1, split, neighbor)
+    two, _, _ = split_run(monkeypatch, 2, split, neighbor)
+    for key in FIELDS:
+        assert np.array_equal(one[key], want[key]), key
+        assert np.array_equal(two[key], want[key]), key
+    assert rebuilds > 3 and (queued > 50 or not split)
+    assert (one["contact_partner"] >= 0).sum() > 300  # history is in use
+
+
 @pytest.mark.parametrize("failing", [0, 1])
 def test_a_device_that_fails_stops_the_step_with_its_error(failing):
     """CPU devices step in threads (device 0 in the caller's, Simulation._map) and wait for each
-    other before refreshing ghosts: a device whose step raises (here its integration, at the 30th
+    other before refreshing ghosts: a device whose step raises (here its force launches, at the 30th
     step) stops the step with its own error, whichever thread it runs in, and the other device
     does not wait for it past the refresh's barrier (no hang: the test ends in seconds)."""
     sim = dw.Simulation(history_break(2))
     sim.step(29)
     d = sim.devices[failing]
 
-    def broken():
+    def broken(loads=False):
         raise RuntimeError(f"device {failing} broke")
-    d.integrate = broken
+    d.compute_forces = broken
     t0 = time.perf_counter()
     with pytest.raises(RuntimeError, match=f"device {failing} broke"):
         sim.step(1)
