@@ -527,9 +527,10 @@ class Device:
         replay: the runs are the owners' own arrays (LocalTransport), the same objects until the
         next rebuild: when they are on this device, both sides are one launch, recorded at the
         first refresh after a build and replayed until the next (no arguments packed per step).
-        On CUDA the owners integrate in place next step, on their own streams, so the copies must
-        have read first: host_sync waits for them here; without it the copies end in the event
-        ghosts_read, which the owners' streams wait on (Simulation._refresh_ghosts: no host sync)."""
+        On CUDA the owners overwrite what the copies read, on their own streams (the next step in
+        place, or the one after into the same buffer when x, v, omega are double-buffered), so the
+        copies must have read first: host_sync waits for them here; without it the copies end in the
+        event ghosts_read, which the owners' streams wait on (Simulation._refresh_ghosts: no host sync)."""
         t0 = time.perf_counter()
         b = self.host_bounds
         broken = None

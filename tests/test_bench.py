@@ -45,6 +45,9 @@ BENCH = Path(__file__).resolve().parent.parent / "bench"
     # each register cap's step timed beside the uncapped one, the same positions after the same steps
     ("registers", lambda d: {r["cap"] for r in d["rows"]} == {0, 64} and all(r["bitwise"] and r["speedup"] > 0
                                                                          for r in d["rows"])),
+    # the force launches that integrate timed beside the launch apart, the same positions after the same steps
+    ("fused", lambda d: {r["integration"] for r in d["rows"]} == {"fused", "apart"}
+     and all(r["bitwise"] and r["speedup"] > 0 for r in d["rows"])),
     # the phases of 1 and 2 devices account for every owned particle
     ("cpu_work", lambda d: {r["K"] for r in d["rows"]} == {1, 2} and all(sum(r["owned"]) == d["n"] for r in d["rows"])),
     # each case: the grid columns and the prefix baseline every step, and the grid with contact candidates
