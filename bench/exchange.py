@@ -15,7 +15,11 @@ of the step.
 --scene bed: the scene users run instead, the settled dense bed with friction history (beds.py,
 tiled to n per slab, K = 2 and 4 slabs along x) with contact candidates (the exchange at a rebuild,
 every 66-200 steps in bench/README's runs, a ghost refresh between), both selections, over 200 steps; and the same
-bed on one device in the same run (`step_ratio_vs_one`: what partitioning costs).
+bed on one device in the same run (`step_ratio_vs_one`: what partitioning costs). The phases' share
+("share %") syncs after each phase, so on CUDA it counts a round trip per slab and phase that the
+step itself may overlap; "step share %" counts the ghost refresh in step time instead: the same
+run with the refresh skipped (without_refresh), uninstrumented and alternated, subtracted from the
+run with it, plus select and receive (the rebuilds' sends, from the phase timer).
 
     python bench/exchange.py [--device cuda:0] [--quick] [--scene gas|bed]
 """
@@ -30,7 +34,44 @@ import common as C
 dw = C.dw
 
 
-def run_case(scene, initial, k, device, selection, warm, steps, listed=False):
+class ReceiveTimer(C.PhaseTimer):
+    """PhaseTimer with the transfer phase's two parts apart: receive (the copies of the neighbours'
+    send sets, at a rebuild with contact candidates) and refresh (the ghost refresh between)."""
+
+    PHASES = {**C.PhaseTimer.PHASES, "receive": "receive", "refresh_ghosts": "refresh"}
+
+
+def without_refresh(sim):
+    """sim with the ghost refresh between list rebuilds skipped (the ghosts keep the values of the
+    last build; timing only: its forces at the slab edges are not the run's): the step that the
+    refresh's marginal cost is measured against."""
+    sim._refresh_ghosts = lambda early=False: None
+    sim._refresh_in_thread = lambda d: None
+    return sim
+
+
+def refresh_cost(scene, initial, k, device, selection, warm, steps, repeats=2) -> dict:
+    """The ghost refresh's cost in step time, uninstrumented: the same run with and without it
+    (without_refresh), alternated `repeats` times, best of each; the rebuilds of each (equal counts
+    keep the two windows' work the same but for the refresh)."""
+    sims = {}
+    for variant in ("with", "without"):
+        sim = dw.Simulation(scene, devices=C.devices_for(device, k), selection=selection, initial=initial)
+        sims[variant] = without_refresh(sim) if variant == "without" else sim
+        C.warm_up(sim, warm)
+    times = {v: [] for v in sims}
+    rebuilds = {v: sim.devices[0].counts["rebuilds"] for v, sim in sims.items()}
+    for _ in range(repeats):
+        for v, sim in sims.items():
+            times[v].append(C.timed_steps(sim, steps, device) / steps)
+    out = {f"step_{v}_refresh_s": min(t) for v, t in times.items()}
+    out.update({f"rebuilds_{v}_refresh": sims[v].devices[0].counts["rebuilds"] - rebuilds[v] for v in sims})
+    for sim in sims.values():
+        sim.close()
+    return out
+
+
+def run_case(scene, initial, k, device, selection, warm, steps, listed=False, marginal=False):
     if listed:
         scene = scene.with_overrides(["neighbor.list='skin'"])
     sim = dw.Simulation(scene, devices=C.devices_for(device, k), selection=selection, initial=initial)
@@ -40,12 +81,14 @@ def run_case(scene, initial, k, device, selection, warm, steps, listed=False):
     r0, b0 = C.exchange_counts(sim)
     f0 = sim.counters["fallbacks"]
     rebuilds = sim.devices[0].counts["rebuilds"]
-    pt = C.PhaseTimer(sim, device)
+    pt = ReceiveTimer(sim, device)
     pt.run(steps)
     rebuilds = sim.devices[0].counts["rebuilds"] - rebuilds
     pt.detach()
     r1, b1 = C.exchange_counts(sim)
     ph = pt.per_step()
+    receive = ph.pop("receive")
+    ph["transfer"] = receive + ph.pop("refresh")
     out = {
         "selection": selection + ("+list" if listed else ""), "K": k, "N": scene.n_particles, "n_per_device": scene.n_particles // k,
         "steps": steps, "step_s": t_plain, "phases_s": ph,
@@ -57,6 +100,12 @@ def run_case(scene, initial, k, device, selection, warm, steps, listed=False):
         **({"rebuild_interval": steps / max(1, rebuilds)} if listed else {}),
     }
     sim.close()
+    if marginal:  # the refresh in step time, and the exchange's share with it
+        out.update(refresh_cost(scene, initial, k, device, selection, warm, steps))
+        refresh = max(0.0, out["step_with_refresh_s"] - out["step_without_refresh_s"])
+        out["refresh_marginal_s"] = refresh
+        out["receive_s"] = receive
+        out["exchange_step_share"] = (ph["select"] + receive + refresh) / out["step_with_refresh_s"]
     return out
 
 
@@ -75,7 +124,7 @@ def bed_rows(args, res, cuda: bool) -> list:
         initial = B.state(pos, True, scene.material.contact_slots)
         one = run_case(B.scene(upper, len(pos), 1), initial, 1, args.device, "grid", 20, steps, listed=True)
         for sel in ("grid", "prefix"):
-            row = run_case(scene, initial, k, args.device, sel, 20, steps, listed=True)
+            row = run_case(scene, initial, k, args.device, sel, 20, steps, listed=True, marginal=True)
             row["step_ratio_vs_one"] = one["step_s"] / row["step_s"]
             row["one_device_step_s"] = one["step_s"]
             res.add(row)
@@ -103,9 +152,12 @@ def main():
         for r in rows:
             r.update({"step ms": r["step_s"] * 1e3, "one device ms": r["one_device_step_s"] * 1e3,
                       "select us": r["select_s"] * 1e6, "transfer us": r["transfer_s"] * 1e6,
-                      "share %": 100 * r["exchange_share"], "rebuild every": r["rebuild_interval"]})
+                      "share %": 100 * r["exchange_share"], "rebuild every": r["rebuild_interval"],
+                      "refresh us (step)": r["refresh_marginal_s"] * 1e6, "step share %": 100 * r["exchange_step_share"],
+                      "rebuilds with/without": f"{r['rebuilds_with_refresh']}/{r['rebuilds_without_refresh']}"})
         res.doc["table"] = C.table(rows, ["K", "n_per_device", "selection", "step ms", "one device ms",
                                           "step_ratio_vs_one", "select us", "transfer us", "share %",
+                                          "refresh us (step)", "step share %", "rebuilds with/without",
                                           "step_ratio_prefix_over_grid", "rebuild every", "fallbacks"],
                                    f"exchange on the settled bed with history, {args.device} "
                                    f"({res.doc['machine']['device_name']})")

@@ -69,6 +69,8 @@ class Device:
         self.stream = wp.Stream(self.device) if self.device.is_cuda else None
         # recorded after this slab's ghost refresh copies: the owners' next writes wait on it (CUDA)
         self.ghosts_read = wp.Event(self.device) if self.device.is_cuda else None
+        # recorded after this slab's step when the neighbours' ghost refresh is enqueued before the sync
+        self.computed = wp.Event(self.device) if self.device.is_cuda else None
         n = len(particles["id"])
         self.n = n
         self.host_bounds = np.array([0, n, n, 0, 0, 0, 0])

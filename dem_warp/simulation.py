@@ -502,9 +502,20 @@ class Simulation:
             if self._rebuild_next:
                 d.pack_springs()
             return
-        if self._pool is None:  # GPUs: enqueue every device's work before the first sync
+        self._refresh_broken = {}
+        # GPUs: enqueue every device's work before the first sync; between rebuilds (the ghost layout
+        # is the last build's, whose bounds the host has) the ghost refresh too, ordered after the
+        # owners' integration on the devices, so that its host work overlaps the force launches
+        # instead of following the monitor's sync; before a rebuild it is wasted but harmless
+        early = (self._pool is None and not rebuild and isinstance(self.transport, LocalTransport)
+                 and all(d.stream is not None for d in self.devices))
+        if self._pool is None:
             for d in self.devices:
                 d.compute(take, rebuild=rebuild, t=t, loads=loads)
+                if early:
+                    d.stream.record_event(d.computed)
+            if early:
+                self._refresh_ghosts(early=True)
 
         threads_refresh = self._integrated_all is not None
         if threads_refresh and self._integrated_all.broken:  # a device failed in an earlier step
@@ -524,14 +535,13 @@ class Simulation:
                     self._integrated_all.abort()  # the other device threads stop waiting for this one
                 raise
 
-        self._refresh_broken = {}
         self._judge(self._map(local), take)
         self._rebuild_next = self._rebuild_due(self._merged[[DISPLACEMENT, REMOVED]])
         if not self._rebuild_next:
             broken = [m for _, m in sorted(self._refresh_broken.items()) if m]
             if broken:
                 raise RuntimeError(broken[0])
-            if not threads_refresh:
+            if not threads_refresh and not early:
                 self._refresh_ghosts()
             return
 
@@ -546,9 +556,12 @@ class Simulation:
         # displacement since then, in voxels
         self._exchange(float(self._merged[DISPLACEMENT]) / self.model.grid.voxel)
 
-    def _refresh_ghosts(self):
+    def _refresh_ghosts(self, early: bool = False):
         """Between list rebuilds: every ghost's x, v, omega from its owner, whose first or last
-        column at the build it is, in the same order (device.py)."""
+        column at the build it is, in the same order (device.py). early: enqueued before the step's
+        sync (LocalTransport): each slab's copies wait on its neighbours' `computed` events, and a
+        ghost layout that does not match is kept in _refresh_broken (an error only if no rebuild
+        follows) instead of raised."""
         outgoing = {}
         for d in self.devices:
             runs = d.ghost_runs()
@@ -560,9 +573,18 @@ class Simulation:
         # the runs are the owners' own arrays (staged copies over MPI): the owners' streams wait for the
         # copies on the device, not a host sync per slab and step
         local = isinstance(self.transport, LocalTransport)
-        self._map(lambda d: d.refresh_ghosts(incoming.get((dec.left_of(d.index), d.index, RIGHT)),
-                                             incoming.get((dec.right_of(d.index), d.index, LEFT)), copy_run,
-                                             host_sync=not local, replay=local))
+
+        def refresh(d):
+            if early:
+                for _, j in self._neighbours(d.index):
+                    d.stream.wait_event(self._by_index[j].computed)
+            broken = d.refresh_ghosts(incoming.get((dec.left_of(d.index), d.index, RIGHT)),
+                                      incoming.get((dec.right_of(d.index), d.index, LEFT)), copy_run,
+                                      strict=not early, host_sync=not local, replay=local)
+            if early:
+                self._refresh_broken[d.index] = broken
+
+        self._map(refresh)
         if local:
             for d in self.devices:
                 if d.stream is not None:
