@@ -61,7 +61,7 @@ def main():
             if sim.model.listed:
                 sim.step(1)
                 key = next(k for k in d._recorded if k[:2] == ("force", "plain"))
-                plain, ends = d._recorded[key], d._recorded[("force", "ends", key[2])]
+                plain, ends = d._recorded[key], d._recorded[("force", "ends", *key[2:])]
             else:
                 D.wp.launch = spy
                 sim.step(1)
@@ -77,10 +77,12 @@ def main():
             plain.launch()
             queued = int(count.numpy()[0])
             rows_q = d.end_rows.numpy()[:queued].copy()
+            masks_q = d.end_masks.numpy()[:queued].copy()  # (the full list's: each queued row's due entries)
 
             def timed(k, order=None):
-                if order is not None:
-                    d.end_rows.assign(np.concatenate([order, d.end_rows.numpy()[len(order):]]))
+                if order is not None:  # a permutation of the queue: each row keeps its mask
+                    d.end_rows.assign(np.concatenate([rows_q[order], d.end_rows.numpy()[len(order):]]))
+                    d.end_masks.assign(np.concatenate([masks_q[order], d.end_masks.numpy()[len(order):]]))
                 count.assign(np.array([k], np.int32))
                 best = float("inf")
                 for _ in range(args.repeats):
@@ -95,7 +97,7 @@ def main():
             row = {"case": name, "N": len(pos), "queued": queued,
                    "all ms": timed(queued), "half ms": timed(queued // 2), "32 rows ms": timed(min(32, queued)),
                    "1 row ms": timed(min(1, queued)), "none ms": timed(0),
-                   "all sorted ms": timed(queued, np.sort(rows_q))}
+                   "all sorted ms": timed(queued, np.argsort(rows_q, kind="stable"))}
             rows.append(row)
             res.add(row)
             print(C.table([row], list(row)), flush=True)

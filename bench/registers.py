@@ -61,7 +61,8 @@ def plain_registers(sim, cap: int, gathers: str, device: str) -> dict:
         law, friction, walls, slots, rolling, _, tables, periodic, _ = m.features
         if gathers == "auto":
             gathers = CT.list_gathers(wp.get_device(device).is_cuda, friction and slots > 0)
-        kernel = CT.list_force_kernel(law, friction, walls, slots, rolling, tables, periodic, "plain", cap, gathers)
+        kernel = CT.list_force_kernel(law, friction, walls, slots, rolling, tables, periodic, "plain", cap, gathers,
+                                      D.fuses_integration(m))
     else:
         kernel = CT.contact_kernel(*m.features, passes="plain", max_registers=cap)
     return ES.cuda_attributes(kernel.module.get_kernel_hooks(kernel, wp.get_device(device)))

@@ -1223,9 +1223,11 @@ def contact_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rollin
 
 #: CUDA register caps per thread of the "plain" force launch, by (kernel, law, friction, history), for
 #: the variants bench/registers.py measured on the 4M bed (H100, results/registers_h100.json): with
-#: more warps resident the partners' gathers hide better than the spills cost. Others keep the
-#: compiler's choice.
-PLAIN_REGISTERS = {("list", "hertz", False, False): 64, ("list", "hertz", True, False): 64}
+#: more warps resident the partners' gathers hide better than the spills cost. With history, 128
+#: keeps two blocks of 256 threads per SM: the first launch had 123 and, once it kept its due entries'
+#: mask for the "ends" pass, went past 128 and ran 1.39 -> 2.51 ms (1 block; step_profile_h100_ends_*.json);
+#: lower caps lose (registers_h100.json). Others keep the compiler's choice.
+PLAIN_REGISTERS = {("list", "hertz", False, False): 64, ("list", "hertz", True, False): 64, ("list", "hertz", True, True): 128}
 
 
 def plain_register_cap(kernel: str, law: str, friction: bool, history: bool, rolling: bool, tables: bool,
@@ -1252,11 +1254,29 @@ def list_gathers(cuda: bool, history: bool) -> str:
     it was 0.86-0.97x."""
     return "eager" if cuda and history else "lazy"
 
-#: Due contacts per row whose end steps list_force_kernel's "ends" pass computes ahead of the row's
-#: sum; a row with more does the rest inline (as the half list's and the every-step grid's do all).
-ENDS_AHEAD = 4
-EndsAt = wp.types.vector(length=ENDS_AHEAD, dtype=wp.int32)
-EndsForce = wp.types.vector(length=ENDS_AHEAD, dtype=wp.float32)
+#: list_force_kernel's "plain" pass marks a queued row's due entries in a mask (end_masks): bit k for
+#: entry k < MASK_ENTRIES, bit MASK_ENTRIES for any due entry further on (the "ends" pass tests those again)
+MASK_ENTRIES = 30
+
+
+@wp.func
+def due_bit(k: int):
+    """Entry k's bit of a row's due mask (MASK_ENTRIES)."""
+    return 1 << wp.min(k, MASK_ENTRIES)
+
+
+@wp.func
+def nth_due(mask: int, m: int):
+    """The entry of the m-th (from 0) set bit of a due mask below MASK_ENTRIES (row order)."""
+    k = int(-1)
+    seen = int(0)
+    for b in range(MASK_ENTRIES):
+        if (mask >> b) & 1 != 0:
+            if seen == m:
+                k = b
+            seen += 1
+    return k
+
 
 
 @functools.cache
@@ -1281,12 +1301,15 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
     the step's start there), instead of writing f and torque for a launch of its own; a row the
     "plain" pass queues moves in the "ends" pass.
 
-    The "ends" pass first finds the row's pair contacts that are due an end step (the first
-    ENDS_AHEAD) and computes their normal law, the m-th of every row of a warp at once; then it
-    sums the row with those forces and the plain law for the rest. Inline, each row's end steps
+    The "plain" pass sums every row with the plain law and, for a row it queues, writes that sum
+    (f, torque) and a mask of the entries due an end step (end_masks, MASK_ENTRIES). The "ends"
+    pass then corrects only those entries, the m-th of every row of a warp at once: each adds its
+    end-step response less its plain one to the row's sum, and writes its spring again. Redoing
+    the whole row (a scan for the due entries, then the sum again) was most of that launch: a queued
+    row's latency is its dependent partner reads, at 12.5 % occupancy. Inline, each row's end steps
     ran where its due contact sat in the row: a warp ran one RK4 chain per distinct position, and
-    that launch took 0.30-0.41 ms of a 1.6-2.0 ms step at 4M; ahead, 0.12-0.17 ms
-    (bench/ends_latency.py, bench/end_steps.py, H200)."""
+    that launch took 0.30-0.41 ms of a 1.6-2.0 ms step at 4M (bench/ends_latency.py,
+    bench/end_steps.py, H200). The sum's order differs from the one pass (round-off)."""
     history = friction and slots > 0
     rolling = friction and rolling
     from .integrate import SLOTS_NEEDED, advance_func
@@ -1294,47 +1317,95 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
     if gathers not in GATHERS:
         raise ValueError(f"gathers {gathers!r}: one of {', '.join(GATHERS)}")
     eager = gathers != "lazy"
-    ends = passes != "plain"
     pass_code = PASSES.index(passes)
-    ahead = passes == "ends"  # end steps computed ahead of the sum; the sum's pairs take the plain law
-    respond = contact_response(law, friction, history, rolling, ends and not ahead)
+    respond = contact_response(law, friction, history, rolling, passes == "one")
     respond_given = response_given(friction, history, rolling)
     normal = normal_law(law, True)
     plain_normal = normal_law(law, False)
     own_constants, pair_constants, _ = law_constants(law, tables)
     wall_overlap, _, wall_too_fast_any = wall_geometry()
-    wall_respond = wall_response(law, friction, history, rolling, tables, ends)
+    wall_respond = wall_response(law, friction, history, rolling, tables, passes == "one")
+    wall_respond_ends = wall_response(law, friction, history, rolling, tables, True)
     image = minimum_image_of(periodic)
     ends_due = ends_due_of(law)
     wall_due = wall_ends_due(law, tables)
     advance = advance_func(friction, periodic, True)
 
     @wp.func
-    def pair_law_at(c: int, xi_pos: wp.vec3, vi: wp.vec3, ri: float, x: wp.array[wp.vec3], v: wp.array[wp.vec3],
-                    radius: wp.array[wp.float32], period: wp.vec3, own_law: TableRow, mat_i: int, mi: float,
-                    coef_same: LawCoef, ct_same: wp.vec2, material: wp.array[wp.int32], n_materials: int,
-                    densities: wp.array[wp.float32], pair_table: wp.array[TableRow], density: float,
-                    stiffness: float, zeta: float, ln_e: float, modulus_pair: float, kt_ratio: float, dt: float):
-        """What the normal law of row i and candidate c reads (the "ends" pass's look-ahead):
-        whether they touch, then delta, vn and the pair's (coef, k, zeta); zeros apart."""
-        d = image(xi_pos - x[c], period)
-        rj = radius[c]
-        rsum = ri + rj
-        dist2 = wp.dot(d, d)
-        touch = dist2 < rsum * rsum and dist2 > 0.0
-        delta = float(0.0)
-        vn = float(0.0)
-        coef = coef_same
-        k_c = float(0.0)
-        zeta_c = float(0.0)
-        if touch:
-            dist = wp.sqrt(dist2)
-            delta = rsum - dist
-            m_eff, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_constants(
-                own_law, mat_i, mi, ri, coef_same, ct_same, c, rj, rsum, material, n_materials, densities,
-                pair_table, density, stiffness, zeta, ln_e, modulus_pair, kt_ratio, dt)
-            vn = wp.dot(vi - v[c], d / dist)
-        return touch, delta, vn, coef, k_c, zeta_c
+    def correct_entry(k: int, test: bool, fi: wp.vec3, ti: wp.vec3, i: int, row: int, col_stride: int,
+                      xi_pos: wp.vec3, vi: wp.vec3, wi: wp.vec3, ri: float, mi: float, mat_i: int, own_law: TableRow,
+                      coef_same: LawCoef, ct_same: wp.vec2, cand: wp.array[wp.int32], cand_xi: wp.array[wp.vec3],
+                      xi_out: wp.array[wp.vec3], x: wp.array[wp.vec3], v: wp.array[wp.vec3],
+                      omega: wp.array[wp.vec3], radius: wp.array[wp.float32], pid: wp.array[wp.int32],
+                      period: wp.vec3, material: wp.array[wp.int32], n_materials: int,
+                      densities: wp.array[wp.float32], pair_table: wp.array[TableRow],
+                      wall_table: wp.array[TableRow], density: float, stiffness: float, zeta: float, ln_e: float,
+                      modulus_pair: float, modulus_wall: float, mu: float, shear_wall: float, mu_r: float,
+                      kt_ratio: float, zeta_t: float, dt: float, wall_point: wp.array[wp.vec3],
+                      wall_normal: wp.array[wp.vec3], wall_lo: wp.array[wp.vec3], wall_hi: wp.array[wp.vec3],
+                      wall_velocity: wp.array[wp.vec3], load_point: wp.array[wp.vec3], load_stride: int, loads: int,
+                      load_force: wp.array[wp.vec3], load_torque: wp.array[wp.vec3],
+                      monitor: wp.array[wp.float32]):
+        """The "ends" pass on row i's entry k: (fi, ti) with its end-step response in place of its
+        plain one, and its spring written again (test: only if it is due; else it is, by its mask)."""
+        e = row + k * col_stride
+        c = cand[e]
+        xi_old = wp.vec3()
+        if wp.static(history):
+            xi_old = cand_xi[e]
+        if c >= 0:
+            d = image(xi_pos - x[c], period)
+            rj = radius[c]
+            rsum = ri + rj
+            dist2 = wp.dot(d, d)
+            if dist2 < rsum * rsum and dist2 > 0.0:
+                dist = wp.sqrt(dist2)
+                n = d / dist
+                delta = rsum - dist
+                m_eff, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_constants(
+                    own_law, mat_i, mi, ri, coef_same, ct_same, c, rj, rsum, material, n_materials, densities,
+                    pair_table, density, stiffness, zeta, ln_e, modulus_pair, kt_ratio, dt)
+                vrel = vi - v[c]
+                vc = vrel
+                w_rel = wi
+                if wp.static(friction):
+                    wj = omega[c]
+                    vc = vrel - wp.cross(wi * ri + wj * rj, n)
+                    w_rel = wi - wj
+                vn = wp.dot(vrel, n)
+                if not test or ends_due(delta, vn, coef, zeta_c):
+                    f1, t1, xi1 = respond_given(wp.vec3(), wp.vec3(), n, normal(delta, vn, coef, k_c, zeta_c), vc,
+                                                w_rel, ri, r_eff, mu_c, mu_r_c, ct_c, zeta_t, xi_old, dt)
+                    f0, t0, xi0 = respond_given(wp.vec3(), wp.vec3(), n, plain_normal(delta, vn, coef, k_c, zeta_c),
+                                                vc, w_rel, ri, r_eff, mu_c, mu_r_c, ct_c, zeta_t, xi_old, dt)
+                    fi = fi + (f1 - f0)
+                    ti = ti + (t1 - t0)
+                    if wp.static(history):
+                        xi_out[e] = xi1
+        elif wp.static(walls):
+            w = -2 - c
+            vw = vi - wall_velocity[w]
+            n_walls = wall_point.shape[0]
+            delta, nw = wall_overlap(xi_pos, vw, ri, dt, w, wall_point, wall_normal, wall_lo, wall_hi, pid[i], monitor)
+            if delta > 0.0:
+                if not test or wall_due(vw, nw, delta, mat_i, mi, ri, w, n_walls, wall_table, stiffness, zeta, ln_e,
+                                        modulus_wall, mu, shear_wall, mu_r, kt_ratio, dt):
+                    f1, t1, xi1, f_wall, t_wall = wall_respond_ends(
+                        wp.vec3(), wp.vec3(), xi_pos, nw, delta, vw, wi, ri, mat_i, mi, w, n_walls, wall_table,
+                        stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, zeta_t, xi_old, dt,
+                        load_point[w], loads)
+                    f0, t0, xi0, f_plain, t_plain = wall_respond(
+                        wp.vec3(), wp.vec3(), xi_pos, nw, delta, vw, wi, ri, mat_i, mi, w, n_walls, wall_table,
+                        stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, zeta_t, xi_old, dt,
+                        load_point[w], 0)
+                    fi = fi + (f1 - f0)
+                    ti = ti + (t1 - t0)
+                    if loads != 0:
+                        load_force[w * load_stride + i] = f_wall
+                        load_torque[w * load_stride + i] = t_wall
+                    if wp.static(history):
+                        xi_out[e] = xi1
+        return fi, ti
 
     cap = plain_register_cap("list", law, friction, history, rolling, tables, periodic, passes, max_registers)
 
@@ -1396,6 +1467,7 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
         x_out: wp.array[wp.vec3],
         v_out: wp.array[wp.vec3],
         omega_out: wp.array[wp.vec3],
+        end_masks: wp.array[wp.int32],
     ):
         i = end_step_row(wp.static(pass_code), wp.tid(), end_rows, end_count)
         if i < bounds[0] or i >= bounds[1]:
@@ -1418,134 +1490,125 @@ def list_force_kernel(law: str, friction: bool, walls: bool, slots: int = 0, rol
         if wp.static(walls):
             wall_too_fast_any(xi_pos, vi, ri, dt, pid[i], wall_point, wall_normal, wall_lo, wall_hi, wall_velocity,
                               monitor)
-        if wp.static(ahead):  # the row's first due pair contacts (their k) and their normal law
-            ends_at = EndsAt()
-            ends_fn = EndsForce()
-            ends_kn = EndsForce()
-            ends_damp = EndsForce()
-            found = int(0)
+        mask = int(0)  # the "plain" pass's due entries (due_bit)
+        if wp.static(passes == "ends"):  # the plain sum, corrected at the entries the mask marks
+            mask = end_masks[wp.tid()]
+            fi = f[i]
+            if wp.static(friction):
+                ti = torque[i]
+            n_due = int(0)
+            for k in range(wp.min(cand_count[i], MASK_ENTRIES)):
+                n_due += (mask >> k) & 1
+            for m in range(n_due):  # the m-th of every row of a warp at once
+                fi, ti = correct_entry(
+                    nth_due(mask, m), False, fi, ti, i, row, col_stride, xi_pos, vi, wi, ri, mi, mat_i, own_law,
+                    coef_same, ct_same, cand, cand_xi, xi_out, x, v, omega, radius, pid, period, material, n_materials,
+                    densities, pair_table, wall_table, density, stiffness, zeta, ln_e, modulus_pair, modulus_wall, mu,
+                    shear_wall, mu_r, kt_ratio, zeta_t, dt, wall_point, wall_normal, wall_lo, wall_hi, wall_velocity,
+                    load_point, load_stride, loads, load_force, load_torque, monitor)
+            if (mask >> MASK_ENTRIES) & 1 != 0:  # due entries past the mask's: each tested again
+                for k in range(MASK_ENTRIES, cand_count[i]):
+                    fi, ti = correct_entry(
+                        k, True, fi, ti, i, row, col_stride, xi_pos, vi, wi, ri, mi, mat_i, own_law, coef_same,
+                        ct_same, cand, cand_xi, xi_out, x, v, omega, radius, pid, period, material, n_materials,
+                        densities, pair_table, wall_table, density, stiffness, zeta, ln_e, modulus_pair, modulus_wall,
+                        mu, shear_wall, mu_r, kt_ratio, zeta_t, dt, wall_point, wall_normal, wall_lo, wall_hi,
+                        wall_velocity, load_point, load_stride, loads, load_force, load_torque, monitor)
+        if wp.static(passes != "ends"):  # the row's sum (the "ends" pass takes the "plain" pass's)
             for k in range(cand_count[i]):
-                c = cand[row + k * col_stride]
-                if c >= 0:
-                    touch, delta, vn, coef, k_c, zeta_c = pair_law_at(
-                        c, xi_pos, vi, ri, x, v, radius, period, own_law, mat_i, mi, coef_same, ct_same, material,
-                        n_materials, densities, pair_table, density, stiffness, zeta, ln_e, modulus_pair, kt_ratio, dt)
-                    if touch:
-                        if ends_due(delta, vn, coef, zeta_c):
-                            if found < wp.static(ENDS_AHEAD):
-                                ends_at[found] = k
-                            found += 1
-            for m in range(wp.min(found, wp.static(ENDS_AHEAD))):  # the m-th of every row at once
-                c = cand[row + ends_at[m] * col_stride]
-                touch, delta, vn, coef, k_c, zeta_c = pair_law_at(
-                    c, xi_pos, vi, ri, x, v, radius, period, own_law, mat_i, mi, coef_same, ct_same, material,
-                    n_materials, densities, pair_table, density, stiffness, zeta, ln_e, modulus_pair, kt_ratio, dt)
-                fk = normal(delta, vn, coef, k_c, zeta_c)
-                ends_fn[m] = fk[0]
-                ends_kn[m] = fk[1]
-                ends_damp[m] = fk[2]
-            next_end = int(0)
-        for k in range(cand_count[i]):
-            e = row + k * col_stride
-            c = cand[e]
-            xc = wp.vec3()  # the partner's position, radius, velocity and spin, and the entry's spring
-            rj = float(0.0)
-            vj = wp.vec3()
-            wj = wp.vec3()
-            xi_e = wp.vec3()
-            if wp.static(eager):  # all at once, touching or not (a wall entry, c < 0, reads particle 0: unused)
-                p = wp.max(c, 0)
-                xc = x[p]
-                rj = radius[p]
-                vj = v[p]
-                if wp.static(friction):
-                    wj = omega[p]
-                if wp.static(history):
-                    xi_e = cand_xi[e]
-            xi_old = wp.vec3()
-            xi_new = wp.vec3()
-            if c >= 0:
-                # inline, not through pair_law_at: with the pair's arithmetic in a function the plain pass
-                # ran 0.71 -> 1.02 ms (frictionless full list at 4M, H200, bench/end_steps.py)
-                if wp.static(not eager):
-                    xc = x[c]
-                    rj = radius[c]
-                d = image(xi_pos - xc, period)
-                rsum = ri + rj
-                dist2 = wp.dot(d, d)
-                if dist2 < rsum * rsum and dist2 > 0.0:
-                    if wp.static(not eager):  # read only in contact: a candidate apart just gets zero
-                        vj = v[c]
-                        if wp.static(friction):
-                            wj = omega[c]
-                        if wp.static(history):
-                            xi_e = cand_xi[e]
-                    if wp.static(history):
-                        xi_old = xi_e
-                    dist = wp.sqrt(dist2)
-                    n = d / dist
-                    delta = rsum - dist
-                    m_eff, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_constants(
-                        own_law, mat_i, mi, ri, coef_same, ct_same, c, rj, rsum, material, n_materials, densities,
-                        pair_table, density, stiffness, zeta, ln_e, modulus_pair, kt_ratio, dt)
-                    vrel = vi - vj
-                    vc = vrel
-                    w_rel = wi
+                e = row + k * col_stride
+                c = cand[e]
+                xc = wp.vec3()  # the partner's position, radius, velocity and spin, and the entry's spring
+                rj = float(0.0)
+                vj = wp.vec3()
+                wj = wp.vec3()
+                xi_e = wp.vec3()
+                if wp.static(eager):  # all at once, touching or not (a wall entry, c < 0, reads particle 0: unused)
+                    p = wp.max(c, 0)
+                    xc = x[p]
+                    rj = radius[p]
+                    vj = v[p]
                     if wp.static(friction):
-                        vc = vrel - wp.cross(wi * ri + wj * rj, n)
-                        w_rel = wi - wj
-                    vn = wp.dot(vrel, n)
-                    if wp.static(passes == "plain"):  # tested first: nothing of it lives through the law
-                        due = due or ends_due(delta, vn, coef, zeta_c)
-                    if wp.static(ahead):
-                        fk = plain_normal(delta, vn, coef, k_c, zeta_c)
-                        if next_end < wp.min(found, wp.static(ENDS_AHEAD)) and ends_at[next_end] == k:
-                            fk = wp.vec3(ends_fn[next_end], ends_kn[next_end], ends_damp[next_end])
-                            next_end += 1
-                        elif found > wp.static(ENDS_AHEAD):  # beyond the first ENDS_AHEAD: inline
+                        wj = omega[p]
+                    if wp.static(history):
+                        xi_e = cand_xi[e]
+                xi_old = wp.vec3()
+                xi_new = wp.vec3()
+                if c >= 0:
+                    # inline, not through pair_law_at: with the pair's arithmetic in a function the plain pass
+                    # ran 0.71 -> 1.02 ms (frictionless full list at 4M, H200, bench/end_steps.py)
+                    if wp.static(not eager):
+                        xc = x[c]
+                        rj = radius[c]
+                    d = image(xi_pos - xc, period)
+                    rsum = ri + rj
+                    dist2 = wp.dot(d, d)
+                    if dist2 < rsum * rsum and dist2 > 0.0:
+                        if wp.static(not eager):  # read only in contact: a candidate apart just gets zero
+                            vj = v[c]
+                            if wp.static(friction):
+                                wj = omega[c]
+                            if wp.static(history):
+                                xi_e = cand_xi[e]
+                        if wp.static(history):
+                            xi_old = xi_e
+                        dist = wp.sqrt(dist2)
+                        n = d / dist
+                        delta = rsum - dist
+                        m_eff, r_eff, coef, k_c, zeta_c, mu_c, mu_r_c, ct_c = pair_constants(
+                            own_law, mat_i, mi, ri, coef_same, ct_same, c, rj, rsum, material, n_materials, densities,
+                            pair_table, density, stiffness, zeta, ln_e, modulus_pair, kt_ratio, dt)
+                        vrel = vi - vj
+                        vc = vrel
+                        w_rel = wi
+                        if wp.static(friction):
+                            vc = vrel - wp.cross(wi * ri + wj * rj, n)
+                            w_rel = wi - wj
+                        vn = wp.dot(vrel, n)
+                        if wp.static(passes == "plain"):  # tested first: nothing of it lives through the law
                             if ends_due(delta, vn, coef, zeta_c):
-                                fk = normal(delta, vn, coef, k_c, zeta_c)
-                        fi, ti, xi_new = respond_given(fi, ti, n, fk, vc, w_rel, ri, r_eff, mu_c, mu_r_c, ct_c,
-                                                       zeta_t, xi_old, dt)
-                    else:
+                                mask = mask | due_bit(k)
                         fi, ti, xi_new = respond(fi, ti, n, delta, vn, vc, w_rel, ri, r_eff, coef, k_c, zeta_c, mu_c,
                                                  mu_r_c, ct_c, zeta_t, xi_old, dt)
-                    used += 1
-                    max_overlap = wp.max(max_overlap, delta / wp.min(ri, rj))
-            elif wp.static(walls):
-                w = -2 - c
-                vw = vi - wall_velocity[w]
-                delta, nw = wall_overlap(xi_pos, vw, ri, dt, w, wall_point, wall_normal, wall_lo, wall_hi, pid[i],
-                                         monitor)
-                if delta > 0.0:
-                    if wp.static(history):
-                        if wp.static(not eager):
-                            xi_e = cand_xi[e]
-                        xi_old = xi_e
-                    if wp.static(passes == "plain"):
-                        due = due or wall_due(vw, nw, delta, mat_i, mi, ri, w, wall_point.shape[0], wall_table,
-                                              stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, dt)
-                    fi, ti, xi_new, f_wall, t_wall = wall_respond(
-                        fi, ti, xi_pos, nw, delta, vw, wi, ri, mat_i, mi, w, wall_point.shape[0], wall_table,
-                        stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, zeta_t, xi_old, dt,
-                        load_point[w], loads)
-                    if loads != 0:
-                        load_force[w * load_stride + i] = f_wall
-                        load_torque[w * load_stride + i] = t_wall
-                    used += 1
-                    max_overlap = wp.max(max_overlap, delta / ri)
-            if wp.static(history):
-                xi_out[e] = xi_new
+                        used += 1
+                        max_overlap = wp.max(max_overlap, delta / wp.min(ri, rj))
+                elif wp.static(walls):
+                    w = -2 - c
+                    vw = vi - wall_velocity[w]
+                    delta, nw = wall_overlap(xi_pos, vw, ri, dt, w, wall_point, wall_normal, wall_lo, wall_hi, pid[i],
+                                             monitor)
+                    if delta > 0.0:
+                        if wp.static(history):
+                            if wp.static(not eager):
+                                xi_e = cand_xi[e]
+                            xi_old = xi_e
+                        if wp.static(passes == "plain"):
+                            if wall_due(vw, nw, delta, mat_i, mi, ri, w, wall_point.shape[0], wall_table, stiffness, zeta,
+                                        ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, dt):
+                                mask = mask | due_bit(k)
+                        fi, ti, xi_new, f_wall, t_wall = wall_respond(
+                            fi, ti, xi_pos, nw, delta, vw, wi, ri, mat_i, mi, w, wall_point.shape[0], wall_table,
+                            stiffness, zeta, ln_e, modulus_wall, mu, shear_wall, mu_r, kt_ratio, zeta_t, xi_old, dt,
+                            load_point[w], loads)
+                        if loads != 0:
+                            load_force[w * load_stride + i] = f_wall
+                            load_torque[w * load_stride + i] = t_wall
+                        used += 1
+                        max_overlap = wp.max(max_overlap, delta / ri)
+                if wp.static(history):
+                    xi_out[e] = xi_new
         if wp.static(passes == "plain"):
-            if due:  # the "ends" pass does this row again, from the same springs
-                queue_end_step_row(i, end_rows, end_count)
+            due = mask != 0  # the "ends" pass corrects this row, from the same springs
+        if due:
+            slot = wp.atomic_add(end_count, 0, 1)
+            end_rows[slot] = i
+            end_masks[slot] = mask
+        moves = bool(False)  # (a row the "plain" pass queues keeps its sum in f and torque for the "ends" pass)
         if wp.static(integrate):
-            moves = bool(True)
-            if wp.static(passes == "plain"):
-                moves = not due
-            if moves:
-                advance(i, xi_pos, vi, wi, fi, ti, mi, ri, pid, gravity, dt, dt_over_voxel, box_lo, box_hi, wrap_lo,
-                        period, x_build, x_out, v_out, omega_out, monitor)
+            moves = not due
+        if moves:
+            advance(i, xi_pos, vi, wi, fi, ti, mi, ri, pid, gravity, dt, dt_over_voxel, box_lo, box_hi, wrap_lo,
+                    period, x_build, x_out, v_out, omega_out, monitor)
         else:
             f[i] = fi
             if wp.static(friction):

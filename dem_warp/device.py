@@ -181,6 +181,7 @@ class Device:
         self.by_id = wp.zeros(cap, dtype=wp.int32, device=self.device)
         # contact.PASSES' queue of rows for the end steps' launch (one element, never read, without the split)
         self.end_rows = wp.zeros(cap if self.split_end_steps else 1, dtype=wp.int32, device=self.device)
+        self.end_masks = wp.zeros_like(self.end_rows)  # the full list's due entries of each queued row
         self.end_count = wp.zeros(1, dtype=wp.int32, device=self.device)
 
     def _replay(self, key, make):
@@ -323,7 +324,7 @@ class Device:
                          *self._wall_args(loads), cl.cand, cl.count, *cl.strides, *([] if self.newton else [m.slots]),
                          cl.xi],
                         [*(halves or [s.f, s.torque]), self.monitor, *rows, self.end_rows, self.end_count, cl.xi_next,
-                         *([] if self.newton else self._moved_to())])
+                         *([] if self.newton else [*self._moved_to(), self.end_masks])])
 
             def gather():  # half_list.py's second launch: each row's lower ids from their slots
                 return (gather_kernel(friction, cl.history, self.fused, tables, periodic), self.n,
