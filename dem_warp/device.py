@@ -80,6 +80,7 @@ class Device:
         self.pending_inserted = 0  # inserted into the slab since the last grid build (not migrations)
         self.merging = True  # entries wait for the next grid build (the loaded ones, arrivals: receive)
         self._recorded = {}  # launches replayed between list rebuilds (_replay)
+        self._views = None  # CPU devices: numpy views of the per-step arrays (_host_views)
         self.split_end_steps = splits_end_steps(self.device)
         # neighbor.newton = "auto": the half list on a CPU, both rows on a GPU (the faster on each: bench/README.md)
         self.newton = model.newton if model.newton is not None else not self.device.is_cuda
@@ -417,7 +418,8 @@ class Device:
     def take_census(self):
         """(count, id checksum) of the owned run into `census` (census.py), read with the monitor;
         after the outlets, so removed entries (id -1) are not counted."""
-        wp.launch(owned_census, dim=self.n, inputs=[self.state.id, self.bounds], outputs=[self.census])
+        self._replay(("census", self.n, self.state.id.ptr),
+                     lambda: (owned_census, self.n, [self.state.id, self.bounds], [self.census]))
 
     def compute(self, census: bool = False, rebuild: bool = True, t: float = 0.0, loads: bool = False):
         """Grid, forces, integration and outlets: everything before the exchange. With contact
@@ -446,15 +448,26 @@ class Device:
             self.prefix.enqueue(self.state, self.bounds, self.n, self.slab, self.grid_args, self.ring)
         self._timed("select", t0)
 
+    def _host_views(self) -> dict:
+        """CPU devices: numpy views of the small arrays read or reset every step (bounds, monitor,
+        census, the prefix counts, the tallies), made once: each .numpy() costs more host time than
+        the copy it precedes, under the GIL that the device threads share."""
+        if self._views is None:
+            arrays = {"bounds": self.bounds, "monitor": self.monitor, "census": self.census,
+                      "counts": self.prefix.counts, **({"tallies": self.tallies} if self.outlets else {})}
+            self._views = {name: a.numpy() for name, a in arrays.items()}
+        return self._views
+
     def read_back(self) -> np.ndarray:
         """Bounds to the host (one sync); returns the monitor values of this step."""
         if self.stream is None:  # CPU arrays are host memory already
-            self.host_bounds = self.bounds.numpy().astype(np.int64)
-            self.host_census = self.census.numpy().copy()
-            self.host_send_counts = self.prefix.counts.numpy().astype(np.int64)
+            views = self._host_views()
+            self.host_bounds = views["bounds"].astype(np.int64)
+            self.host_census = views["census"].copy()
+            self.host_send_counts = views["counts"].astype(np.int64)
             if self.outlets:
-                self.host_tallies = self.tallies.numpy().copy()
-            return self.monitor.numpy().copy()
+                self.host_tallies = views["tallies"].copy()
+            return views["monitor"].copy()
         wp.copy(self.pinned_bounds, self.bounds, stream=self.stream)
         wp.copy(self.pinned_monitor, self.monitor, stream=self.stream)
         wp.copy(self.pinned_census, self.census, stream=self.stream)
@@ -471,6 +484,11 @@ class Device:
 
     def reset_monitor(self):
         """Start a new monitoring interval (a non-finite count has already stopped the run)."""
+        if self.stream is None:
+            views = self._host_views()
+            views["monitor"][:] = 0
+            views["census"][:] = 0
+            return
         with self.scoped():
             self.monitor.zero_()
             self.census.zero_()
