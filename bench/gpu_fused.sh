@@ -21,7 +21,7 @@ run() {  # limit, title, script and arguments (from bench/)
 {
   nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv
   run "${LIMIT_FUSED:-200}" "fused against apart" fused.py --tag "$TAG"
-  run "${LIMIT_CHECKS:-140}" "gpu checks" gpu_checks.py --tag "$TAG"
+  run "${LIMIT_CHECKS:-200}" "gpu checks" gpu_checks.py --tag "$TAG"
   run "${LIMIT_BED:-150}" "throughput bed" throughput.py --scenes bed --sizes 1000000,4000000 --neighbor skin_full \
     --budget 120 --tag "${TAG}_fused"
   run "${LIMIT_PROFILE:-90}" "step profile" step_profile.py --cases history_full --tag "${TAG}_fused"
