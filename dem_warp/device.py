@@ -328,7 +328,9 @@ class Device:
                          *([] if self.newton else [*self._moved_to(), self.end_masks])])
 
             def gather():  # half_list.py's second launch: each row's lower ids from their slots
-                return (gather_kernel(friction, cl.history, self.fused, tables, periodic), self.n,
+                # (tables and periodic shape only its integration: one kernel for every scene without it)
+                moves = (tables, periodic) if self.fused else (False, ())
+                return (gather_kernel(friction, cl.history, self.fused, *moves), self.n,
                         [self.bounds, cl.count, *cl.strides, m.slots, cl.link, cl.pair_f, cl.pair_t, cl.pair_xi,
                          cl.springs, s.x, s.v, s.omega, s.radius, s.id, c.density, s.material, self.densities,
                          *self._motion_args()], [cl.xi_next, s.f, s.torque, self.monitor])
@@ -363,12 +365,11 @@ class Device:
         return [wp.vec3(*m.gravity), m.dt, m.dt / m.grid.voxel, *self.box, *self.period, self.lists.x_build]
 
     def _moved_to(self) -> list:
-        """list_force_kernel's integration arguments: _motion_args without dt and the period (the
-        kernel has them), then where the moved rows go (placeholders when it does not integrate)."""
-        gravity, _, dt_over_voxel, box_lo, box_hi, wrap_lo, _, x_build = self._motion_args()
-        s, unused = self.state, self.unused
-        out = [s.x_next, s.v_next, s.omega_next if self.model.rotation else unused] if self.buffered else [unused] * 3
-        return [gravity, dt_over_voxel, box_lo, box_hi, wrap_lo, x_build, *out]
+        """list_force_kernel's integration arguments: _motion_args but dt and the period's length
+        (the kernel has them), then where the moved rows go (placeholders when it does not integrate)."""
+        m, s, unused = self.model, self.state, self.unused
+        out = [s.x_next, s.v_next, s.omega_next if m.rotation else unused] if self.buffered else [unused] * 3
+        return [wp.vec3(*m.gravity), m.dt / m.grid.voxel, *self.box, self.period[0], self.lists.x_build, *out]
 
     def _passes(self) -> tuple:
         """This step's force launches (contact.PASSES), the queue emptied for a split."""

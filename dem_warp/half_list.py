@@ -27,7 +27,7 @@ import functools
 
 from . import contact
 from ._warp import wp
-from .contact import (LawCoef, TableRow, coulomb_friction, end_step_row, history_friction, minimum_image_of, sphere_mass,
+from .contact import (LawCoef, TableRow, coulomb_friction, end_step_row, history_friction, minimum_image_of,
                       queue_end_step_row, rolling_torque, tangential_spring, wall_geometry)
 
 
@@ -373,8 +373,9 @@ def gather_kernel(friction: bool, history: bool, integrate: bool = False, tables
     integrate: the row's particle then moves (integrate.advance_func, in place: this launch reads
     no partner's x, v or omega) instead of writing f and torque for a launch of its own; tables
     and periodic as integrate_kernel's materials and periodic."""
-    from .integrate import SLOTS_NEEDED, advance_func
+    from .integrate import SLOTS_NEEDED, advance_func, mass_func
     advance = advance_func(friction, periodic, True)
+    mass = mass_func(tables)
 
     @wp.kernel(enable_backward=False, module="unique")
     def list_gather(
@@ -434,10 +435,7 @@ def gather_kernel(friction: bool, history: bool, integrate: bool = False, tables
             ti = ti + torque[i]
         if wp.static(integrate):
             r = radius[i]
-            if wp.static(tables):
-                m = sphere_mass(r, densities[material[i]])
-            else:
-                m = sphere_mass(r, density)
+            m = mass(i, r, material, densities, density)
             wi = wp.vec3()
             if wp.static(friction):
                 wi = omega[i]

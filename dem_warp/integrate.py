@@ -61,6 +61,23 @@ def wrap_coordinate(x: float, lower: float, length: float):
 
 
 @functools.cache
+def mass_func(materials: bool):
+    """mass(i, r, material, densities, density): entry i's mass, from its material's density with
+    several materials (model.tables), else from the scene's."""
+
+    @wp.func
+    def mass(i: int, r: float, material: wp.array[wp.int32], densities: wp.array[wp.float32], density: float):
+        m = float(0.0)
+        if wp.static(materials):
+            m = sphere_mass(r, densities[material[i]])
+        if wp.static(not materials):
+            m = sphere_mass(r, density)
+        return m
+
+    return mass
+
+
+@functools.cache
 def advance_func(rotation: bool, periodic: tuple = (), listed: bool = False):
     """advance(i, x, v, omega, f, torque, m, r, ...): entry i moved one step from (x, v, omega) under
     (f, torque), written to (x_out, v_out, omega_out) at i, and the monitor fed. One function for the
@@ -116,6 +133,7 @@ def integrate_kernel(rotation: bool, materials: bool = False, periodic: tuple = 
     integrate (the every-step grid, mesh walls). materials: several materials, the mass from the
     density of each particle's material."""
     advance = advance_func(rotation, periodic, listed)
+    mass = mass_func(materials)
 
     @wp.kernel(enable_backward=False, module="unique")
     def integrate_symplectic(
@@ -144,10 +162,7 @@ def integrate_kernel(rotation: bool, materials: bool = False, periodic: tuple = 
         if i < bounds[0] or i >= bounds[1]:
             return
         r = radius[i]
-        if wp.static(materials):
-            m = sphere_mass(r, densities[material[i]])
-        else:
-            m = sphere_mass(r, density)
+        m = mass(i, r, material, densities, density)
         wi = wp.vec3()
         ti = wp.vec3()
         if wp.static(rotation):
